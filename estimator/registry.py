@@ -1,0 +1,65 @@
+"""Name -> estimator factory registry, extended by entry points of other packages."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from importlib.metadata import entry_points
+from typing import Any
+
+from estimator.base import Estimator
+from estimator.exceptions import UnknownEstimatorError
+
+#: Entry-point group through which other installed packages add estimators. Each entry point
+#: names a factory ``f(**options) -> Estimator``.
+ENTRY_POINT_GROUP = "haptic_rcnn_teleop.estimators"
+
+Factory = Callable[..., Estimator]
+_REGISTRY: dict[str, Factory] = {}
+_entry_points_loaded = False
+
+
+def register(name: str) -> Callable[[Factory], Factory]:
+    """Decorator: register a factory (usually an Estimator subclass) under `name`."""
+
+    def deco(factory: Factory) -> Factory:
+        if name in _REGISTRY and _REGISTRY[name] is not factory:
+            raise ValueError(f"estimator {name!r} is already registered")
+        _REGISTRY[name] = factory
+        if isinstance(factory, type) and issubclass(factory, Estimator):
+            factory.name = name
+        return factory
+
+    return deco
+
+
+def _load_builtin_and_plugins() -> None:
+    global _entry_points_loaded
+    import estimator.estimators  # noqa: F401  (registers the built-in estimators)
+
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name not in _REGISTRY:
+            _REGISTRY[ep.name] = ep.load()
+
+
+def available() -> list[str]:
+    """Names of every registered estimator, built-in and from entry points."""
+    _load_builtin_and_plugins()
+    return sorted(_REGISTRY)
+
+
+def create(name: str, **options: Any) -> Estimator:
+    """Build the estimator registered as `name` with keyword options (e.g. model=PATH)."""
+    _load_builtin_and_plugins()
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise UnknownEstimatorError(
+            f"unknown estimator {name!r}; available: {', '.join(sorted(_REGISTRY))}"
+        ) from None
+    est = factory(**options)
+    if not est.name:
+        est.name = name
+    return est

@@ -1,0 +1,1 @@
+"""The simulated slave: Pinocchio model of arm + instrument, MuJoCo scene, wrench sensing."""

@@ -1,0 +1,1 @@
+"""The teleoperation loop: master, operator, smoothing, control, feedback, metrics, CLI."""
