@@ -1,0 +1,302 @@
+"""Build the MuJoCo scene from the same robot description Pinocchio reads.
+
+The arm comes from the cleaned URDF (robots.arm_description); the instrument from
+robots.instrument; the tissue is a 2-D flex shell (elastic2d="both") on an elastic foundation
+(stiff slide-joint springs on each vertex) above a rigid base; cameras and lights from the
+scene configuration.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from robots.arm_description import arm_spec, clean_urdf
+from robots.instrument import HOUSING_LENGTH_M, HOUSING_RADIUS_M, InstrumentGeometry
+from robots.scene_config import CameraConfig, SceneConfig
+
+INSTRUMENT_BODY = "instrument"
+JAW_BODIES = ("jaw_left", "jaw_right")
+JAW_JOINTS = ("jaw_left_hinge", "jaw_right_hinge")
+TISSUE = "tissue"
+TISSUE_BASE = "tissue_base"
+SENSOR_SITE = "ft_sensor"
+TIP_SITE = "tool_tip"
+FLEX_RADIUS_M = 0.003  # collision radius of the tissue shell [m]
+GRASP_SLOTS = 4  # connect constraints reserved for grasping tissue vertices
+# Collision groups: the instrument and tissue collide with each other and the base; the arm
+# and the table are visual only (the arm never reaches the table in these tasks).
+TOOL_GROUP = 2
+TISSUE_GROUP = 1
+
+
+@dataclass(frozen=True)
+class SceneModel:
+    """The compiled scene and the indices the simulation needs."""
+
+    model: mujoco.MjModel
+    arm_joint_ids: np.ndarray  # (n_arm,) MuJoCo joint ids of the arm, in Pinocchio order
+    arm_dof_ids: np.ndarray  # (n_arm,)
+    arm_qpos_ids: np.ndarray  # (n_arm,)
+    jaw_qpos_ids: np.ndarray  # (2,)
+    jaw_actuator_ids: np.ndarray  # (2,)
+    arm_actuator_ids: np.ndarray  # (n_arm,) motor actuators
+    instrument_body_ids: np.ndarray  # bodies rigidly or by joint part of the instrument
+    tissue_vertex_body_ids: np.ndarray  # (n_free,) bodies of unpinned tissue vertices
+    grasp_eq_ids: np.ndarray  # (GRASP_SLOTS,) connect constraints for grasping
+    tissue_flex_id: int
+    foundation_stiffness_N_per_m: float  # per vertex
+    xml: str
+
+
+def _fmt(v: object) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(np.asarray(v, dtype=float)))
+
+
+def camera_xyaxes(cam: CameraConfig) -> np.ndarray:
+    """Camera x (right) and y (up) axes in world for a camera looking at `look_at_m`."""
+    pos = np.asarray(cam.pos_m, dtype=float)
+    fwd = np.asarray(cam.look_at_m, dtype=float) - pos
+    n = np.linalg.norm(fwd)
+    if n < 1e-9:
+        raise ValueError(f"camera {cam.name}: look_at_m equals pos_m")
+    fwd /= n
+    up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(fwd, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(x, fwd)
+    return np.concatenate([x, y])
+
+
+def _arm_mjcf(name: str) -> ET.Element:
+    spec = mujoco.MjSpec.from_string(clean_urdf(name))
+    return ET.fromstring(spec.to_xml())
+
+
+def _find_body(root: ET.Element, name: str) -> ET.Element:
+    for b in root.iter("body"):
+        if b.get("name") == name:
+            return b
+    raise KeyError(f"body {name!r} not in the arm model")
+
+
+def build_scene_xml(cfg: SceneConfig) -> str:
+    """The MJCF text of the whole scene."""
+    spec = arm_spec(cfg.arm.name)
+    root = _arm_mjcf(cfg.arm.name)
+    geo = InstrumentGeometry(cfg.instrument)
+    ic = cfg.instrument
+    tc = cfg.tissue
+
+    for old in root.findall("option") + root.findall("visual"):
+        root.remove(old)
+    opt = ET.Element("option", timestep=f"{cfg.timestep_s:.9g}", integrator="discrete",
+                     cone="elliptic", impratio="2")
+    root.insert(0, opt)
+    max_w = max([c.width for c in cfg.cameras] + [64])
+    max_h = max([c.height for c in cfg.cameras] + [64])
+    vis = ET.Element("visual")
+    ET.SubElement(vis, "global", offwidth=str(max_w), offheight=str(max_h))
+    # Shadows and multisampling dominate CPU rendering cost (DESIGN.md): off.
+    ET.SubElement(vis, "quality", shadowsize="0", offsamples="0")
+    ET.SubElement(vis, "headlight", ambient="0.25 0.25 0.25", diffuse="0.3 0.3 0.3",
+                  specular="0.1 0.1 0.1")
+    root.insert(1, vis)
+
+    asset = root.find("asset")
+    if asset is None:
+        asset = ET.SubElement(root, "asset")
+    r, g, b = tc.color_rgb
+    ET.SubElement(asset, "texture", name="organ_tex", type="2d", builtin="gradient",
+                  rgb1=_fmt([r, g, b]), rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]), mark="random",
+                  random="0.08", markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
+                  width="256", height="256")
+    ET.SubElement(asset, "material", name="organ", texture="organ_tex", texrepeat="3 3",
+                  specular="0.9", shininess="0.8", reflectance="0.05", rgba="1 1 1 1")
+    ET.SubElement(asset, "texture", name="bed_tex", type="2d", builtin="checker",
+                  rgb1="0.30 0.32 0.36", rgb2="0.26 0.28 0.31", width="256", height="256")
+    ET.SubElement(asset, "material", name="bed", texture="bed_tex", texrepeat="8 8",
+                  specular="0.1")
+    ET.SubElement(asset, "material", name="steel", rgba="0.72 0.74 0.78 1", specular="1",
+                  shininess="0.9", reflectance="0.2")
+    ET.SubElement(asset, "material", name="jaw_steel", rgba="0.55 0.57 0.6 1", specular="1",
+                  shininess="0.9")
+    ET.SubElement(asset, "material", name="housing", rgba="0.15 0.15 0.17 1", specular="0.3")
+
+    # Arm links are visual only (no collisions); the instrument is mounted at the flange.
+    for g_el in root.iter("geom"):
+        g_el.set("contype", "0")
+        g_el.set("conaffinity", "0")
+    worldbody = root.find("worldbody")
+    assert worldbody is not None
+    arm_root = worldbody.find("body")
+    assert arm_root is not None
+    arm_root.set("pos", _fmt(cfg.arm.base_pos_m))
+    flange = _find_body(root, spec.flange_link)
+
+    inst_in = geo.body_inertia()
+    inst = ET.SubElement(flange, "body", name=INSTRUMENT_BODY)
+    ET.SubElement(inst, "inertial", pos=_fmt(inst_in.com_m), mass=f"{inst_in.mass_kg:.9g}",
+                  fullinertia=_fmt(inst_in.inertia_kgm2[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]))
+    ET.SubElement(inst, "site", name=SENSOR_SITE, pos="0 0 0", size="0.005")
+    ET.SubElement(inst, "geom", name="housing", type="cylinder", mass="0",
+                  fromto=_fmt([0, 0, 0, 0, 0, HOUSING_LENGTH_M]), size=f"{HOUSING_RADIUS_M}",
+                  material="housing", contype="0", conaffinity="0")
+    ET.SubElement(inst, "geom", name="shaft", type="capsule", mass="0",
+                  fromto=_fmt([0, 0, HOUSING_LENGTH_M, 0, 0, geo.jaw_base_m - ic.shaft_radius_m]),
+                  size=f"{ic.shaft_radius_m}", material="steel",
+                  contype=str(TOOL_GROUP), conaffinity=str(TISSUE_GROUP), friction=f"{tc.friction} 0.005 0.0001")
+    ET.SubElement(inst, "site", name=TIP_SITE, pos=_fmt([0, 0, geo.tip_m]), size="0.002")
+    jaw = geo.jaw_inertia_local()
+    half = geo.jaw_half_size_m
+    for side, (name, jname, off) in enumerate(zip(JAW_BODIES, JAW_JOINTS, geo.jaw_offsets_m(),
+                                                   strict=True)):
+        jb = ET.SubElement(inst, "body", name=name, pos=_fmt(off))
+        ET.SubElement(jb, "inertial", pos=_fmt(jaw.com_m), mass=f"{jaw.mass_kg:.9g}",
+                      diaginertia=_fmt(np.diag(jaw.inertia_kgm2)))
+        sign = 1.0 if side == 0 else -1.0
+        # Positive angle opens both jaws (away from the shaft axis, along +-y).
+        ET.SubElement(jb, "joint", name=jname, type="hinge", axis=_fmt([-sign, 0, 0]),
+                      range=f"0 {ic.jaw_open_rad:.6g}", damping="0.002", armature="1e-5")
+        ET.SubElement(jb, "geom", name=f"{name}_geom", type="box", mass="0",
+                      pos=_fmt([0, 0, half[2]]), size=_fmt(half), material="jaw_steel",
+                      contype=str(TOOL_GROUP), conaffinity=str(TISSUE_GROUP),
+                      friction=f"{tc.friction} 0.005 0.0001")
+
+    # Table, rigid base of the tissue, and the tissue shell.
+    yaw = tc.yaw_rad
+    quat = _fmt([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+    surf = np.asarray(tc.pos_m, dtype=float)
+    sx, sy = tc.size_m
+    base_top = surf[2] - tc.thickness_m
+    ET.SubElement(worldbody, "geom", name="table", type="plane", size="1.5 1.5 0.05",
+                  pos=_fmt([surf[0], surf[1], min(0.0, base_top - 0.02)]), material="bed",
+                  contype="0", conaffinity="0")
+    ET.SubElement(worldbody, "geom", name=TISSUE_BASE, type="box", quat=quat,
+                  size=_fmt([0.5 * sx + 0.01, 0.5 * sy + 0.01, 0.01]),
+                  pos=_fmt([surf[0], surf[1], base_top - 0.01]), material="organ", rgba="0.6 0.5 0.5 1",
+                  contype=str(TISSUE_GROUP), conaffinity=str(TOOL_GROUP))
+    n = tc.resolution
+    spacing = [sx / (n - 1), sy / (n - 1), 0.01]
+    flex = ET.SubElement(worldbody, "flexcomp", name=TISSUE, type="grid", count=f"{n} {n} 1",
+                         spacing=_fmt(spacing), pos=_fmt(surf - [0, 0, FLEX_RADIUS_M]),
+                         quat=quat, dim="2", radius=f"{FLEX_RADIUS_M}", mass=f"{tc.mass_kg:.9g}", material="organ")
+    ET.SubElement(flex, "edge", equality="false")
+    ET.SubElement(flex, "elasticity", young=f"{tc.youngs_modulus_Pa:.9g}",
+                  poisson=f"{tc.poisson_ratio:.9g}", damping="0.002",
+                  thickness=f"{tc.shell_thickness_m:.9g}", elastic2d="both")
+    ET.SubElement(flex, "contact", condim="3", solref="0.002 1", solimp="0.95 0.99 0.001",
+                  selfcollide="none", contype=str(TISSUE_GROUP), conaffinity=str(TOOL_GROUP),
+                  friction=f"{tc.friction} 0.005 0.0001")
+    last = n - 1
+    for rng in (f"0 0 {last} 0", f"0 {last} {last} {last}", f"0 0 0 {last}",
+                f"{last} 0 {last} {last}"):
+        ET.SubElement(flex, "pin", gridrange=rng)
+
+    for light in cfg.lights:
+        ET.SubElement(worldbody, "light", pos=_fmt(light.pos_m), dir=_fmt(light.dir),
+                      diffuse=_fmt([light.diffuse] * 3), specular=_fmt([light.specular] * 3),
+                      directional="false", castshadow="false")
+    for cam in cfg.cameras:
+        ET.SubElement(worldbody, "camera", name=cam.name, pos=_fmt(cam.pos_m),
+                      xyaxes=_fmt(camera_xyaxes(cam)), fovy=f"{cam.fovy_deg:.6g}")
+
+    actuator = root.find("actuator")
+    if actuator is None:
+        actuator = ET.SubElement(root, "actuator")
+    for jname in JAW_JOINTS:
+        ET.SubElement(actuator, "position", name=f"{jname}_act", joint=jname, kp="0.5",
+                      kv="0.01", ctrlrange=f"0 {ic.jaw_open_rad:.6g}", forcerange="-0.3 0.3")
+    equality = root.find("equality")
+    if equality is None:
+        equality = ET.SubElement(root, "equality")
+    for k in range(GRASP_SLOTS):
+        # Retargeted at run time to the tissue vertices under the closing jaws.
+        ET.SubElement(equality, "connect", name=f"grasp{k}", body1=INSTRUMENT_BODY,
+                      body2="world", anchor="0 0 0", active="false",
+                      solref="0.002 1", solimp="0.95 0.99 0.001")
+    return ET.tostring(root, encoding="unicode")
+
+
+def _copy_arm_inertias(model: mujoco.MjModel, robot: str) -> None:
+    """Restore full-precision link inertias: the MJCF text round trip keeps 6 digits."""
+    urdf_model = mujoco.MjSpec.from_string(clean_urdf(robot)).compile()
+    for b in range(1, urdf_model.nbody):
+        name = urdf_model.body(b).name
+        target = model.body(name).id
+        model.body_mass[target] = urdf_model.body_mass[b]
+        model.body_ipos[target] = urdf_model.body_ipos[b]
+        model.body_iquat[target] = urdf_model.body_iquat[b]
+        model.body_inertia[target] = urdf_model.body_inertia[b]
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+
+def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
+    """Compile the scene and apply what MJCF cannot say: the tissue foundation, the arm's
+    motors, friction and the model mismatch of the true arm.
+
+    Args:
+        cfg: Scene configuration.
+        seed: Seed of the (deterministic) link-mass mismatch pattern.
+    """
+    xml = build_scene_xml(cfg)
+    spec = mujoco.MjSpec.from_string(xml)
+    arm = arm_spec(cfg.arm.name)
+    arm_joint_names = [j.name for j in spec.joints if j.name and j.name not in JAW_JOINTS]
+    for jn, lim in zip(arm_joint_names, arm.effort_limit_Nm, strict=True):
+        act = spec.add_actuator()
+        act.name = f"{jn}_motor"
+        act.target = jn
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.gainprm[0] = 1.0
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.ctrlrange = np.array([-lim, lim])
+    model = spec.compile()
+    _copy_arm_inertias(model, cfg.arm.name)
+
+    arm_joint_ids = np.array([model.joint(n).id for n in arm_joint_names])
+    tc = cfg.tissue
+    flex_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, TISSUE)
+    vert_body = model.flex_vertbodyid[
+        model.flex_vertadr[flex_id] : model.flex_vertadr[flex_id] + model.flex_vertnum[flex_id]
+    ]
+    free_bodies = np.array([b for b in vert_body if model.body_jntnum[b] > 0], dtype=int)
+    nu = tc.poisson_ratio
+    e_conf = tc.youngs_modulus_Pa * (1 - nu) / ((1 + nu) * (1 - 2 * nu))
+    area = (tc.size_m[0] / (tc.resolution - 1)) * (tc.size_m[1] / (tc.resolution - 1))
+    k_vertex = e_conf * area / tc.thickness_m
+    for b in free_bodies:
+        for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+            model.jnt_stiffness[j] = k_vertex
+            model.dof_damping[model.jnt_dofadr[j]] = tc.damping_ratio * k_vertex
+    # The true arm differs from the model: friction, damping, link masses.
+    for j in arm_joint_ids:
+        dof = model.jnt_dofadr[j]
+        model.dof_frictionloss[dof] = cfg.arm.joint_friction_Nm
+        model.dof_damping[dof] += cfg.arm.joint_damping_Nms
+    if cfg.arm.mass_mismatch > 0:
+        rng = np.random.default_rng(seed)
+        for j in arm_joint_ids:
+            b = model.jnt_bodyid[j]
+            scale = 1.0 + cfg.arm.mass_mismatch * rng.uniform(-1.0, 1.0)
+            model.body_mass[b] *= scale
+            model.body_inertia[b] *= scale
+    inst_bodies = [model.body(INSTRUMENT_BODY).id] + [model.body(n).id for n in JAW_BODIES]
+    return SceneModel(
+        model=model,
+        arm_joint_ids=arm_joint_ids,
+        arm_dof_ids=np.array([model.jnt_dofadr[j] for j in arm_joint_ids]),
+        arm_qpos_ids=np.array([model.jnt_qposadr[j] for j in arm_joint_ids]),
+        jaw_qpos_ids=np.array([model.jnt_qposadr[model.joint(n).id] for n in JAW_JOINTS]),
+        jaw_actuator_ids=np.array([model.actuator(f"{n}_act").id for n in JAW_JOINTS]),
+        arm_actuator_ids=np.array([model.actuator(f"{n}_motor").id for n in arm_joint_names]),
+        instrument_body_ids=np.array(inst_bodies),
+        tissue_vertex_body_ids=free_bodies,
+        grasp_eq_ids=np.array([model.equality(f"grasp{k}").id for k in range(GRASP_SLOTS)]),
+        tissue_flex_id=flex_id,
+        foundation_stiffness_N_per_m=float(k_vertex),
+        xml=xml,
+    )

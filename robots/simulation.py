@@ -1,0 +1,188 @@
+"""The simulated slave: MuJoCo physics of arm, instrument and tissue behind a small API."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from robots.cameras import CameraRig
+from robots.grasp import GraspController
+from robots.scene_builder import INSTRUMENT_BODY, SENSOR_SITE, TIP_SITE, SceneModel, build_scene
+from robots.scene_config import SceneConfig
+from robots.slave_model import SlaveModel
+from robots.tool_data import tool_vector
+from robots.wrench_sensor import external_wrench_on_bodies, to_sensor_frame
+
+JAW_CLOSED_RAD = 0.05  # jaws count as closed below this opening [rad]
+
+
+@dataclass(frozen=True)
+class SlaveState:
+    """What the slave's encoders, F/T sensor and the simulator's ground truth say now."""
+
+    time_s: float
+    q: np.ndarray  # (n,) [rad]
+    dq: np.ndarray  # (n,) [rad/s]
+    tau: np.ndarray  # (n,) applied motor torques [N m]
+    tip_pos_m: np.ndarray  # (3,) world
+    tip_vel_m_s: np.ndarray  # (3,) world
+    rotation_world_sensor: np.ndarray  # (3, 3)
+    wrench_sensor: np.ndarray  # (6,) true interaction wrench in the sensor frame [N, N m]
+    wrench_measured: np.ndarray  # (6,) the same with sensor noise
+    force_world_N: np.ndarray  # (3,) force of the environment on the instrument, world
+    x_tool: np.ndarray  # (8,)
+    jaw_opening: float  # 1 open, 0 closed
+    grasping: bool
+
+
+class SlaveSimulation:
+    """MuJoCo simulation of the slave; torques in, state, wrench and frames out.
+
+    Args:
+        config: Scene configuration.
+        seed: Seeds sensor noise and the model-mismatch pattern.
+        render: Create the camera renderers (False for physics-only runs).
+    """
+
+    def __init__(self, config: SceneConfig, seed: int = 0, render: bool = True) -> None:
+        self.config = config
+        self.scene: SceneModel = build_scene(config, seed=seed)
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.slave_model = SlaveModel(config.arm, config.instrument)
+        self.rng = np.random.default_rng(seed)
+        self.grasp = GraspController(self.scene)
+        self._inst_id = self.model.body(INSTRUMENT_BODY).id
+        self._sensor_site = self.model.site(SENSOR_SITE).id
+        self._tip_site = self.model.site(TIP_SITE).id
+        self._jaw_target = 0.0
+        self._tau = np.zeros(len(self.scene.arm_dof_ids))
+        self.cameras = CameraRig(self.model, config.cameras) if render else None
+        self.reset()
+
+    @property
+    def n_arm(self) -> int:
+        return len(self.scene.arm_dof_ids)
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Back to the home configuration (or q), jaws closed, tissue at rest."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.grasp.release(self.data)
+        q0 = self.slave_model.q_home if q is None else np.asarray(q, dtype=float)
+        self.data.qpos[self.scene.arm_qpos_ids] = q0
+        self._tau = np.zeros(self.n_arm)
+        self.set_jaw(open_=False)
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_jaw(self, open_: bool) -> None:
+        """Command the grasper open or closed; closing on tissue grasps it."""
+        target = self.config.instrument.jaw_open_rad if open_ else 0.0
+        was_open = self._jaw_target > 0.0
+        self._jaw_target = target
+        self.data.ctrl[self.scene.jaw_actuator_ids] = target
+        if open_ and self.grasp.holding:
+            self.grasp.release(self.data)
+        elif not open_ and was_open:
+            self._pending_grasp = True
+
+    _pending_grasp = False
+
+    def step(self, tau: np.ndarray, n: int = 1) -> None:
+        """Apply arm torques tau (n_arm,) [N m] for n physics steps."""
+        tau = np.asarray(tau, dtype=float)
+        lim = self.slave_model.effort_limit_Nm
+        self._tau = np.clip(tau, -lim, lim)
+        self.data.ctrl[self.scene.arm_actuator_ids] = self._tau
+        for _ in range(n):
+            mujoco.mj_step(self.model, self.data)
+            if self._pending_grasp and self.jaw_opening() * self.config.instrument.jaw_open_rad \
+                    < JAW_CLOSED_RAD:
+                self._pending_grasp = False
+                self.grasp.grasp(self.data, self.jaw_centre_m())
+
+    # --- readings ---------------------------------------------------------------------------
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self.scene.arm_qpos_ids].copy()
+
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[self.scene.arm_dof_ids].copy()
+
+    def jaw_opening(self) -> float:
+        """Mean jaw angle over the open angle: 1 open, 0 closed."""
+        ang = float(np.mean(self.data.qpos[self.scene.jaw_qpos_ids]))
+        return float(np.clip(ang / self.config.instrument.jaw_open_rad, 0.0, 1.0))
+
+    def tip_position_m(self) -> np.ndarray:
+        return self.data.site_xpos[self._tip_site].copy()
+
+    def sensor_rotation(self) -> np.ndarray:
+        return self.data.site_xmat[self._sensor_site].reshape(3, 3).copy()
+
+    def jaw_centre_m(self) -> np.ndarray:
+        """Midpoint of the closed jaws, where grasped tissue is held [m]."""
+        geo = self.slave_model.geometry
+        mid = 0.5 * (geo.jaw_base_m + geo.tip_m)
+        s = self._sensor_site
+        return self.data.site_xpos[s] + self.sensor_rotation()[:, 2] * mid
+
+    def interaction_wrench(self) -> tuple[np.ndarray, np.ndarray]:
+        """(wrench in sensor frame (6,), force on the instrument in world (3,))."""
+        origin = self.data.site_xpos[self._sensor_site]
+        w = external_wrench_on_bodies(self.model, self.data, self.scene.instrument_body_ids,
+                                      self.scene.grasp_eq_ids, origin)
+        return to_sensor_frame(w, self.sensor_rotation()), w.force_N
+
+    def state(self) -> SlaveState:
+        """Everything a tick needs, read once."""
+        wrench, f_world = self.interaction_wrench()
+        sc = self.config.sensor
+        noise = np.concatenate([
+            self.rng.normal(0.0, sc.force_noise_std_N, 3) if sc.force_noise_std_N else np.zeros(3),
+            self.rng.normal(0.0, sc.torque_noise_std_Nm, 3) if sc.torque_noise_std_Nm
+            else np.zeros(3),
+        ])
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE,
+                                 self._tip_site, vel, 0)
+        rot = self.sensor_rotation()
+        tip = self.tip_position_m()
+        opening = self.jaw_opening()
+        return SlaveState(
+            time_s=self.time_s,
+            q=self.q(),
+            dq=self.dq(),
+            tau=self._tau.copy(),
+            tip_pos_m=tip,
+            tip_vel_m_s=vel[3:].copy(),
+            rotation_world_sensor=rot,
+            wrench_sensor=wrench,
+            wrench_measured=wrench + noise,
+            force_world_N=f_world,
+            x_tool=tool_vector(tip, rot, opening),
+            jaw_opening=opening,
+            grasping=self.grasp.holding,
+        )
+
+    def render(self, camera: str | None = None) -> list[np.ndarray]:
+        """uint8 RGB frames (H, W, 3) of every camera (or one)."""
+        if self.cameras is None:
+            raise RuntimeError("this simulation was created with render=False")
+        return self.cameras.render(self.data, camera)
+
+    def close(self) -> None:
+        """Release the renderers."""
+        if self.cameras is not None:
+            self.cameras.close()
+            self.cameras = None
+
+    def __enter__(self) -> SlaveSimulation:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
