@@ -1,0 +1,227 @@
+"""`estimator` command line: one subcommand per verb, registered in `COMMANDS`.
+
+Built in: `serve` (host an estimator in a zenoh session) and `list`. Other verbs (`train`,
+`evaluate`, `inspect`, `experiments`, ...) live in their own modules under `estimator/commands/`;
+each calls `register_command(name, add_args, run, help)` at import, and `main` imports every
+module of that package before parsing, so adding a verb never means editing this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import pkgutil
+import secrets
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+#: Exit codes of `estimator serve` (the client reads them).
+EXIT_OK = 0
+EXIT_USAGE = 2  # bad arguments, unknown estimator
+EXIT_OPEN_FAILED = 3  # the zenoh session could not be opened (e.g. the port was taken)
+
+#: First word of the line `serve` prints on stdout once its token is declared; the rest is JSON.
+READY_MARKER = "estimator-service-ready"
+
+
+class Command(NamedTuple):
+    """A subcommand: how to add its arguments and what to run; `run` returns the exit code."""
+
+    add_args: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    help: str
+
+
+#: Subcommand name -> Command. Extend with `register_command`.
+COMMANDS: dict[str, Command] = {}
+
+
+def register_command(
+    name: str,
+    add_args: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    help: str = "",
+) -> None:
+    """Add a subcommand `estimator NAME`; `help` is its one-line summary in `estimator --help`."""
+    if name in COMMANDS and COMMANDS[name].run is not run:
+        raise ValueError(f"command {name!r} is already registered")
+    COMMANDS[name] = Command(add_args, run, help)
+
+
+def _load_command_modules() -> None:
+    try:
+        package = importlib.import_module("estimator.commands")
+    except ModuleNotFoundError as e:
+        if e.name != "estimator.commands":
+            raise
+        return
+    for info in pkgutil.iter_modules(package.__path__, prefix="estimator.commands."):
+        importlib.import_module(info.name)
+
+
+# --------------------------------------------------------------------------- serve
+
+
+def _option(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value  # a bare string
+
+
+def _add_serve_args(p: argparse.ArgumentParser) -> None:
+    from estimator.protocol import DEFAULT_PREFIX
+    from estimator.zenoh_session import DEFAULT_LISTEN
+
+    p.add_argument("--estimator", required=True, metavar="NAME", help="registered estimator name")
+    p.add_argument("--model", metavar="PATH", help="model file, passed as option model=PATH")
+    p.add_argument(
+        "--option",
+        action="append",
+        type=_option,
+        default=[],
+        metavar="KEY=VALUE",
+        help="estimator option (VALUE parsed as JSON, else a string); repeatable",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help=f"zenoh endpoint to listen on (default {DEFAULT_LISTEN}: loopback, a free port)",
+    )
+    where.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="zenoh endpoint to dial instead of listening, e.g. a router tcp/HOST:7447",
+    )
+    p.add_argument(
+        "--prefix", default=DEFAULT_PREFIX, help="first key segment (default %(default)s)"
+    )
+    p.add_argument("--run-id", help="key namespace of the run (default: random, printed)")
+    # Used by EstimatorClient.spawn: exit when the spawning process is gone.
+    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from estimator.exceptions import EstimatorError
+    from estimator.protocol import Keys
+    from estimator.registry import create
+    from estimator.service import EstimatorService
+    from estimator.zenoh_session import DEFAULT_LISTEN, is_loopback, resolve_port
+
+    options = dict(args.option)
+    if args.model is not None:
+        options["model"] = args.model
+    try:
+        est = create(args.estimator, **options)
+    except (EstimatorError, TypeError, ValueError) as e:  # unknown name, bad model or options
+        print(f"estimator serve: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
+        listen = [] if args.connect else [resolve_port(args.listen or DEFAULT_LISTEN)]
+    except ValueError as e:
+        print(f"estimator serve: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    connect = [args.connect] if args.connect else []
+    for ep in listen:
+        if not is_loopback(ep):
+            print(f"estimator serve: note: listening on {ep}, beyond loopback", file=sys.stderr)
+
+    service = EstimatorService(
+        est, keys, listen=listen, connect=connect, parent_pid=args.parent_pid
+    )
+    try:
+        service.open()
+    except zenoh.ZError as e:
+        print(
+            f"estimator serve: cannot open the zenoh session on {listen or connect}: {e}",
+            file=sys.stderr,
+        )
+        return EXIT_OPEN_FAILED
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: service.stop())
+    ready = {
+        "prefix": keys.prefix,
+        "run_id": keys.run_id,
+        "estimator": args.estimator,
+        "listen": listen,
+        "connect": connect,
+        "pid": os.getpid(),
+    }
+    print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
+    service.serve()
+    s = service.stats
+    print(
+        f"estimator serve: stopped; received {s.received}, published {s.published}, "
+        f"rejected {s.rejected}, estimator errors {s.estimator_errors}, resets {s.resets}",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- list
+
+
+def _add_list_args(p: argparse.ArgumentParser) -> None:
+    pass
+
+
+def describe_factory(factory: object) -> str:
+    """First line of the factory's docstring (its class docstring), or ''."""
+    doc = getattr(factory, "__doc__", None) or ""
+    lines = doc.strip().splitlines()
+    return lines[0].strip() if lines else ""
+
+
+def _run_list(args: argparse.Namespace) -> int:
+    from estimator import registry
+
+    names = registry.available()
+    width = max((len(n) for n in names), default=0)
+    for name in names:
+        # The registry has no public lookup of a factory; instantiating one to read its
+        # docstring could load a model, so read the dict.
+        print(f"{name:<{width}}  {describe_factory(registry._REGISTRY[name])}")
+    return EXIT_OK
+
+
+register_command("serve", _add_serve_args, _run_serve, "host an estimator in a zenoh session")
+register_command("list", _add_list_args, _run_list, "list registered estimators (incl. plugins)")
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser with every registered subcommand."""
+    _load_command_modules()
+    parser = argparse.ArgumentParser(
+        prog="estimator",
+        description="Tool-tissue wrench estimators: host one behind zenoh, list, train, evaluate.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, cmd in COMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        cmd.add_args(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `estimator` console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    return int(args._run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

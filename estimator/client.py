@@ -1,0 +1,651 @@
+"""`EstimatorClient`: the teleop side of the estimator service (it must not import teleop).
+
+The client either spawns `estimator serve` as a child process on a free loopback port or
+connects to a service that already runs (on this host or, through a zenoh router, another).
+It publishes observations, and hands back only estimates it has checked: decodable, of our
+protocol version, finite, answering an observation it published and has not yet given up on.
+Everything else is counted in `stats` and dropped.
+
+zenoh calls back on its own threads; those callbacks only queue what arrived. All state is
+touched by the caller's thread inside `poll`, `wait_for`, `reset`, `ping`, so the client needs
+no locks beyond the queue, and must be used from one thread.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import queue
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from estimator.cli import EXIT_OPEN_FAILED, READY_MARKER
+from estimator.exceptions import EstimatorError, ProtocolError
+from estimator.observation import Observation, WrenchEstimate
+from estimator.protocol import (
+    DEFAULT_PREFIX,
+    UNKNOWN_SEQ,
+    ControlCommand,
+    Keys,
+    StatusKind,
+    decode_status,
+    decode_wrench,
+    encode_control,
+    encode_observation,
+    peek_seq,
+)
+from estimator.zenoh_session import PRIORITY, free_loopback_port, session_config
+
+#: Default wait for a spawned service to print its ready line (a model may load first) [s].
+START_TIMEOUT_S = 30.0
+#: Default wait for the token of a service we connect to [s].
+CONNECT_TIMEOUT_S = 10.0
+#: Default lockstep wait for one estimate [s].
+WAIT_TIMEOUT_S = 1.0
+#: Default wait for the service to acknowledge a reset [s].
+RESET_TIMEOUT_S = 2.0
+#: close(): wait after SHUTDOWN, then after SIGTERM, then after SIGKILL [s].
+SHUTDOWN_WAIT_S = 2.0
+TERMINATE_WAIT_S = 2.0
+KILL_WAIT_S = 5.0
+#: Longest single block inside wait_for, so a child that died silently is noticed [s].
+_WAKE_S = 0.05
+#: Most observations waiting for an answer / remembered as given up, before the oldest go.
+_MAX_PENDING = 4096
+#: Spawn attempts when the chosen port was taken between choosing and binding.
+_SPAWN_ATTEMPTS = 3
+_OUTPUT_TAIL_LINES = 40
+
+_LIVE_CLIENTS: set[EstimatorClient] = set()
+
+
+class ServiceUnavailableError(EstimatorError):
+    """The estimator service did not start, cannot be reached, or did not answer a command."""
+
+
+@dataclass
+class ClientStats:
+    """What the client saw since it was created (across restarts)."""
+
+    published: int = 0  # observations sent
+    received: int = 0  # estimates accepted and handed out
+    rejected: int = 0  # messages refused: malformed, other version, non-finite, unknown seq
+    late: int = 0  # valid estimates that came after wait_for gave up on them (dropped)
+    timeouts: int = 0  # wait_for calls that ran out of time with the service alive
+    lost: int = 0  # wait_for calls answered None early: outage, service refusal or error
+    outages: int = 0  # times the service went from alive to gone
+    restarts: int = 0
+    service_rejections: int = 0  # our messages the service reported as refused
+    estimator_errors: int = 0  # observations whose update() raised in the service
+    last_rejection: str = ""  # reason of the last refusal, either side
+    latencies_s: list[float] = field(default_factory=list)  # published -> received [s]
+    compute_times_s: list[float] = field(default_factory=list)  # estimator.update [s]
+
+    def summary(self) -> dict[str, Any]:
+        """Counters and p50/p99 of latency and compute time [ms], JSON-able."""
+        out: dict[str, Any] = {
+            k: v for k, v in vars(self).items() if k not in ("latencies_s", "compute_times_s")
+        }
+        for name, values in (("latency", self.latencies_s), ("compute", self.compute_times_s)):
+            for p in (50, 99):
+                out[f"{name}_p{p}_ms"] = (
+                    float(np.percentile(values, p) * 1e3) if values else float("nan")
+                )
+        return out
+
+
+class _ChildOutput:
+    """Drains a child's merged stdout/stderr on a thread; keeps a tail and the ready line."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        self.tail: deque[str] = deque(maxlen=_OUTPUT_TAIL_LINES)
+        self.ready: dict[str, Any] | None = None
+        self.ready_event = threading.Event()
+        self._thread = threading.Thread(target=self._drain, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _drain(self, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if self.ready is None and line.startswith(READY_MARKER):
+                try:
+                    self.ready = json.loads(line[len(READY_MARKER) :])
+                except json.JSONDecodeError:
+                    self.ready = {}
+                self.ready_event.set()
+            else:
+                self.tail.append(line.rstrip("\n"))
+        proc.stdout.close()
+        self.ready_event.set()  # EOF: the child is gone, wake the waiter
+
+    def join(self, timeout_s: float) -> None:
+        self._thread.join(timeout_s)
+
+    def text(self) -> str:
+        return "\n".join(self.tail) or "(no output)"
+
+
+class EstimatorClient:
+    """Talks to one estimator service; build it with `spawn` or `connect`.
+
+    Not thread-safe: call it from the loop's thread only.
+    """
+
+    def __init__(
+        self,
+        keys: Keys,
+        endpoints: Sequence[str],
+        *,
+        spawn_command: list[str] | None = None,
+        spawn_env: Mapping[str, str] | None = None,
+        start_timeout_s: float = START_TIMEOUT_S,
+    ) -> None:
+        """Use `spawn` or `connect`; this only records the arguments."""
+        self.keys = keys
+        self.endpoints = list(endpoints)
+        self.stats = ClientStats()
+        self.process: subprocess.Popen[str] | None = None
+        self._spawn_command = spawn_command
+        self._spawn_env = dict(spawn_env) if spawn_env is not None else None
+        self._start_timeout_s = start_timeout_s
+        self._output: _ChildOutput | None = None
+        self._session: zenoh.Session | None = None
+        self._obs_pub: zenoh.Publisher | None = None
+        self._control_pub: zenoh.Publisher | None = None
+        self._declared: list[Any] = []
+        self._inbox: queue.SimpleQueue[tuple[str, Any, float]] = queue.SimpleQueue()
+        self._token_alive = False
+        self._alive = False  # what the caller has been told; outages count its falls
+        self._closing = False
+        self._starting = False  # in _start: a child that exits is a start failure
+        self._pending: OrderedDict[int, float] = OrderedDict()  # seq -> published perf time
+        self._expired: OrderedDict[int, None] = OrderedDict()  # seqs wait_for gave up on
+        self._ready: OrderedDict[int, WrenchEstimate] = OrderedDict()  # accepted, not handed out
+        self._failed: set[int] = set()  # seqs the service refused or failed on
+        self._answers: dict[tuple[StatusKind, int], float] = {}  # (PONG|RESET_DONE, token)
+        self._token_counter = 0
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def spawn(
+        cls,
+        estimator_name: str,
+        model_path: str | os.PathLike[str] | None = None,
+        options: Mapping[str, Any] | None = None,
+        *,
+        prefix: str = DEFAULT_PREFIX,
+        run_id: str | None = None,
+        start_timeout_s: float = START_TIMEOUT_S,
+        env: Mapping[str, str] | None = None,
+    ) -> EstimatorClient:
+        """Start `estimator serve` as a child on a free 127.0.0.1 port and connect to it.
+
+        Args:
+            estimator_name: Registered name (built-in or entry point).
+            model_path: Passed as `--model`.
+            options: Estimator options, each sent as `--option KEY=<json>`.
+            prefix: First key segment.
+            run_id: Key namespace; random by default, so runs on one host never meet.
+            start_timeout_s: How long the child may take to come up [s].
+            env: Environment of the child (default: ours).
+
+        Raises:
+            ServiceUnavailableError: The child exited or did not come up in time; the message
+                holds the tail of its output.
+        """
+        keys = Keys(prefix, run_id or secrets.token_hex(6))
+        cmd = [sys.executable, "-m", "estimator.cli", "serve", "--estimator", estimator_name]
+        cmd += ["--prefix", keys.prefix, "--run-id", keys.run_id, "--parent-pid", str(os.getpid())]
+        if model_path is not None:
+            cmd += ["--model", str(Path(model_path))]
+        for key, value in (options or {}).items():
+            cmd += ["--option", f"{key}={json.dumps(value)}"]
+        client = cls(keys, [], spawn_command=cmd, spawn_env=env, start_timeout_s=start_timeout_s)
+        _LIVE_CLIENTS.add(client)
+        try:
+            client._start()
+        except BaseException:
+            client.close()
+            raise
+        return client
+
+    @classmethod
+    def connect(
+        cls,
+        endpoint: str | Sequence[str],
+        *,
+        prefix: str = DEFAULT_PREFIX,
+        run_id: str | None = None,
+        timeout_s: float = CONNECT_TIMEOUT_S,
+    ) -> EstimatorClient:
+        """Connect to a running service (directly or through a zenoh router).
+
+        Without `run_id`, the one service announcing itself under `prefix` is used; none or
+        several within `timeout_s` is an error that names what was found.
+
+        Raises:
+            ServiceUnavailableError: No (single) service answered within `timeout_s` [s].
+        """
+        endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
+        if run_id is None:
+            run_id = _discover_run_id(endpoints, prefix, timeout_s)
+        client = cls(Keys(prefix, run_id), endpoints, start_timeout_s=timeout_s)
+        _LIVE_CLIENTS.add(client)
+        try:
+            client._start()
+        except BaseException:
+            client.close()
+            raise
+        return client
+
+    def _start(self) -> None:
+        deadline = time.monotonic() + self._start_timeout_s
+        self._starting = True
+        try:
+            if self._spawn_command is not None:
+                self._start_child(deadline)
+            self._open_session()
+            while not self._token_alive:
+                if time.monotonic() > deadline:
+                    where = ", ".join(self.endpoints)
+                    raise ServiceUnavailableError(
+                        f"no estimator service announced {self.keys.alive} at {where} within "
+                        f"{self._start_timeout_s:g} s" + self._output_note()
+                    )
+                self._drain(_WAKE_S)
+        finally:
+            self._starting = False
+        self._alive = True
+
+    def _start_child(self, deadline: float) -> None:
+        assert self._spawn_command is not None
+        env = dict(self._spawn_env if self._spawn_env is not None else os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        for _ in range(_SPAWN_ATTEMPTS):
+            endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+            proc = subprocess.Popen(
+                [*self._spawn_command, "--listen", endpoint],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                env=env,
+            )
+            self.process, self._output = proc, _ChildOutput(proc)
+            self._output.ready_event.wait(max(0.0, deadline - time.monotonic()))
+            if self._output.ready is not None:
+                self.endpoints = [endpoint]
+                return
+            code = proc.poll()
+            if code is None:
+                raise ServiceUnavailableError(
+                    f"estimator service did not come up within {self._start_timeout_s:g} s"
+                    + self._output_note()
+                )
+            if code != EXIT_OPEN_FAILED:  # only a taken port is worth another try
+                break
+        raise ServiceUnavailableError(
+            f"estimator service exited with code {self.process.returncode if self.process else '?'}"
+            " before it was ready" + self._output_note()
+        )
+
+    def _open_session(self) -> None:
+        session = zenoh.open(session_config(connect=self.endpoints))
+        self._session = session
+        inbox = self._inbox
+
+        def on_wrench(sample: zenoh.Sample) -> None:
+            inbox.put(("wrench", sample.payload.to_bytes(), time.perf_counter()))
+
+        def on_status(sample: zenoh.Sample) -> None:
+            inbox.put(("status", sample.payload.to_bytes(), time.perf_counter()))
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            self._token_alive = sample.kind == zenoh.SampleKind.PUT
+            inbox.put(("alive", self._token_alive, time.perf_counter()))
+
+        self._declared = [
+            session.declare_subscriber(self.keys.wrench, on_wrench),
+            session.declare_subscriber(self.keys.status, on_status),
+            session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True),
+        ]
+        self._obs_pub = session.declare_publisher(self.keys.obs, express=True, priority=PRIORITY)
+        self._control_pub = session.declare_publisher(
+            self.keys.control,
+            express=True,
+            priority=PRIORITY,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    # ------------------------------------------------------------------ the loop's API
+
+    @property
+    def run_id(self) -> str:
+        return self.keys.run_id
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of the spawned service, None when connected to one."""
+        return self.process.pid if self.process is not None else None
+
+    @property
+    def alive(self) -> bool:
+        """True while the service's token is present (and the spawned child still runs)."""
+        self._drain(0.0)
+        return self._alive
+
+    def publish(self, obs: Observation, *, jpeg_quality: int | None = None) -> None:
+        """Send one observation (frames raw, or JPEG at `jpeg_quality`); never blocks on a reply."""
+        if self._obs_pub is None:
+            raise ServiceUnavailableError("the client is closed")
+        payload = encode_observation(obs, jpeg_quality=jpeg_quality)
+        self._expired.pop(obs.seq, None)
+        self._failed.discard(obs.seq)
+        self._pending[obs.seq] = time.perf_counter()
+        self._pending.move_to_end(obs.seq)
+        while len(self._pending) > _MAX_PENDING:
+            self._expire(next(iter(self._pending)))
+        self._obs_pub.put(payload)
+        self.stats.published += 1
+
+    def poll(self) -> list[WrenchEstimate]:
+        """Accepted estimates that arrived since the last call, oldest first; never blocks."""
+        self._drain(0.0)
+        out = list(self._ready.values())
+        self._ready.clear()
+        return out
+
+    def wait_for(self, seq: int, timeout_s: float = WAIT_TIMEOUT_S) -> WrenchEstimate | None:
+        """Block until the estimate of observation `seq` arrives (lockstep).
+
+        Returns None, without waiting out the timeout, when the service is gone or reported
+        that it refused or failed on `seq`; returns None after `timeout_s` [s] otherwise
+        (counted in `stats.timeouts`). Either way the client gives up on `seq`: an answer that
+        comes later is counted as late and dropped. Other accepted estimates stay for `poll`.
+
+        Raises:
+            ValueError: `seq` was never published, or its estimate was already handed out.
+        """
+        deadline = time.perf_counter() + timeout_s
+        self._drain(0.0)
+        if seq not in self._pending and seq not in self._ready and seq not in self._failed:
+            raise ValueError(f"observation {seq} is not awaiting an estimate")
+        while True:
+            if seq in self._ready:
+                return self._ready.pop(seq)
+            if seq in self._failed:
+                self._failed.discard(seq)
+                self.stats.lost += 1
+                return None
+            if not self._alive:
+                self._expire(seq)
+                self.stats.lost += 1
+                return None
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                self._expire(seq)
+                self.stats.timeouts += 1
+                return None
+            self._drain(min(remaining, _WAKE_S))
+
+    def reset(self, timeout_s: float = RESET_TIMEOUT_S) -> None:
+        """Reset the estimator (recurrent state too) and forget every outstanding observation.
+
+        Returns once the service confirms; answers to observations sent before the reset
+        arrive before that confirmation (one publisher priority keeps them in order) and are
+        counted as late, so a new episode may start its seq at 0 again.
+
+        Raises:
+            ServiceUnavailableError: No confirmation within `timeout_s` [s].
+        """
+        for seq in list(self._pending):
+            self._expire(seq)
+        if self._command(ControlCommand.RESET, StatusKind.RESET_DONE, timeout_s) is None:
+            raise ServiceUnavailableError(
+                f"the estimator service did not confirm the reset within {timeout_s:g} s"
+                + self._output_note()
+            )
+        self._pending.clear()
+        self._expired.clear()
+        self._ready.clear()
+        self._failed.clear()
+
+    def ping(self, timeout_s: float = WAIT_TIMEOUT_S) -> float | None:
+        """Round trip of a PING through the service's worker [s]; None if no answer in time."""
+        return self._command(ControlCommand.PING, StatusKind.PONG, timeout_s)
+
+    def restart(self, timeout_s: float | None = None) -> None:
+        """Kill and respawn the child (or reconnect), then reset; counts in `stats.restarts`.
+
+        Raises:
+            ServiceUnavailableError: The new service did not come up or confirm its reset.
+        """
+        self._teardown(graceful=False)
+        self._closing = False
+        self._pending.clear()
+        self._expired.clear()
+        self._ready.clear()
+        self._failed.clear()
+        self._inbox = queue.SimpleQueue()
+        if self._spawn_command is not None:
+            self.endpoints = []
+        _LIVE_CLIENTS.add(self)
+        self._start()
+        self.stats.restarts += 1
+        self.reset(timeout_s if timeout_s is not None else RESET_TIMEOUT_S)
+
+    def close(self) -> None:
+        """Stop the child (SHUTDOWN, then SIGTERM, then SIGKILL) and close the session.
+
+        Idempotent; also run at interpreter exit for every client not closed.
+        """
+        self._teardown(graceful=True)
+        _LIVE_CLIENTS.discard(self)
+
+    def __enter__(self) -> EstimatorClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+
+    def _teardown(self, graceful: bool) -> None:
+        self._closing = True
+        self._alive = False
+        proc = self.process
+        if graceful and proc is not None and proc.poll() is None and self._control_pub:
+            try:
+                self._control_pub.put(encode_control(ControlCommand.SHUTDOWN, 0, time.time()))
+            except zenoh.ZError:
+                pass
+        session, self._session = self._session, None
+        self._obs_pub = self._control_pub = None
+        if proc is not None:
+            _stop_process(proc, SHUTDOWN_WAIT_S if graceful else 0.0)
+            if self._output is not None:
+                self._output.join(1.0)
+            self.process = None
+        if session is not None:
+            for entity in self._declared:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._declared = []
+            session.close()
+        self._token_alive = False
+
+    def _command(
+        self, command: ControlCommand, answer: StatusKind, timeout_s: float
+    ) -> float | None:
+        if self._control_pub is None:
+            raise ServiceUnavailableError("the client is closed")
+        self._token_counter += 1
+        token = self._token_counter
+        t0 = time.perf_counter()
+        self._control_pub.put(encode_control(command, token, time.time()))
+        deadline = t0 + timeout_s
+        while (answer, token) not in self._answers:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0 or not self._alive:
+                return None
+            self._drain(min(remaining, _WAKE_S))
+        return self._answers.pop((answer, token)) - t0
+
+    def _drain(self, block_s: float) -> None:
+        """Handle everything queued; wait up to `block_s` [s] for the first item."""
+        try:
+            item = self._inbox.get(timeout=block_s) if block_s > 0 else self._inbox.get_nowait()
+        except queue.Empty:
+            item = None
+        while item is not None:
+            self._handle(*item)
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                item = None
+        self._check_child_running()
+
+    def _handle(self, kind: str, payload: Any, t_perf: float) -> None:
+        if kind == "wrench":
+            self._on_wrench(payload, t_perf)
+        elif kind == "status":
+            self._on_status(payload, t_perf)
+        elif kind == "alive":
+            if payload:
+                self._alive = True
+            else:
+                self._fall("its liveliness token went away")
+
+    def _on_wrench(self, payload: bytes, t_perf: float) -> None:
+        try:
+            msg = decode_wrench(payload)
+        except ProtocolError as e:
+            seq = peek_seq(payload)
+            self._refuse(f"wrench refused: {e}")
+            if seq in self._pending:  # its answer was unusable: stop waiting for it
+                self._pending.pop(seq)
+                self._failed.add(seq)
+            return
+        seq = msg.estimate.seq
+        if seq in self._pending:
+            self.stats.latencies_s.append(t_perf - self._pending.pop(seq))
+            self.stats.compute_times_s.append(msg.compute_time_s)
+            self.stats.received += 1
+            self._ready[seq] = msg.estimate
+        elif seq in self._expired:
+            self.stats.late += 1
+        else:
+            self._refuse(f"wrench for seq {seq}, which is not awaiting an estimate")
+
+    def _on_status(self, payload: bytes, t_perf: float) -> None:
+        try:
+            msg = decode_status(payload)
+        except ProtocolError as e:
+            self._refuse(f"status refused: {e}")
+            return
+        if msg.kind in (StatusKind.PONG, StatusKind.RESET_DONE):
+            self._answers[(msg.kind, msg.token)] = t_perf
+        elif msg.kind in (StatusKind.REJECTED, StatusKind.ESTIMATOR_ERROR):
+            if msg.kind == StatusKind.REJECTED:
+                self.stats.service_rejections += 1
+                self.stats.last_rejection = f"service: {msg.text}"
+            else:
+                self.stats.estimator_errors += 1
+            if msg.token != UNKNOWN_SEQ and msg.token in self._pending:
+                self._pending.pop(msg.token)
+                self._failed.add(msg.token)
+
+    def _refuse(self, reason: str) -> None:
+        self.stats.rejected += 1
+        self.stats.last_rejection = reason
+
+    def _expire(self, seq: int) -> None:
+        self._pending.pop(seq, None)
+        self._expired[seq] = None
+        while len(self._expired) > _MAX_PENDING:
+            self._expired.popitem(last=False)
+
+    def _check_child_running(self) -> None:
+        if self.process is not None and self.process.poll() is not None:
+            self._token_alive = False
+            if self._starting:
+                raise ServiceUnavailableError(
+                    f"estimator service exited with code {self.process.returncode}"
+                    + self._output_note()
+                )
+            self._fall(f"the child exited with code {self.process.returncode}")
+
+    def _fall(self, why: str) -> None:
+        if self._alive and not self._closing:
+            self.stats.outages += 1
+            self.stats.last_rejection = f"outage: {why}"
+        self._alive = False
+
+    def _output_note(self) -> str:
+        return f"; its output ends with:\n{self._output.text()}" if self._output else ""
+
+
+def _stop_process(proc: subprocess.Popen[str], shutdown_wait_s: float) -> None:
+    """Wait for a SHUTDOWN to take effect, then SIGTERM, then SIGKILL; always reaps."""
+    for step, wait_s in (
+        (None, shutdown_wait_s),
+        (proc.terminate, TERMINATE_WAIT_S),
+        (proc.kill, KILL_WAIT_S),
+    ):
+        if proc.poll() is not None:
+            break
+        if step is not None:
+            step()
+        try:
+            proc.wait(timeout=wait_s)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def _discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> str:
+    """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`."""
+    deadline = time.monotonic() + timeout_s
+    session = zenoh.open(session_config(connect=endpoints))
+    try:
+        while True:
+            found = set()
+            for reply in session.liveliness().get(f"{prefix}/*/alive", timeout=0.5):
+                if reply.ok is not None:
+                    found.add(str(reply.ok.key_expr).split("/")[-2])
+            if len(found) == 1:
+                return found.pop()
+            if len(found) > 1:
+                raise ServiceUnavailableError(
+                    f"several estimator services under {prefix!r}: {sorted(found)}; "
+                    "pick one with run_id"
+                )
+            if time.monotonic() > deadline:
+                raise ServiceUnavailableError(
+                    f"no estimator service announced itself under {prefix!r} at "
+                    f"{', '.join(endpoints)} within {timeout_s:g} s"
+                )
+            time.sleep(0.05)
+    finally:
+        session.close()
+
+
+@atexit.register
+def _close_all() -> None:
+    for client in list(_LIVE_CLIENTS):
+        client.close()

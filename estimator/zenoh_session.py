@@ -1,0 +1,72 @@
+"""The zenoh session both ends open: peer mode, no scouting, loopback-only unless told otherwise."""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+from collections.abc import Sequence
+
+import zenoh
+
+#: Where `estimator serve` listens when given neither --listen nor --connect (port 0 = a free one).
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+
+#: Both ends publish at one priority: zenoh keeps order only within a priority, and a reset must
+#: stay behind the observations sent before it.
+PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+
+_TCP_ENDPOINT = re.compile(
+    r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)(?P<rest>[?#].*)?$"
+)
+_LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "[::1]"}
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def resolve_port(endpoint: str) -> str:
+    """`tcp/HOST:0` -> `tcp/HOST:<free port>`, so the endpoint can be told to a peer."""
+    m = _TCP_ENDPOINT.match(endpoint)
+    if m is None:
+        raise ValueError(f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT")
+    if m["port"] != "0":
+        return endpoint
+    if m["host"] not in _LOOPBACK_HOSTS:
+        raise ValueError(f"port 0 is resolved on loopback only, not on {m['host']!r}")
+    return f"{m['proto']}/127.0.0.1:{free_loopback_port()}{m['rest'] or ''}"
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for an endpoint on 127.0.0.1 / ::1 / localhost."""
+    m = _TCP_ENDPOINT.match(endpoint)
+    return m is not None and m["host"] in _LOOPBACK_HOSTS
+
+
+def session_config(*, listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """A peer-mode config that listens exactly on `listen` (none by default) and dials `connect`.
+
+    Multicast and gossip scouting are off, so a session finds only the endpoints it is given:
+    two runs on one host never meet unless one connects to the other. Connecting retries every
+    20-200 ms in the background (a router may come up later); zenoh's default would wait 1 s.
+    """
+    for ep in (*listen, *connect):
+        if _TCP_ENDPOINT.match(ep) is None:
+            raise ValueError(
+                f"endpoint {ep!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+            )
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    # An empty list matters: zenoh's peer default is to listen on tcp/[::]:0, every interface.
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5(
+        "connect/retry", "{period_init_ms: 20, period_max_ms: 200, period_increase_factor: 1.5}"
+    )
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf

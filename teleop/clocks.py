@@ -1,0 +1,264 @@
+"""Clocks that pace the haptic loop, time its sections, and a delay line for lockstep latency.
+
+One clock object owns pacing. The loop calls `start()` once, does one tick of work (timing
+parts of it with ``with clock.section("physics"):``) and calls `tick()` at the end of each tick:
+
+- `LockstepClock` never sleeps: simulated time advances by dt per tick, as fast as the work runs.
+- `RealtimeClock` sleeps until absolute deadlines ``t0 + k dt``, so oversleeping one tick shortens
+  the next wait instead of shifting every later tick (no drift). A tick whose work ends after
+  its deadline is a deadline miss; the loop then catches up without sleeping. If it falls more
+  than `max_lag_s` behind, the schedule restarts from now (counted as a resync).
+
+Both take injectable `time_fn` / `sleep_fn`, so tests run on fake time and never sleep.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+from robots.config import field
+from teleop.metrics import TimingStats
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """Which clock paces the loop."""
+
+    kind: str = field("lockstep", choices=("lockstep", "realtime"))
+    latency_ms: float = field(0.0, min=0.0)  # [ms] lockstep: apply each estimate this much later
+    estimate_timeout_s: float = field(5.0, gt=0.0)  # [s] lockstep: longest wait for an estimate
+    max_lag_s: float = field(0.1, gt=0.0)  # [s] realtime: lag beyond which the schedule restarts
+    spin_s: float = field(0.0, min=0.0)  # [s] realtime: busy-wait this last part of each wait
+
+
+@dataclass(frozen=True)
+class ClockStats:
+    """What a clock measured over a run."""
+
+    ticks: int
+    sim_time_s: float  # [s] simulated time covered
+    wall_time_s: float  # [s] wall time from start() to the last tick()
+    realtime_factor: float  # sim_time_s / wall_time_s (nan if no wall time passed)
+    tick: TimingStats  # work time per tick (start of tick to tick())
+    slack: TimingStats  # deadline minus end of work (negative: late); realtime only
+    deadline_misses: int
+    resyncs: int
+    sections: dict[str, TimingStats]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict."""
+        rtf = self.realtime_factor
+        return {
+            "ticks": self.ticks,
+            "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+            "realtime_factor": None if rtf != rtf else rtf,
+            "tick": self.tick.to_dict(),
+            "slack": self.slack.to_dict(),
+            "deadline_misses": self.deadline_misses,
+            "resyncs": self.resyncs,
+            "sections": {k: v.to_dict() for k, v in self.sections.items()},
+        }
+
+
+class Clock(ABC):
+    """Paces ticks of `dt_s` and times the sections of each tick.
+
+    Args:
+        dt_s: Tick length [s].
+        time_fn: Monotonic wall clock [s] (default `time.perf_counter`).
+    """
+
+    def __init__(
+        self, dt_s: float = 0.001, time_fn: Callable[[], float] = time.perf_counter
+    ) -> None:
+        if dt_s <= 0.0:
+            raise ValueError("dt_s must be positive")
+        self.dt_s = dt_s
+        self._time = time_fn
+        self.tick_index = 0
+        self._sections: dict[str, list[float]] = {}
+        self._tick_work: list[float] = []
+        self._started_at = time_fn()
+        self._tick_started_at = self._started_at
+        self._last_tick_at = self._started_at
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated time of the current tick [s] (tick_index · dt)."""
+        return self.tick_index * self.dt_s
+
+    def start(self) -> None:
+        """Begin tick 0 now, clearing all measurements."""
+        self.tick_index = 0
+        self._sections = {}
+        self._tick_work = []
+        self._started_at = self._tick_started_at = self._last_tick_at = self._time()
+        self._on_start()
+
+    def _on_start(self) -> None:  # noqa: B027 (optional hook)
+        pass
+
+    @contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        """Time the enclosed block under `name` (summed if entered twice in one tick)."""
+        t0 = self._time()
+        try:
+            yield
+        finally:
+            self._sections.setdefault(name, []).append(self._time() - t0)
+
+    def tick(self) -> None:
+        """End the current tick: record its work time, wait as the clock requires."""
+        now = self._time()
+        self._tick_work.append(now - self._tick_started_at)
+        self._wait(now)
+        self.tick_index += 1
+        self._last_tick_at = self._tick_started_at = self._time()
+
+    @abstractmethod
+    def _wait(self, now: float) -> None:
+        """Wait (or not) after the work of tick `tick_index` ended at wall time `now`."""
+
+    def _slack(self) -> list[float]:
+        return []
+
+    def _counters(self) -> tuple[int, int]:
+        return 0, 0
+
+    def stats(self) -> ClockStats:
+        """Measurements since `start()`."""
+        wall = self._last_tick_at - self._started_at
+        sim = self.sim_time_s
+        misses, resyncs = self._counters()
+        return ClockStats(
+            ticks=self.tick_index,
+            sim_time_s=sim,
+            wall_time_s=wall,
+            realtime_factor=sim / wall if wall > 0.0 else float("nan"),
+            tick=TimingStats.of(self._tick_work),
+            slack=TimingStats.of(self._slack()),
+            deadline_misses=misses,
+            resyncs=resyncs,
+            sections={k: TimingStats.of(v) for k, v in self._sections.items()},
+        )
+
+
+class LockstepClock(Clock):
+    """Simulated time only: every tick is dt later, however long the work took. Never sleeps."""
+
+    def _wait(self, now: float) -> None:
+        pass
+
+
+class RealtimeClock(Clock):
+    """Paces ticks to the wall clock with absolute deadlines.
+
+    Args:
+        dt_s: Tick length [s].
+        time_fn: Monotonic wall clock [s].
+        sleep_fn: Sleeps for a duration [s] (may oversleep).
+        max_lag_s: Lag beyond which the schedule restarts from now instead of catching up [s].
+        spin_s: The last part of each wait is busy-waited for precision [s] (0: sleep only).
+    """
+
+    def __init__(
+        self,
+        dt_s: float = 0.001,
+        time_fn: Callable[[], float] = time.perf_counter,
+        sleep_fn: Callable[[float], Any] = time.sleep,
+        max_lag_s: float = 0.1,
+        spin_s: float = 0.0,
+    ) -> None:
+        super().__init__(dt_s, time_fn)
+        self._sleep = sleep_fn
+        self.max_lag_s = max_lag_s
+        self.spin_s = spin_s
+        self._on_start()
+
+    def _on_start(self) -> None:
+        self._t0 = self._started_at  # deadline of tick k is _t0 + (k + 1 - _k0) dt
+        self._k0 = 0
+        self.deadline_misses = 0
+        self.resyncs = 0
+        self._slacks: list[float] = []
+
+    def deadline(self, tick_index: int | None = None) -> float:
+        """Wall time by which tick `tick_index` (default: the current one) should end [s]."""
+        k = self.tick_index if tick_index is None else tick_index
+        return self._t0 + (k + 1 - self._k0) * self.dt_s
+
+    def _wait(self, now: float) -> None:
+        deadline = self.deadline()
+        slack = deadline - now
+        self._slacks.append(slack)
+        if slack < 0.0:
+            self.deadline_misses += 1
+            if -slack > self.max_lag_s:
+                self.resyncs += 1
+                self._t0, self._k0 = now, self.tick_index + 1
+            return
+        if slack > self.spin_s:
+            self._sleep(slack - self.spin_s)
+        if self.spin_s > 0.0:
+            while self._time() < deadline:
+                pass
+
+    def _slack(self) -> list[float]:
+        return self._slacks
+
+    def _counters(self) -> tuple[int, int]:
+        return self.deadline_misses, self.resyncs
+
+
+#: Clock kind name -> class (`ClockConfig.kind`).
+CLOCKS: dict[str, type[Clock]] = {"lockstep": LockstepClock, "realtime": RealtimeClock}
+
+
+def make_clock(config: ClockConfig, dt_s: float = 0.001, **kwargs: Any) -> Clock:
+    """The clock `config.kind` names; `kwargs` (time_fn, sleep_fn) go to its constructor."""
+    if config.kind == "realtime":
+        return RealtimeClock(dt_s, max_lag_s=config.max_lag_s, spin_s=config.spin_s, **kwargs)
+    return CLOCKS[config.kind](dt_s, **kwargs)
+
+
+class DelayLine(Generic[T]):
+    """Releases items `latency_s` of simulated time after they were pushed, in order.
+
+    Args:
+        latency_s: Delay [s] (0: released at the same tick).
+    """
+
+    _EPS_S = 1e-9  # float slack so an item due exactly now is released now
+
+    def __init__(self, latency_s: float = 0.0) -> None:
+        if latency_s < 0.0:
+            raise ValueError("latency_s must be >= 0")
+        self.latency_s = latency_s
+        self._queue: list[tuple[float, T]] = []
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def push(self, item: T, t_s: float) -> None:
+        """Queue `item`, offered at simulated time `t_s` [s]."""
+        self._queue.append((t_s + self.latency_s, item))
+
+    def pop_due(self, t_s: float) -> list[T]:
+        """Items due at or before `t_s` [s], oldest first."""
+        n = 0
+        while n < len(self._queue) and self._queue[n][0] <= t_s + self._EPS_S:
+            n += 1
+        due, self._queue = self._queue[:n], self._queue[n:]
+        return [item for _, item in due]
+
+    def clear(self) -> None:
+        """Drop everything queued."""
+        self._queue.clear()

@@ -1,0 +1,191 @@
+"""Time-domain passivity observer and controller (Hannaford & Ryu 2002; Ryu, Kwon & Hannaford).
+
+Sign conventions (power into the teleoperator is positive):
+
+- ``F_h``: force the hand applies to the master handle [N], ``v_m``: master velocity [m/s],
+  both in the master frame. ``F_h · v_m > 0`` when the hand does work on the teleoperator.
+- ``F_e``: force the tissue applies on the instrument [N], ``v_s``: tool-tip velocity [m/s],
+  both in one (any) slave-side frame. ``F_e · v_s > 0`` when the tissue does work on the
+  teleoperator (it pushes the tool the way it moves, e.g. releasing stored energy); pressing
+  into tissue gives ``F_e · v_s < 0``.
+
+The observer integrates, per DESIGN.md,
+
+    E(n) = ΔT Σ_{k<=n} [F_h(k)·v_m(k) + (k_f/k_p) F_e(k)·v_s(k)],    E(0) = 0,
+
+the environment port scaled by k_f/k_p so both ports are in master units (an ideal lossless
+teleoperator, F_d = k_f F_e and v_s = k_p v_m, gives zero). With a mass integrated by
+semi-implicit Euler, pass the mean velocity over the step (`MasterDevice.port_velocity_m_per_s`)
+so the sum equals the kinetic-energy change exactly rather than drifting by ΔT² terms.
+
+The controller watches the energy of the network it protects and, whenever that would go
+negative, adds a damping ``alpha`` at the master port (force ``-alpha v_m`` added to the
+displayed force), ``alpha = -E / (ΔT |v_m|²)`` bounded by ``alpha_max``. It is told the port
+force *without* its own damping and credits the energy its damping dissipates (the
+impedance-causality form of Hannaford & Ryu), so with unbounded alpha its ledger never goes
+below zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.observation import FloatArray
+from robots.config import field
+
+
+@dataclass(frozen=True)
+class PassivityConfig:
+    """The passivity controller at the master port."""
+
+    enabled: bool = field(True)  # add damping when the observed energy would go negative
+    # [N s/m] alpha_max; keep alpha_max · dt / master mass < 1 so one tick of damping cannot
+    # reverse the motion (1 ms and 0.15 kg: below 150 N s/m).
+    max_damping_N_s_per_m: float = field(100.0, gt=0.0)
+    min_velocity_m_per_s: float = field(1e-4, gt=0.0)  # [m/s] below this no damping is added
+
+
+def port_power_W(force_N: FloatArray, velocity_m_per_s: FloatArray) -> float:
+    """Power F·v [W] through one port."""
+    return float(np.dot(np.asarray(force_N, dtype=float), np.asarray(velocity_m_per_s, float)))
+
+
+def energy_trace_J(
+    f_hand_N: FloatArray,
+    v_master_m_per_s: FloatArray,
+    f_env_N: FloatArray,
+    v_tool_m_per_s: FloatArray,
+    force_scale: float,
+    position_scale: float,
+    dt_s: float,
+) -> FloatArray:
+    """E(n) for whole recordings, each (N, 3): the observer's values at every tick, (N,)."""
+    p = np.einsum("ij,ij->i", np.asarray(f_hand_N, float), np.asarray(v_master_m_per_s, float))
+    p_env = np.einsum("ij,ij->i", np.asarray(f_env_N, float), np.asarray(v_tool_m_per_s, float))
+    return np.cumsum(p + (force_scale / position_scale) * p_env) * dt_s
+
+
+class PassivityObserver:
+    """Energy E(n) flowing into the teleoperator two-port, exactly as DESIGN.md defines it.
+
+    Args:
+        force_scale: k_f [N/N].
+        position_scale: k_p [m/m].
+        dt_s: ΔT [s].
+    """
+
+    def __init__(self, force_scale: float, position_scale: float, dt_s: float) -> None:
+        if force_scale <= 0.0 or position_scale <= 0.0 or dt_s <= 0.0:
+            raise ValueError("force_scale, position_scale and dt_s must be positive")
+        self.env_weight = force_scale / position_scale  # k_f / k_p
+        self.dt_s = dt_s
+        self.reset()
+
+    def reset(self) -> None:
+        """E = 0."""
+        self.energy_J = 0.0
+        self.min_energy_J = 0.0
+        self.ticks = 0
+
+    def update(
+        self,
+        f_hand_N: FloatArray,
+        v_master_m_per_s: FloatArray,
+        f_env_N: FloatArray | None = None,
+        v_tool_m_per_s: FloatArray | None = None,
+    ) -> float:
+        """Add one tick's port energies and return E(n) [J].
+
+        Args:
+            f_hand_N: F_h, hand on master [N], (3,).
+            v_master_m_per_s: v_m [m/s], (3,).
+            f_env_N: F_e, tissue on instrument [N], (3,) (None: no environment port).
+            v_tool_m_per_s: v_s, tool tip [m/s], (3,), same frame as `f_env_N`.
+        """
+        p = port_power_W(f_hand_N, v_master_m_per_s)
+        if f_env_N is not None and v_tool_m_per_s is not None:
+            p += self.env_weight * port_power_W(f_env_N, v_tool_m_per_s)
+        self.energy_J += p * self.dt_s
+        self.min_energy_J = min(self.min_energy_J, self.energy_J)
+        self.ticks += 1
+        return self.energy_J
+
+
+@dataclass(frozen=True)
+class PassivityAction:
+    """What the controller did this tick."""
+
+    force_N: FloatArray  # [N] damping force -alpha v_m to add to the displayed force, (3,)
+    damping_N_s_per_m: float  # [N s/m] alpha (0 when inactive)
+    energy_J: float  # [J] the controller's ledger after this tick, dissipation credited
+    observed_energy_J: float  # [J] the ledger before this tick's damping
+    active: bool  # alpha > 0 this tick
+
+
+class PassivityController:
+    """Variable damping at the master port that keeps the observed energy non-negative.
+
+    Args:
+        config: alpha_max and switches.
+        force_scale: k_f [N/N], scales the environment port.
+        position_scale: k_p [m/m].
+        dt_s: ΔT [s].
+    """
+
+    def __init__(
+        self, config: PassivityConfig | None, force_scale: float, position_scale: float, dt_s: float
+    ) -> None:
+        self.config = config or PassivityConfig()
+        self._observer = PassivityObserver(force_scale, position_scale, dt_s)
+        self.dt_s = dt_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty ledger, no activity."""
+        self._observer.reset()
+        self.dissipated_J = 0.0  # energy the damping took out so far [J]
+        self.active_ticks = 0
+        self.ticks = 0
+
+    @property
+    def energy_J(self) -> float:
+        """Ledger: port energy plus the energy the damping dissipated [J]."""
+        return self._observer.energy_J + self.dissipated_J
+
+    @property
+    def active_fraction(self) -> float:
+        """Share of ticks with damping on."""
+        return self.active_ticks / self.ticks if self.ticks else 0.0
+
+    def step(
+        self,
+        f_port_N: FloatArray,
+        v_master_m_per_s: FloatArray,
+        f_env_N: FloatArray | None = None,
+        v_tool_m_per_s: FloatArray | None = None,
+    ) -> PassivityAction:
+        """Observe one tick and choose alpha.
+
+        Args:
+            f_port_N: Force pushing into the protected network at the master port, without this
+                controller's damping [N], (3,): F_h for the DESIGN.md two-port, or minus the
+                feedback force for the one-port behind the device (see `teleop.feedback`).
+            v_master_m_per_s: v_m [m/s], (3,).
+            f_env_N: F_e [N], (3,), or None for a one-port.
+            v_tool_m_per_s: v_s [m/s], (3,), or None.
+        """
+        v = np.asarray(v_master_m_per_s, dtype=float)
+        self._observer.update(f_port_N, v, f_env_N, v_tool_m_per_s)
+        observed = self.energy_J
+        self.ticks += 1
+        v2 = float(np.dot(v, v))
+        c = self.config
+        alpha = 0.0
+        if c.enabled and observed < 0.0 and v2 > c.min_velocity_m_per_s**2:
+            alpha = min(-observed / (self.dt_s * v2), c.max_damping_N_s_per_m)
+        if alpha > 0.0:
+            self.active_ticks += 1
+            self.dissipated_J += alpha * v2 * self.dt_s
+        return PassivityAction(-alpha * v, alpha, self.energy_J, observed, alpha > 0.0)

@@ -1,0 +1,371 @@
+"""Tests of the CNN backbones, the recurrent regressors and the RCNN."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from estimator.exceptions import ModelFileError
+from estimator.models import (
+    PAPER_TABLE3,
+    RCNN,
+    CIFGCell,
+    CompactCNN,
+    RCNNConfig,
+    RecurrentRegressor,
+    VGG16Regressor,
+    load_torchvision_weights,
+)
+
+# torchvision.models.vgg16().state_dict().keys(), in order.
+TORCHVISION_VGG16_KEYS = [
+    f"features.{i}.{p}"
+    for i in (0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28)
+    for p in ("weight", "bias")
+] + [f"classifier.{i}.{p}" for i in (0, 3, 6) for p in ("weight", "bias")]
+
+
+@pytest.fixture(autouse=True)
+def _seed() -> None:
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def vgg16() -> VGG16Regressor:
+    torch.manual_seed(0)
+    return VGG16Regressor().eval()
+
+
+def _meta_vgg16() -> VGG16Regressor:
+    with torch.device("meta"):
+        return VGG16Regressor()
+
+
+def _fake_torchvision_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    """A torchvision-shaped state dict: each tensor a distinct constant, stored as an expand."""
+    state = {
+        k: torch.full((1,), float(n)).expand(v.shape)
+        for n, (k, v) in enumerate(model.state_dict().items())
+    }
+    state["classifier.6.weight"] = torch.zeros(1).expand(1000, 4096)
+    state["classifier.6.bias"] = torch.zeros(1).expand(1000)
+    return state
+
+
+def test_vgg16_state_dict_keys_equal_torchvision() -> None:
+    """VGG16Regressor's parameter names are torchvision vgg16's, in the same order."""
+    assert list(_meta_vgg16().state_dict()) == TORCHVISION_VGG16_KEYS
+
+
+def test_vgg16_shapes_match_figure_6() -> None:
+    """13 3x3 convs up to 512 maps, FC6/FC7 of 4096 and a 6-output FC8."""
+    sd = _meta_vgg16().state_dict()
+    convs = [v for k, v in sd.items() if k.startswith("features") and k.endswith("weight")]
+    assert len(convs) == 13 and all(w.shape[2:] == (3, 3) for w in convs)
+    assert [w.shape[0] for w in convs][-1] == 512
+    assert sd["classifier.0.weight"].shape == (4096, 512 * 7 * 7)
+    assert sd["classifier.3.weight"].shape == (4096, 4096)
+    assert sd["classifier.6.weight"].shape == (6, 4096)
+
+
+def test_vgg16_forward_and_features_shapes(vgg16: VGG16Regressor) -> None:
+    """At 32x32 the regressor gives (B, 6) and the FC7 feature (B, 4096) lies in [-1, 1]."""
+    x = torch.randn(2, 3, 32, 32)
+    with torch.no_grad():
+        y, phi = vgg16(x), vgg16.features(x)
+    assert y.shape == (2, 6)
+    assert phi.shape == (2, 4096) and phi.abs().max() <= 1.0
+
+
+def test_vgg16_features_are_tanh_of_fc7_and_forward_uses_relu(vgg16: VGG16Regressor) -> None:
+    """features() is tanh(FC7 pre-activation); forward() is FC8(ReLU(FC7)) (eval mode)."""
+    x = torch.randn(1, 3, 32, 32)
+    c = vgg16.classifier
+    with torch.no_grad():
+        flat = torch.flatten(vgg16.avgpool(vgg16.conv_layers(x)), 1)
+        fc7 = c[3](torch.relu(c[0](flat)))
+        torch.testing.assert_close(vgg16.features(x), torch.tanh(fc7))
+        torch.testing.assert_close(vgg16(x), c[6](torch.relu(fc7)))
+
+
+def test_vgg16_dropout_is_half_on_fc_layers() -> None:
+    """The two FC dropouts default to the paper's 50 %."""
+    drops = [m.p for m in _meta_vgg16().classifier if isinstance(m, nn.Dropout)]
+    assert drops == [0.5, 0.5]
+
+
+def test_load_torchvision_weights_round_trip(tmp_path: Path) -> None:
+    """A torchvision .pth loads every tensor but FC8, which keeps its own values."""
+    model = _meta_vgg16().to_empty(device="cpu")
+    head = model.classifier[6]
+    assert isinstance(head, nn.Linear)
+    nn.init.constant_(head.weight, 7.0)
+    state = _fake_torchvision_state(model)
+    path = tmp_path / "vgg16.pth"
+    torch.save(state, path)
+    report = load_torchvision_weights(model, path)
+    assert report.loaded == sorted(TORCHVISION_VGG16_KEYS[:-2])
+    assert report.skipped == ["classifier.6.bias", "classifier.6.weight"]
+    own = model.state_dict()
+    for k in report.loaded:
+        assert torch.equal(own[k], state[k]), k
+    assert torch.all(own["classifier.6.weight"] == 7.0)
+
+
+def test_load_torchvision_weights_missing_file(tmp_path: Path) -> None:
+    """A missing file raises ModelFileError naming it."""
+    with pytest.raises(ModelFileError, match="nope.pth"):
+        load_torchvision_weights(_meta_vgg16(), tmp_path / "nope.pth")
+
+
+def test_load_torchvision_weights_corrupt_file(tmp_path: Path) -> None:
+    """Bytes that are no torch file raise ModelFileError."""
+    path = tmp_path / "bad.pth"
+    path.write_bytes(b"not a state dict at all")
+    with pytest.raises(ModelFileError, match="bad.pth"):
+        load_torchvision_weights(_meta_vgg16(), path)
+
+
+class _Payload:
+    """An arbitrary class, which a weights-only load must refuse to unpickle."""
+
+
+def test_load_torchvision_weights_refuses_arbitrary_pickles(tmp_path: Path) -> None:
+    """A pickle holding a non-tensor object is refused (weights_only), not executed."""
+    path = tmp_path / "evil.pth"
+    with path.open("wb") as f:
+        pickle.dump({"features.0.weight": _Payload()}, f, protocol=2)
+    with pytest.raises(ModelFileError, match="evil.pth"):
+        load_torchvision_weights(_meta_vgg16(), path)
+
+
+def test_load_torchvision_weights_wrong_keys(tmp_path: Path) -> None:
+    """A state dict of another network raises ModelFileError listing the missing keys."""
+    path = tmp_path / "other.pth"
+    torch.save({"conv1.weight": torch.zeros(3)}, path)
+    with pytest.raises(
+        ModelFileError, match=r"not a torchvision vgg16.*missing \[.classifier.0.bias"
+    ):
+        load_torchvision_weights(_meta_vgg16(), path)
+
+
+def test_load_torchvision_weights_wrong_shape(tmp_path: Path) -> None:
+    """A tensor of the wrong shape raises ModelFileError naming the tensor."""
+    model = _meta_vgg16()
+    state = _fake_torchvision_state(model)
+    state["features.0.weight"] = torch.zeros(1).expand(64, 1, 3, 3)
+    path = tmp_path / "gray.pth"
+    torch.save(state, path)
+    with pytest.raises(ModelFileError, match="features.0.weight"):
+        load_torchvision_weights(model, path)
+
+
+@pytest.mark.parametrize("size_px", [112, 64])
+def test_compact_cnn_shapes(size_px: int) -> None:
+    """CompactCNN maps (B, 3, H, W) to (B, 6) and to a (B, 256) feature in [-1, 1]."""
+    model = CompactCNN().eval()
+    x = torch.randn(2, 3, size_px, size_px)
+    with torch.no_grad():
+        assert model(x).shape == (2, 6)
+        phi = model.features(x)
+    assert phi.shape == (2, 256) and phi.abs().max() <= 1.0
+
+
+def test_compact_cnn_features_are_tanh_and_forward_uses_relu() -> None:
+    """features() is tanh of the FC layer; forward() applies the head to its ReLU."""
+    model = CompactCNN(channels=(4, 8), feature_dim=16, batch_norm=False).eval()
+    x = torch.randn(3, 3, 32, 32)
+    with torch.no_grad():
+        fc = model.fc7(torch.flatten(model.pool(model.convs(x)), 1))
+        torch.testing.assert_close(model.features(x), torch.tanh(fc))
+        torch.testing.assert_close(model(x), model.head(torch.relu(fc)))
+
+
+def test_compact_cnn_five_stride_two_blocks() -> None:
+    """The default net has five 3x3 stride-2 convs, 16 to 256 channels."""
+    convs = [m for m in CompactCNN().modules() if isinstance(m, nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [16, 32, 64, 128, 256]
+    assert all(c.stride == (2, 2) and c.kernel_size == (3, 3) for c in convs)
+
+
+@pytest.mark.parametrize("peephole", [False, True])
+def test_cifg_forget_gate_is_one_minus_input_gate(peephole: bool) -> None:
+    """The CIFG gates obey f = 1 - i and c = f c_prev + i z, h = o tanh(c)."""
+    cell = CIFGCell(5, 7, peephole=peephole)
+    if peephole:
+        assert cell.peep_i is not None and cell.peep_o is not None
+        nn.init.normal_(cell.peep_i)
+        nn.init.normal_(cell.peep_o)
+    x, h, c = torch.randn(4, 5), torch.randn(4, 7), torch.randn(4, 7)
+    h_new, c_new, g = cell.step_with_gates(x, h, c)
+    assert torch.equal(g.f, 1.0 - g.i)
+    assert g.i.min() > 0.0 and g.i.max() < 1.0
+    torch.testing.assert_close(c_new, g.f * c + g.i * g.z)
+    torch.testing.assert_close(h_new, g.o * torch.tanh(c_new))
+    h2, c2 = cell(x, h, c)
+    assert torch.equal(h2, h_new) and torch.equal(c2, c_new)
+
+
+def test_cifg_has_three_gate_blocks() -> None:
+    """CIFG has 3/4 of an LSTM's weights (no separate forget gate)."""
+    d, hid = 5, 7
+    n_cifg = sum(p.numel() for p in CIFGCell(d, hid).parameters())
+    assert n_cifg == 3 * (d * hid + hid * hid + hid)
+    n_lstm = sum(p.numel() for p in nn.LSTMCell(d, hid, bias=False).parameters())
+    assert n_cifg - 3 * hid == n_lstm * 3 // 4
+
+
+def test_cifg_zero_peepholes_equal_no_peepholes() -> None:
+    """With zero peephole weights the peephole cell equals the plain cell."""
+    plain, peep = CIFGCell(3, 4), CIFGCell(3, 4, peephole=True)
+    peep.load_state_dict(plain.state_dict(), strict=False)
+    x, h, c = torch.randn(2, 3), torch.randn(2, 4), torch.randn(2, 4)
+    for a, b in zip(plain(x, h, c), peep(x, h, c), strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("cell", ["cifg", "lstm", "gru"])
+def test_recurrent_is_causal(cell: str) -> None:
+    """Changing inputs after step t leaves every output up to t unchanged."""
+    model = RecurrentRegressor(5, 8, layers=2, cell=cell, dropout=0.5).eval()
+    x = torch.randn(2, 10, 5)
+    x2 = x.clone()
+    x2[:, 6:] = torch.randn(2, 4, 5)
+    with torch.no_grad():
+        y, y2 = model(x), model(x2)
+    assert y.shape == (2, 10, 6)
+    assert torch.equal(y[:, :6], y2[:, :6])
+    assert not torch.allclose(y[:, 6:], y2[:, 6:])
+
+
+@pytest.mark.parametrize("cell", ["cifg", "lstm", "gru"])
+def test_recurrent_step_equals_forward(cell: str) -> None:
+    """Streaming with step() from initial_state() reproduces forward() exactly."""
+    model = RecurrentRegressor(3, 6, layers=2, cell=cell).eval()
+    x = torch.randn(2, 5, 3)
+    with torch.no_grad():
+        y = model(x)
+        state = model.initial_state(2)
+        assert state.h.shape == (2, 2, 6)
+        steps = []
+        for t in range(5):
+            y_t, state = model.step(x[:, t], state)
+            steps.append(y_t)
+    assert torch.equal(torch.stack(steps, 1), y)
+
+
+def test_recurrent_rejects_unknown_cell_and_lstm_peepholes() -> None:
+    """Unknown cell names and peepholes on torch's cells raise ValueError."""
+    with pytest.raises(ValueError, match="unknown cell"):
+        RecurrentRegressor(3, 4, cell="rnn")
+    with pytest.raises(ValueError, match="peephole"):
+        RecurrentRegressor(3, 4, cell="lstm", peephole=True)
+
+
+def test_paper_table3_defaults() -> None:
+    """Case defaults are table 3's: 2 layers, T = 64, 64/256/256 cells, 75/25/25 % dropout."""
+    assert {k: (v.hidden, v.dropout) for k, v in PAPER_TABLE3.items()} == {
+        "I": (64, 0.75),
+        "II": (256, 0.25),
+        "III": (256, 0.25),
+    }
+    assert all(v.layers == 2 and v.time_steps == 64 for v in PAPER_TABLE3.values())
+
+
+@pytest.mark.parametrize(
+    ("case", "input_dim"), [("I", 8), ("II", 32), ("III", 40)]
+)  # fmt: skip
+def test_rcnn_shapes_per_case(case: str, input_dim: int) -> None:
+    """Each case feeds the right Phi width to the LSTM and yields (B, T, 6)."""
+    config = RCNNConfig(case=case, input_size_px=32, feature_dim=32, hidden=16)
+    model = RCNN(config).eval()
+    assert model.recurrent.input_dim == input_dim
+    assert (model.backbone is None) == (case == "I")
+    frames, tool = torch.randn(2, 3, 3, 32, 32), torch.randn(2, 3, 8)
+    with torch.no_grad():
+        assert model.encode(frames, tool).shape == (2, 3, input_dim)
+        assert model(frames, tool).shape == (2, 3, 6)
+
+
+def test_rcnn_case_iii_concatenates_video_then_tool() -> None:
+    """Phi for case III is [phi_video, phi_tool] in that order."""
+    model = RCNN(RCNNConfig(case="III", input_size_px=32, feature_dim=16, hidden=8)).eval()
+    frames, tool = torch.randn(1, 2, 3, 32, 32), torch.randn(1, 2, 8)
+    cnn = model.backbone
+    assert isinstance(cnn, CompactCNN)
+    with torch.no_grad():
+        phi = model.encode(frames, tool)
+        assert torch.equal(phi[..., 16:], tool)
+        torch.testing.assert_close(phi[..., :16], cnn.features(frames[0]).unsqueeze(0))
+
+
+def test_rcnn_vgg16_case_iii_shapes() -> None:
+    """The paper's VGG16 RCNN feeds a 4096 + 8 wide Phi and outputs (B, T, 6)."""
+    model = RCNN(RCNNConfig.paper("III")).eval()
+    assert model.recurrent.input_dim == 4096 + 8 and model.recurrent.hidden == 256
+    with torch.no_grad():
+        y = model(torch.randn(1, 2, 3, 32, 32), torch.randn(1, 2, 8))
+    assert y.shape == (1, 2, 6)
+
+
+def test_rcnn_step_streams_forward_and_reset_restarts() -> None:
+    """step() over a sequence reproduces forward(); reset_state() starts a new episode."""
+    model = RCNN(RCNNConfig(input_size_px=32, feature_dim=16, hidden=8)).eval()
+    frames, tool = torch.randn(1, 4, 3, 32, 32), torch.randn(1, 4, 8)
+    with torch.no_grad():
+        y = model(frames, tool)[0]  # (4, 6)
+    for _ in range(2):
+        model.reset_state()
+        steps = torch.stack([model.step(frames[0, t], tool[0, t]) for t in range(4)])
+        assert steps.shape == (4, 6)
+        torch.testing.assert_close(steps, y)
+
+
+def test_rcnn_step_requires_the_case_inputs() -> None:
+    """A missing frame (case II/III) or tool vector (case I/III) raises ValueError."""
+    model = RCNN(RCNNConfig(input_size_px=32, feature_dim=16, hidden=8)).eval()
+    with pytest.raises(ValueError, match="frames"):
+        model.step(None, torch.zeros(8))
+    with pytest.raises(ValueError, match="tool"):
+        model.step(torch.zeros(3, 32, 32), None)
+    with pytest.raises(ValueError, match="8"):
+        model.step(torch.zeros(3, 32, 32), torch.zeros(4))
+    tool_only = RCNN(RCNNConfig(case="I", hidden=8)).eval()
+    assert tool_only.step(None, torch.zeros(8)).shape == (6,)
+
+
+def test_rcnn_config_paper_and_round_trip() -> None:
+    """paper() gives tables 2-3's settings; to_dict/from_dict round-trips."""
+    config = RCNNConfig.paper("I")
+    assert (config.backbone, config.input_size_px, config.feature_dim) == ("vgg16", 224, 4096)
+    assert (config.hidden, config.layers, config.dropout, config.cnn_dropout) == (64, 2, 0.75, 0.5)
+    custom = dataclasses.replace(config, normalization={"wrench_scale": [2.0] * 6})
+    assert RCNNConfig.from_dict(custom.to_dict()) == custom
+
+
+@pytest.mark.parametrize(
+    ("changes", "key"),
+    [
+        ({"backbone": "resnet"}, "backbone"),
+        ({"case": "IV"}, "case"),
+        ({"cell": "rnn"}, "cell"),
+        ({"hidden": 0}, "hidden"),
+        ({"dropout": 1.0}, "dropout"),
+        ({"backbone": "vgg16", "feature_dim": 256}, "feature_dim"),
+        ({"normalization": {"tool_scale": [1.0]}}, "normalization.tool_scale"),
+        ({"normalization": {"gain": [1.0]}}, "normalization.gain"),
+        ({"normalization": [1.0]}, "normalization"),
+        ({"normalization": {"tool_scale": ["a"] * 8}}, "normalization"),
+        ({"peephole": "yes"}, "peephole"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+def test_rcnn_config_rejects_invalid_values(changes: dict[str, object], key: str) -> None:
+    """Invalid or unknown config values raise ValueError naming the key."""
+    with pytest.raises(ValueError, match=f"^{key}"):
+        RCNNConfig.from_dict({**RCNNConfig().to_dict(), **changes})
