@@ -28,10 +28,15 @@ import zenoh
 # package (bench/estimator.py) would shadow it.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
-from estimator.client import EstimatorClient
-from estimator.observation import Observation, WrenchEstimate
-from estimator.protocol import encode_observation, encode_wrench
-from estimator.zenoh_session import free_loopback_port, session_config
+from estimator.client import EstimatorClient  # noqa: E402
+from estimator.observation import Observation, WrenchEstimate  # noqa: E402
+from estimator.protocol import (  # noqa: E402
+    decode_observation,
+    decode_wrench,
+    encode_observation,
+    encode_wrench,
+)
+from estimator.zenoh_session import free_loopback_port, session_config  # noqa: E402
 
 PING_KEY = "bench/transport/ping"
 PONG_KEY = "bench/transport/pong"
@@ -123,6 +128,27 @@ def service_rtts(n: int, observations: list[Observation]) -> tuple[np.ndarray, E
     return out, client
 
 
+def codec_times_us(obs: Observation, n: int = 2000) -> dict[str, float]:
+    """Median time of each encode/decode step, for reading the overhead above."""
+    payload = encode_observation(obs)
+    wrench = encode_wrench(WrenchEstimate(obs.seq, np.zeros(6)))
+    steps = {
+        "encode obs": lambda: encode_observation(obs),
+        "decode obs": lambda: decode_observation(payload),
+        "encode wrench": lambda: encode_wrench(WrenchEstimate(obs.seq, np.zeros(6))),
+        "decode wrench": lambda: decode_wrench(wrench),
+    }
+    out = {}
+    for name, step in steps.items():
+        times = np.empty(n)
+        for i in range(n):
+            t0 = time.perf_counter()
+            step()
+            times[i] = time.perf_counter() - t0
+        out[name] = float(np.median(times) * 1e6)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=2000, help="round trips per path")
@@ -157,6 +183,11 @@ def main() -> None:
     print(
         f"estimator compute (zero): p50 {np.percentile(compute, 50):.4f} ms; client rejected "
         f"{stats.rejected}, timeouts {stats.timeouts}"
+    )
+    codec = codec_times_us(observations[0])
+    print(
+        "codec in one process, hot cache [us]: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in codec.items())
     )
     result = {
         "service_rtt_p50_ms": round(float(np.percentile(service, 50)), 4),

@@ -46,7 +46,7 @@ from estimator.protocol import (
     encode_observation,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, free_loopback_port, session_config
+from estimator.zenoh_session import PRIORITY, direct_callback, free_loopback_port, session_config
 
 #: Default wait for a spawned service to print its ready line (a model may load first) [s].
 START_TIMEOUT_S = 30.0
@@ -289,12 +289,13 @@ class EstimatorClient:
             if self._output.ready is not None:
                 self.endpoints = [endpoint]
                 return
-            code = proc.poll()
-            if code is None:
+            try:  # its output ended (it is exiting) or the deadline passed
+                code = proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
                 raise ServiceUnavailableError(
                     f"estimator service did not come up within {self._start_timeout_s:g} s"
                     + self._output_note()
-                )
+                ) from None
             if code != EXIT_OPEN_FAILED:  # only a taken port is worth another try
                 break
         raise ServiceUnavailableError(
@@ -303,7 +304,7 @@ class EstimatorClient:
         )
 
     def _open_session(self) -> None:
-        session = zenoh.open(session_config(connect=self.endpoints))
+        session = _open(self.endpoints)
         self._session = session
         inbox = self._inbox
 
@@ -318,9 +319,11 @@ class EstimatorClient:
             inbox.put(("alive", self._token_alive, time.perf_counter()))
 
         self._declared = [
-            session.declare_subscriber(self.keys.wrench, on_wrench),
-            session.declare_subscriber(self.keys.status, on_status),
-            session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True),
+            session.declare_subscriber(self.keys.wrench, direct_callback(on_wrench)),
+            session.declare_subscriber(self.keys.status, direct_callback(on_status)),
+            session.liveliness().declare_subscriber(
+                self.keys.alive, direct_callback(on_alive), history=True
+            ),
         ]
         self._obs_pub = session.declare_publisher(self.keys.obs, express=True, priority=PRIORITY)
         self._control_pub = session.declare_publisher(
@@ -618,10 +621,19 @@ def _stop_process(proc: subprocess.Popen[str], shutdown_wait_s: float) -> None:
             continue
 
 
+def _open(endpoints: Sequence[str]) -> zenoh.Session:
+    try:
+        return zenoh.open(session_config(connect=endpoints))
+    except zenoh.ZError as e:
+        raise ServiceUnavailableError(
+            f"cannot reach {', '.join(endpoints)}: {str(e).split(' at ')[0]}"
+        ) from None
+
+
 def _discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> str:
     """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`."""
     deadline = time.monotonic() + timeout_s
-    session = zenoh.open(session_config(connect=endpoints))
+    session = _open(endpoints)
     try:
         while True:
             found = set()

@@ -510,7 +510,12 @@ class Episode:
     ) -> ImageArray:
         """Frames start..stop of one camera, uint8 (n, H, W, 3), loaded into memory."""
         with self.open_frames(camera) as ds:
-            return np.asarray(ds[start:stop], np.uint8)
+            try:
+                return np.asarray(ds[start:stop], np.uint8)
+            except OSError as e:  # a damaged chunk fails only when it is decompressed
+                raise DatasetError(
+                    f"{self.path}: damaged frames of camera {camera} ({e})"
+                ) from None
 
 
 def read_episode(path: PathLike) -> Episode:

@@ -267,7 +267,7 @@ def encode_observation(obs: Observation, *, jpeg_quality: int | None = None) -> 
             dq.shape[0],
             len(task),
         ),
-        memoryview(np.concatenate([x_tool, true_wrench, q, dq, tau]).astype("<f8")).cast("B"),
+        np.concatenate([x_tool, true_wrench, q, dq, tau]).astype("<f8").data.cast("B"),
         task,
     ]
     for i, frame in enumerate(obs.frames):
@@ -279,7 +279,7 @@ def encode_observation(obs: Observation, *, jpeg_quality: int | None = None) -> 
             raise ProtocolError(f"frame {i} of {h}x{w} px is empty or too large")
         data: bytes | memoryview
         if jpeg_quality is None:
-            data = memoryview(np.ascontiguousarray(img)).cast("B")
+            data = np.ascontiguousarray(img).data.cast("B")
             encoding = FrameEncoding.RAW
         else:
             data = _jpeg_encode(img, jpeg_quality)

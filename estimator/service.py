@@ -36,7 +36,7 @@ from estimator.protocol import (
     encode_wrench,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, session_config
+from estimator.zenoh_session import PRIORITY, direct_callback, session_config
 
 #: Most queued, not yet handled messages; beyond it observations are refused as overload.
 MAX_BACKLOG = 256
@@ -112,8 +112,8 @@ class EstimatorService:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         self._subscribers = [
-            session.declare_subscriber(self.keys.obs, self._on_obs),
-            session.declare_subscriber(self.keys.control, self._on_control),
+            session.declare_subscriber(self.keys.obs, direct_callback(self._on_obs)),
+            session.declare_subscriber(self.keys.control, direct_callback(self._on_control)),
         ]
         # Declared last: once a client sees the token, everything above is in place.
         self._token = session.liveliness().declare_token(self.keys.alive)
@@ -136,6 +136,7 @@ class EstimatorService:
     def stop(self) -> None:
         """Ask `serve` to return (thread- and signal-safe)."""
         self._stop.set()
+        self._queue.put(("stop", b"", 0.0))  # wakes the worker; SimpleQueue.put is reentrant
 
     def serve(self) -> None:
         """Handle messages until `stop()`, a SHUTDOWN command, or the parent process is gone.
@@ -154,7 +155,8 @@ class EstimatorService:
                     break
         finally:
             self._stop.set()
-            worker.join(timeout=1.0)  # a hung estimator is abandoned (daemon thread)
+            self.stop()
+            worker.join(timeout=0.5)  # a hung estimator is abandoned (daemon thread)
             self.close()
 
     def __enter__(self) -> EstimatorService:
@@ -182,7 +184,7 @@ class EstimatorService:
         payload = sample.payload.to_bytes()
         try:
             if decode_control(payload).command == ControlCommand.SHUTDOWN:
-                self._stop.set()  # at once, not behind queued work: shutdown must work when hung
+                self.stop()  # at once, not behind queued work: shutdown must work when hung
                 return
         except ProtocolError:
             pass  # refused, with its reason, by the worker in arrival order
@@ -194,10 +196,9 @@ class EstimatorService:
 
     def _work(self) -> None:
         while not self._stop.is_set():
-            try:
-                channel, payload, received_wall_s = self._queue.get(timeout=_POLL_S)
-            except queue.Empty:
-                continue
+            channel, payload, received_wall_s = self._queue.get()
+            if channel == "stop":
+                break
             with self._lock:
                 self._backlog -= 1
             if channel == "obs":

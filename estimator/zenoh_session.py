@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import re
 import socket
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import zenoh
 
@@ -47,12 +48,17 @@ def is_loopback(endpoint: str) -> bool:
     return m is not None and m["host"] in _LOOPBACK_HOSTS
 
 
-def session_config(*, listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
-    """A peer-mode config that listens exactly on `listen` (none by default) and dials `connect`.
+def session_config(
+    *, listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str | None = None
+) -> zenoh.Config:
+    """A config that listens exactly on `listen` (nothing by default) and dials `connect`.
 
+    A session that listens is a zenoh peer (the service others dial); one that only dials is a
+    zenoh client, which works against such a peer and against a router alike (zenoh routers
+    forward between their clients; between peers that cannot reach each other they do not).
     Multicast and gossip scouting are off, so a session finds only the endpoints it is given:
-    two runs on one host never meet unless one connects to the other. Connecting retries every
-    20-200 ms in the background (a router may come up later); zenoh's default would wait 1 s.
+    two runs on one host never meet unless one connects to the other. A peer's dialing
+    retries every 20-200 ms; a client fails at once if nothing answers.
     """
     for ep in (*listen, *connect):
         if _TCP_ENDPOINT.match(ep) is None:
@@ -60,7 +66,9 @@ def session_config(*, listen: Sequence[str] = (), connect: Sequence[str] = ()) -
                 f"endpoint {ep!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
             )
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    if mode is None:
+        mode = "peer" if listen else "client"
+    conf.insert_json5("mode", json.dumps(mode))
     # An empty list matters: zenoh's peer default is to listen on tcp/[::]:0, every interface.
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -70,3 +78,13 @@ def session_config(*, listen: Sequence[str] = (), connect: Sequence[str] = ()) -
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     return conf
+
+
+def direct_callback(fn: Callable[[Any], Any]) -> zenoh.handlers.Callback[Any]:
+    """A zenoh callback run on zenoh's own network thread, for tiny callbacks (queue a payload).
+
+    zenoh-python's default (`indirect=True`) runs each subscriber's callback on a Python thread
+    of its own: one more thread hop per message, and those threads are not daemons, so an
+    interpreter whose sessions are still open blocks at exit before `atexit` handlers run.
+    """
+    return zenoh.handlers.Callback(fn, indirect=False)

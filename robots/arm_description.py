@@ -15,7 +15,7 @@ class ArmSpec:
     name: str
     flange_link: str  # link the instrument is mounted on
     removed_links: tuple[str, ...]  # gripper links replaced by the instrument
-    q_home_rad: tuple[float, ...]  # tool tip at (0.5, 0, 0.13) m pointing down [rad]
+    q_home_rad: tuple[float, ...]  # tool tip at (0.5, 0, 0.12) m pointing down [rad]
     effort_limit_Nm: tuple[float, ...]  # joint torque limits [N m]
 
 
@@ -24,14 +24,14 @@ ARMS: dict[str, ArmSpec] = {
         name="panda",
         flange_link="panda_link8",
         removed_links=("panda_hand", "panda_leftfinger", "panda_rightfinger", "panda_hand_tcp"),
-        q_home_rad=(0.0493, -0.1494, -0.0475, -2.2122, -0.008, 2.063, 0.0062),
+        q_home_rad=(0.0493, -0.1404, -0.0477, -2.229, -0.0077, 2.0887, 0.0059),
         effort_limit_Nm=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0),
     ),
     "ur5": ArmSpec(
         name="ur5",
         flange_link="tool0",
         removed_links=(),
-        q_home_rad=(-0.2201, -1.568, 1.5422, -1.5449, -1.5708, -1.7909),
+        q_home_rad=(-0.2201, -1.5683, 1.568, -1.5704, -1.5708, -1.7909),
         effort_limit_Nm=(150.0, 150.0, 150.0, 28.0, 28.0, 28.0),
     ),
 }

@@ -129,7 +129,10 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
         value = _convert(source, key, hints[name], data[name])
         _check_bounds(source, key, value, f.metadata)
         kwargs[name] = value
-    obj = cls(**kwargs)
+    try:
+        obj = cls(**kwargs)
+    except (TypeError, ValueError) as e:  # checks in __post_init__ or missing required keys
+        raise ConfigError(source, prefix or cls.__name__, str(e)) from None
     for name, f in fields.items():  # defaults are checked too: they must obey the same bounds
         if name not in data:
             key = f"{prefix}.{name}" if prefix else name

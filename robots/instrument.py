@@ -44,7 +44,7 @@ def _box_inertia(mass: float, half: np.ndarray) -> np.ndarray:
 def combine(parts: list[RigidInertia]) -> RigidInertia:
     """Parallel-axis sum of rigid parts given in the same frame."""
     m = sum(p.mass_kg for p in parts)
-    com = sum(p.mass_kg * p.com_m for p in parts) / m
+    com = np.sum([p.mass_kg * p.com_m for p in parts], axis=0) / m
     inertia = np.zeros((3, 3))
     for p in parts:
         r = p.com_m - com

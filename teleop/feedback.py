@@ -33,6 +33,7 @@ stability metric, computed by `teleop.passivity.PassivityObserver`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -64,7 +65,8 @@ class FeedbackConfig:
         if self.rate_limit_N_per_s < needed:
             raise ValueError(
                 f"rate_limit_N_per_s must be >= saturation_N * pi / (2 fade_time_s) = "
-                f"{needed:.4g} N/s so the fade to zero ends within fade_time_s")
+                f"{needed:.4g} N/s so the fade to zero ends within fade_time_s"
+            )
 
 
 class _NoFilter:
@@ -147,6 +149,10 @@ class FeedbackStats:
         """All refused estimates."""
         return self.rejected_nonfinite + self.rejected_stale + self.rejected_malformed
 
+    def to_dict(self) -> dict[str, int]:
+        """Plain dict of the counters, with the total `rejected`."""
+        return {**dataclasses.asdict(self), "rejected": self.rejected}
+
 
 class ForceFeedback:
     """Turns wrench estimates into the force displayed on the master.
@@ -190,7 +196,6 @@ class ForceFeedback:
         self._pc.reset()
         self._from = np.zeros(3)  # held force before the last estimate (for the ramp)
         self._held = np.zeros(3)  # last valid force, sensor frame
-        self._held_torque = np.zeros(3)
         self._held_stamp_s = -math.inf
         self._accepted_at_s = -math.inf
         self._rate_limited = np.zeros(3)
@@ -235,8 +240,13 @@ class ForceFeedback:
             stamp_s: Simulated time of the observation it answers [s].
             t_s: Simulated time now [s].
         """
-        w = np.asarray(wrench_sensor, dtype=float) if wrench_sensor is not None else None
-        if w is None or w.shape != (6,) or not math.isfinite(stamp_s) or stamp_s > t_s + 1e-9:
+        try:
+            w = np.asarray(wrench_sensor, dtype=float)
+            stamp_s = float(stamp_s)
+        except (TypeError, ValueError):
+            w = np.zeros(0)
+            stamp_s = math.nan
+        if w.shape != (6,) or not math.isfinite(stamp_s) or stamp_s > t_s + 1e-9:
             self._n["rejected_malformed"] += 1
             return False
         if not np.all(np.isfinite(w)):
@@ -247,7 +257,6 @@ class ForceFeedback:
             return False
         self._from = self._held_now(t_s).copy()
         self._held = w[:3].copy()
-        self._held_torque = w[3:].copy()
         self._held_stamp_s = stamp_s
         self._accepted_at_s = t_s
         self._n["accepted"] += 1
@@ -262,7 +271,8 @@ class ForceFeedback:
             t_s: Simulated time now [s].
             R_master_sensor: Rotation from the sensor frame to the master frame this tick,
                 (3, 3) (R_master_slave · R_slave_sensor).
-            v_master_m_per_s: Master velocity [m/s], (3,) (for the passivity controller).
+            v_master_m_per_s: Master velocity now [m/s], (3,) (`MasterDevice.velocity_m_per_s`),
+                for the passivity controller's prediction of this tick's energy.
         """
         c = self.config
         self._n["ticks"] += 1
@@ -304,3 +314,15 @@ class ForceFeedback:
             estimate_age_s=t_s - self._held_stamp_s if self._n["accepted"] else math.nan,
             passivity=action,
         )
+
+    def record_applied(
+        self, applied_force_N: FloatArray, port_velocity_m_per_s: FloatArray
+    ) -> None:
+        """Tell the passivity ledger what really acted over the tick that `step` prepared.
+
+        Call after the device step with `MasterDevice.applied_force_N` (damping and the device's
+        force limit included) and `MasterDevice.port_velocity_m_per_s`; without it the ledger
+        books `step`'s prediction (force about to be displayed times the velocity at the
+        tick's start), which misses what the device's mass and force limit do within the tick.
+        """
+        self._pc.record(-np.asarray(applied_force_N, dtype=float), port_velocity_m_per_s)

@@ -18,12 +18,12 @@ teleoperator, F_d = k_f F_e and v_s = k_p v_m, gives zero). With a mass integrat
 semi-implicit Euler, pass the mean velocity over the step (`MasterDevice.port_velocity_m_per_s`)
 so the sum equals the kinetic-energy change exactly rather than drifting by ΔT² terms.
 
-The controller watches the energy of the network it protects and, whenever that would go
-negative, adds a damping ``alpha`` at the master port (force ``-alpha v_m`` added to the
-displayed force), ``alpha = -E / (ΔT |v_m|²)`` bounded by ``alpha_max``. It is told the port
-force *without* its own damping and credits the energy its damping dissipates (the
-impedance-causality form of Hannaford & Ryu), so with unbounded alpha its ledger never goes
-below zero.
+The controller keeps a ledger of the energy into the network it protects and, whenever that
+would go negative, adds a damping ``alpha`` at the master port (force ``-alpha v_m`` added to
+the displayed force), ``alpha = -E / (ΔT |v_m|²)`` bounded by ``alpha_max``. It is told the
+port force *without* its own damping and credits the energy its damping dissipates (the
+impedance-causality form of Hannaford & Ryu); `PassivityController.record` then books what
+really flowed over the tick.
 """
 
 from __future__ import annotations
@@ -119,13 +119,20 @@ class PassivityAction:
 
     force_N: FloatArray  # [N] damping force -alpha v_m to add to the displayed force, (3,)
     damping_N_s_per_m: float  # [N s/m] alpha (0 when inactive)
-    energy_J: float  # [J] the controller's ledger after this tick, dissipation credited
-    observed_energy_J: float  # [J] the ledger before this tick's damping
+    energy_J: float  # [J] the controller's ledger with this tick's predicted energy and damping
+    predicted_energy_J: float  # [J] the ledger with this tick's predicted energy, no damping
     active: bool  # alpha > 0 this tick
 
 
 class PassivityController:
-    """Variable damping at the master port that keeps the observed energy non-negative.
+    """Variable damping at the master port that keeps the energy ledger non-negative.
+
+    Each tick `step` predicts this tick's port energy from the force about to be applied and
+    the current velocity, and picks alpha so that ledger + prediction + alpha |v|² ΔT >= 0
+    (Hannaford & Ryu's impedance-causality form: the damping's dissipation is credited). If
+    the caller then calls `record` with the force really applied (damping and any device
+    clipping included) and the mean velocity over the tick, that exact energy replaces the
+    prediction, so the ledger is the true port energy and not a forecast.
 
     Args:
         config: alpha_max and switches.
@@ -137,27 +144,39 @@ class PassivityController:
     def __init__(
         self, config: PassivityConfig | None, force_scale: float, position_scale: float, dt_s: float
     ) -> None:
+        if force_scale <= 0.0 or position_scale <= 0.0 or dt_s <= 0.0:
+            raise ValueError("force_scale, position_scale and dt_s must be positive")
         self.config = config or PassivityConfig()
-        self._observer = PassivityObserver(force_scale, position_scale, dt_s)
+        self.env_weight = force_scale / position_scale  # k_f / k_p
         self.dt_s = dt_s
         self.reset()
 
     def reset(self) -> None:
         """Empty ledger, no activity."""
-        self._observer.reset()
-        self.dissipated_J = 0.0  # energy the damping took out so far [J]
+        self._ledger_J = 0.0
+        self._pending_J = 0.0  # energy booked by the last step, until `record` replaces it
+        self.min_energy_J = 0.0
+        self.dissipated_J = 0.0  # energy the damping was set to take out so far [J]
         self.active_ticks = 0
         self.ticks = 0
 
     @property
     def energy_J(self) -> float:
-        """Ledger: port energy plus the energy the damping dissipated [J]."""
-        return self._observer.energy_J + self.dissipated_J
+        """The ledger: energy into the protected network so far, damping included [J]."""
+        return self._ledger_J
 
     @property
     def active_fraction(self) -> float:
         """Share of ticks with damping on."""
         return self.active_ticks / self.ticks if self.ticks else 0.0
+
+    def _power_W(
+        self, f_port: FloatArray, v: FloatArray, f_env: FloatArray | None, v_tool: FloatArray | None
+    ) -> float:
+        p = port_power_W(f_port, v)
+        if f_env is not None and v_tool is not None:
+            p += self.env_weight * port_power_W(f_env, v_tool)
+        return p
 
     def step(
         self,
@@ -166,26 +185,52 @@ class PassivityController:
         f_env_N: FloatArray | None = None,
         v_tool_m_per_s: FloatArray | None = None,
     ) -> PassivityAction:
-        """Observe one tick and choose alpha.
+        """Choose alpha for the coming tick.
 
         Args:
-            f_port_N: Force pushing into the protected network at the master port, without this
-                controller's damping [N], (3,): F_h for the DESIGN.md two-port, or minus the
-                feedback force for the one-port behind the device (see `teleop.feedback`).
-            v_master_m_per_s: v_m [m/s], (3,).
+            f_port_N: Force pushing into the protected network at the master port this tick,
+                without this controller's damping [N], (3,): F_h for the DESIGN.md two-port, or
+                minus the feedback force for the one-port behind the device (`teleop.feedback`).
+            v_master_m_per_s: v_m now [m/s], (3,).
             f_env_N: F_e [N], (3,), or None for a one-port.
             v_tool_m_per_s: v_s [m/s], (3,), or None.
         """
         v = np.asarray(v_master_m_per_s, dtype=float)
-        self._observer.update(f_port_N, v, f_env_N, v_tool_m_per_s)
-        observed = self.energy_J
+        predicted = self._ledger_J + self._power_W(f_port_N, v, f_env_N, v_tool_m_per_s) * self.dt_s
         self.ticks += 1
         v2 = float(np.dot(v, v))
         c = self.config
         alpha = 0.0
-        if c.enabled and observed < 0.0 and v2 > c.min_velocity_m_per_s**2:
-            alpha = min(-observed / (self.dt_s * v2), c.max_damping_N_s_per_m)
+        if c.enabled and predicted < 0.0 and v2 > c.min_velocity_m_per_s**2:
+            alpha = min(-predicted / (self.dt_s * v2), c.max_damping_N_s_per_m)
+        dissipated = alpha * v2 * self.dt_s
         if alpha > 0.0:
             self.active_ticks += 1
-            self.dissipated_J += alpha * v2 * self.dt_s
-        return PassivityAction(-alpha * v, alpha, self.energy_J, observed, alpha > 0.0)
+            self.dissipated_J += dissipated
+        self._pending_J = predicted + dissipated - self._ledger_J
+        self._ledger_J = predicted + dissipated
+        self.min_energy_J = min(self.min_energy_J, self._ledger_J)
+        return PassivityAction(-alpha * v, alpha, self._ledger_J, predicted, alpha > 0.0)
+
+    def record(
+        self,
+        f_port_applied_N: FloatArray,
+        v_port_m_per_s: FloatArray,
+        f_env_N: FloatArray | None = None,
+        v_tool_m_per_s: FloatArray | None = None,
+    ) -> float:
+        """Replace the last step's prediction by the energy that really flowed; returns the ledger.
+
+        Args:
+            f_port_applied_N: Force that really pushed into the network at the master port over
+                the tick, this controller's damping included [N], (3,).
+            v_port_m_per_s: Mean master velocity over the tick [m/s], (3,)
+                (`MasterDevice.port_velocity_m_per_s`).
+            f_env_N: F_e over the tick [N], (3,), or None.
+            v_tool_m_per_s: v_s over the tick [m/s], (3,), or None.
+        """
+        actual = self._power_W(f_port_applied_N, v_port_m_per_s, f_env_N, v_tool_m_per_s)
+        self._ledger_J += actual * self.dt_s - self._pending_J
+        self._pending_J = 0.0
+        self.min_energy_J = min(self.min_energy_J, self._ledger_J)
+        return self._ledger_J

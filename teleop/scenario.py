@@ -103,9 +103,11 @@ class Scenario:
         if not self.cameras:
             raise ValueError("at least one camera is needed")
         if self.estimator.camera >= len(self.cameras):
-            raise ConfigError(self.source, "estimator.camera",
-                              f"camera index {self.estimator.camera} but only "
-                              f"{len(self.cameras)} camera(s)")
+            raise ConfigError(
+                self.source,
+                "estimator.camera",
+                f"camera index {self.estimator.camera} but only {len(self.cameras)} camera(s)",
+            )
         self.parsed_task()
 
     def parsed_task(self) -> Task:
@@ -113,9 +115,15 @@ class Scenario:
 
     def scene(self) -> SceneConfig:
         """The slave scene this scenario describes."""
-        return SceneConfig(timestep_s=self.timestep_s, arm=self.arm, instrument=self.instrument,
-                           tissue=self.tissue, cameras=self.cameras, lights=self.lights,
-                           sensor=self.sensor)
+        return SceneConfig(
+            timestep_s=self.timestep_s,
+            arm=self.arm,
+            instrument=self.instrument,
+            tissue=self.tissue,
+            cameras=self.cameras,
+            lights=self.lights,
+            sensor=self.sensor,
+        )
 
     def run_duration_s(self) -> float:
         return self.duration_s if self.duration_s > 0 else self.parsed_task().duration_s + 0.5
@@ -199,8 +207,9 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
     return scenario_from_dict(data, str(p), overrides)
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "<scenario>",
-                       overrides: list[str] | None = None) -> Scenario:
+def scenario_from_dict(
+    data: dict[str, Any], source: str = "<scenario>", overrides: list[str] | None = None
+) -> Scenario:
     """Validate a raw scenario table (see load_scenario)."""
     if "source" in data:
         raise ConfigError(source, "source", "unknown key")

@@ -18,8 +18,10 @@ def wrench(fx=0.0, fy=0.0, fz=0.0):
     return np.array([fx, fy, fz, 0.1, 0.2, 0.3])
 
 
-def run(fb, seconds, estimates, R=np.eye(3), v=np.zeros(3)):
+def run(fb, seconds, estimates, R=None):
     """Tick `fb`; `estimates(n, t)` returns a list of (wrench, stamp) to submit at tick n."""
+    R = np.eye(3) if R is None else R
+    v = np.zeros(3)
     out = []
     for n in range(int(round(seconds / DT))):
         t = n * DT
@@ -77,6 +79,7 @@ def test_stale_out_of_order_and_malformed_estimates_never_reach_master():
         if n == 145:
             items.append((wrench(fz=9.0), t + 0.5))  # from the future
             items.append((np.ones(3), t))  # malformed
+            items.append(([1.0, [2.0]], t))  # not even an array
         return items
 
     fb = ForceFeedback(cfg, 1.0, 1.0)
@@ -84,17 +87,26 @@ def test_stale_out_of_order_and_malformed_estimates_never_reach_master():
     ref = forces(run(ForceFeedback(cfg, 1.0, 1.0), 0.3, every_20(wrench(fz=1.0))))
     np.testing.assert_array_equal(f, ref)
     s = fb.stats
-    assert (s.rejected_stale, s.rejected_malformed, s.rejected) == (2, 2, 4)
+    assert (s.rejected_stale, s.rejected_malformed, s.rejected) == (2, 3, 5)
+    assert s.to_dict()["rejected"] == 5
 
 
 def test_fades_to_zero_on_silence_within_fade_time_at_bounded_rate():
     """After fade_after_s of silence the force reaches 0 within fade_time_s, rate bounded."""
-    cfg = FeedbackConfig(fade_after_s=0.1, fade_time_s=0.05, saturation_N=3.0,
-                         rate_limit_N_per_s=200.0, passivity=NO_PC)
+    cfg = FeedbackConfig(
+        fade_after_s=0.1,
+        fade_time_s=0.05,
+        saturation_N=3.0,
+        rate_limit_N_per_s=200.0,
+        passivity=NO_PC,
+    )
     fb = ForceFeedback(cfg, 1.0, 1.0)
     last_estimate_s = 0.5
-    outs = run(fb, 1.0, lambda n, t: [(wrench(fz=2.5), t)]
-               if n % 20 == 0 and t <= last_estimate_s + 1e-9 else [])
+    outs = run(
+        fb,
+        1.0,
+        lambda n, t: [(wrench(fz=2.5), t)] if n % 20 == 0 and t <= last_estimate_s + 1e-9 else [],
+    )
     f = forces(outs)
     t = np.arange(len(f)) * DT
     norm = np.linalg.norm(f, axis=1)
@@ -112,14 +124,15 @@ def test_fades_to_zero_on_silence_within_fade_time_at_bounded_rate():
 
 
 def test_saturation_and_rate_limit_hold():
-    """A huge jumping estimate is displayed at most at saturation_N, changing at most at the
-    rate limit."""
-    cfg = FeedbackConfig(filter="none", rate_limit_N_per_s=80.0, saturation_N=2.0,
-                         passivity=NO_PC)
+    """A huge, jumping estimate never exceeds saturation_N nor the rate limit on the display."""
+    cfg = FeedbackConfig(filter="none", rate_limit_N_per_s=80.0, saturation_N=2.0, passivity=NO_PC)
     fb = ForceFeedback(cfg, 1.0, 1.0)
     rng = np.random.default_rng(3)
-    outs = run(fb, 1.0, lambda n, t: [(np.r_[rng.normal(scale=50.0, size=3), 0, 0, 0], t)]
-               if n % 20 == 0 else [])
+    outs = run(
+        fb,
+        1.0,
+        lambda n, t: [(np.r_[rng.normal(scale=50.0, size=3), 0, 0, 0], t)] if n % 20 == 0 else [],
+    )
     f = forces(outs)
     assert np.max(np.linalg.norm(f, axis=1)) <= 2.0 + 1e-12
     assert np.max(np.linalg.norm(f, axis=1)) > 1.9
@@ -138,8 +151,9 @@ def test_large_estimate_does_not_wind_up_the_rate_limiter():
 
 def test_butterworth_is_minus_3_db_at_cutoff():
     """The 2nd-order Butterworth passes DC and attenuates a sine at the cutoff by 1/sqrt(2)."""
-    cfg = FeedbackConfig(cutoff_hz=20.0, rate_limit_N_per_s=1e6, saturation_N=100.0,
-                         passivity=NO_PC)
+    cfg = FeedbackConfig(
+        cutoff_hz=20.0, rate_limit_N_per_s=1e6, saturation_N=100.0, passivity=NO_PC
+    )
     fb = ForceFeedback(cfg, 1.0, 1.0)
     outs = run(fb, 1.0, lambda n, t: [(wrench(fz=math.sin(2 * math.pi * 20.0 * t)), t)])
     z = forces(outs)[500:, 2]
@@ -150,16 +164,18 @@ def test_hold_ramp_moves_linearly_to_new_estimate():
     """With hold_ramp_s the held force moves linearly to each new estimate over that time."""
     cfg = FeedbackConfig(hold_ramp_s=0.02, passivity=NO_PC)
     fb = ForceFeedback(cfg, 1.0, 1.0)
-    outs = run(fb, 0.1, lambda n, t: [(wrench(fz=1.0 if n < 60 else 2.0), t)]
-               if n % 20 == 0 else [])
+    outs = run(
+        fb, 0.1, lambda n, t: [(wrench(fz=1.0 if n < 60 else 2.0), t)] if n % 20 == 0 else []
+    )
     held = np.array([o.held_sensor_N[2] for o in outs])
     np.testing.assert_allclose(held[60:81], np.linspace(1.0, 2.0, 21), atol=1e-12)
 
 
 def test_config_loads_nested_passivity_table():
     """The feedback table reads its passivity sub-table and refuses a bad filter name."""
-    cfg = from_dict(FeedbackConfig, {"filter": "first_order",
-                                     "passivity": {"max_damping_N_s_per_m": 10.0}})
+    cfg = from_dict(
+        FeedbackConfig, {"filter": "first_order", "passivity": {"max_damping_N_s_per_m": 10.0}}
+    )
     assert cfg.passivity.max_damping_N_s_per_m == 10.0
     with pytest.raises(ValueError, match="filter"):
         from_dict(FeedbackConfig, {"filter": "kalman"}, "s.toml", "feedback")

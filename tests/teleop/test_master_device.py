@@ -18,8 +18,9 @@ def test_never_applies_more_than_force_limit():
         applied = dev.step(np.zeros(3), request, DT)
         assert np.linalg.norm(applied) <= 3.3 + 1e-12
         if np.linalg.norm(request) > 3.3:
-            np.testing.assert_allclose(applied / np.linalg.norm(applied),
-                                       request / np.linalg.norm(request))
+            np.testing.assert_allclose(
+                applied / np.linalg.norm(applied), request / np.linalg.norm(request)
+            )
     assert dev.force_limited_steps > 0
 
 
@@ -46,8 +47,9 @@ def test_point_mass_matches_analytic_motion():
 
 def test_damping_reaches_terminal_velocity():
     """With damping b a constant force F drives the handle to v = F / b."""
-    dev = MasterDevice(MasterDeviceConfig(damping_N_s_per_m=2.0,
-                                          workspace_max_m=(10.0, 10.0, 10.0)))
+    dev = MasterDevice(
+        MasterDeviceConfig(damping_N_s_per_m=2.0, workspace_max_m=(10.0, 10.0, 10.0))
+    )
     for _ in range(2000):
         dev.step(np.array([0.2, 0.0, 0.0]), np.zeros(3), DT)
     assert dev.velocity_m_per_s[0] == pytest.approx(0.1, rel=1e-3)

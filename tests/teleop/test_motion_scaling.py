@@ -11,15 +11,17 @@ RZ90 = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
 def test_maps_with_scale_rotation_and_offset():
     """x_s = k_p R x_m + offset, and forces come back as k_f R^T F."""
-    cfg = MotionScalingConfig(position_scale=0.5, force_scale=0.25, rotation_slave_master=RZ90,
-                              offset_m=(0.4, 0.0, 0.3))
+    cfg = MotionScalingConfig(
+        position_scale=0.5, force_scale=0.25, rotation_slave_master=RZ90, offset_m=(0.4, 0.0, 0.3)
+    )
     m = MotionScaling(cfg)
-    np.testing.assert_allclose(m.slave_target(np.array([0.02, 0.0, 0.01])),
-                               [0.4, 0.01, 0.305])
-    np.testing.assert_allclose(m.force_to_master(np.array([0.0, 4.0, 0.0])), [1.0, 0.0, 0.0],
-                               atol=1e-15)
-    np.testing.assert_allclose(m.slave_velocity(np.array([0.0, 0.1, 0.0])), [-0.05, 0.0, 0.0],
-                               atol=1e-15)
+    np.testing.assert_allclose(m.slave_target(np.array([0.02, 0.0, 0.01])), [0.4, 0.01, 0.305])
+    np.testing.assert_allclose(
+        m.force_to_master(np.array([0.0, 4.0, 0.0])), [1.0, 0.0, 0.0], atol=1e-15
+    )
+    np.testing.assert_allclose(
+        m.slave_velocity(np.array([0.0, 0.1, 0.0])), [-0.05, 0.0, 0.0], atol=1e-15
+    )
 
 
 def test_align_removes_the_initial_jump():
@@ -46,8 +48,11 @@ def test_clutch_freezes_and_reengages_without_jump():
 def test_config_refuses_non_rotation():
     """A rotation that is not orthonormal with det +1 is refused with the key's table named."""
     with pytest.raises(ConfigError, match="rotation_slave_master"):
-        from_dict(MotionScalingConfig,
-                  {"rotation_slave_master": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "s.toml",
-                  "scaling")
+        from_dict(
+            MotionScalingConfig,
+            {"rotation_slave_master": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]},
+            "s.toml",
+            "scaling",
+        )
     with pytest.raises(ConfigError, match="position_scale"):
         from_dict(MotionScalingConfig, {"position_scale": 0}, "s.toml", "scaling")

@@ -6,14 +6,19 @@ import pytest
 from teleop.smoothing import RuckigSmoother, SmoothingConfig, SmoothingError
 
 DT = 0.001
-CFG = SmoothingConfig(max_velocity_m_per_s=0.2, max_acceleration_m_per_s2=2.0,
-                      max_jerk_m_per_s3=80.0)
+CFG = SmoothingConfig(
+    max_velocity_m_per_s=0.2, max_acceleration_m_per_s2=2.0, max_jerk_m_per_s3=80.0
+)
 
 
 def _run(smoother, targets):
     refs = [smoother.update(t) for t in targets]
-    return (np.array([r.position for r in refs]), np.array([r.velocity for r in refs]),
-            np.array([r.acceleration for r in refs]), refs)
+    return (
+        np.array([r.position for r in refs]),
+        np.array([r.velocity for r in refs]),
+        np.array([r.acceleration for r in refs]),
+        refs,
+    )
 
 
 def test_reference_respects_limits_for_a_jumping_target():

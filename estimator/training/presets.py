@@ -1,0 +1,336 @@
+"""Training presets: the paper's hyper-parameters (tables 2 and 3) and reduced CPU budgets.
+
+A preset turns (case, loss, backbone) into a `TrainingPlan`: the model architecture and the
+hyper-parameters of both stages. Presets are a name registry (`PRESETS`):
+
+- ``paper``: tables 2 and 3 exactly (RMSProp; CNN lr 1e-5, batch 50, dropout 0.5, alpha 0.8,
+  eps 0.01, 100k iterations at 224 px; LSTM lr 0.0025, batch 512, T = 64, the iterations of
+  table 3 for the case and loss). Meant for a GPU host.
+- ``cpu``: a budget for 2 CPU cores and ~40 episodes of ~10 s at 50 fps. The compact CNN at
+  112 px trains in well under 40 min. VGG16 gets a *reduced* budget (96 px input instead of
+  224, 300 x 16 frames instead of 100k x 50, at most 8 training and 4 held-out episodes): its
+  plan, the saved model and every metrics file say "reduced".
+- ``quick``: seconds, for tests and CI; the numbers mean nothing.
+
+`TrainingPlan.fidelity` says how far a plan is from the paper: "paper" (the paper's networks
+and budget), "reduced" (the paper's networks, smaller budget or input), "compact" (the compact
+CNN, not the paper's VGG16).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from estimator.losses import CNN_STAGE, LOSS_A, LOSS_B
+from estimator.models.rcnn import BACKBONES, CASES, RCNNConfig
+from estimator.models.recurrent import PAPER_TABLE3
+
+#: LSTM-stage loss weights alpha by name (the paper's losses A and B).
+LOSSES: dict[str, float] = {"A": LOSS_A.alpha, "B": LOSS_B.alpha}
+
+#: Table 3, last row: LSTM iterations per case and loss [thousands].
+PAPER_LSTM_ITERATIONS_K: dict[str, float] = {
+    "I-A": 99.0, "II-A": 39.7, "III-A": 57.9, "I-B": 99.0, "II-B": 49.1, "III-B": 26.7,
+}  # fmt: skip
+#: Table 2: VGG16 fine-tuning iterations.
+PAPER_CNN_ITERATIONS = 100_000
+
+
+@dataclass(frozen=True)
+class CNNStageConfig:
+    """Stage 1: the CNN regresses the normalized wrench from single space-time frames."""
+
+    learning_rate: float  # RMSProp step size lambda (paper: 1e-5)
+    batch_frames: int  # frames per optimizer step and process, M (paper: 50)
+    clip_frames: int  # consecutive frames per clip; the GDL term differences within clips
+    iterations: int | None = None  # optimizer steps; exactly one of iterations and epochs
+    epochs: float | None = None  # passes over the training frames
+    loss_alpha: float = CNN_STAGE.alpha  # weight of L_RMSE (paper: 0.8)
+    loss_eps: float = CNN_STAGE.eps  # epsilon of rho(x) = ln(x^gamma + eps) (paper: 0.01)
+    rmsprop_decay: float = 0.9  # RMSProp moving-average decay (TensorFlow's default)
+    rmsprop_eps: float = 1e-8  # RMSProp denominator epsilon
+    grad_clip_norm: float | None = None  # clip the gradient's global norm; None: no clipping
+    eval_max_frames: int = 5000  # held-out frames scored after each epoch (evenly spread clips)
+    checkpoint_every: int = 1000  # optimizer steps between checkpoints (also every epoch end)
+
+    def __post_init__(self) -> None:
+        _check_budget(self, "cnn")
+        if self.batch_frames < 1 or self.clip_frames < 2 or self.batch_frames % self.clip_frames:
+            raise ValueError(
+                f"cnn: batch_frames ({self.batch_frames}) must be a multiple of clip_frames "
+                f"({self.clip_frames}), clip_frames >= 2 (the GDL needs consecutive frames)"
+            )
+
+    @property
+    def clips_per_batch(self) -> int:
+        """Clips of `clip_frames` consecutive frames in one batch."""
+        return self.batch_frames // self.clip_frames
+
+
+@dataclass(frozen=True)
+class LSTMStageConfig:
+    """Stage 2: the recurrent net regresses the wrench from sequences of T feature vectors."""
+
+    learning_rate: float  # RMSProp step size lambda (paper: 0.0025)
+    batch_windows: int  # windows of T steps per optimizer step and process (paper: 512)
+    loss_alpha: float  # 0.75: loss A, 1.0: loss B
+    window_stride: int = 1  # steps between the starts of training windows
+    iterations: int | None = None  # optimizer steps; exactly one of iterations and epochs
+    epochs: float | None = None  # passes over the training windows
+    rmsprop_decay: float = 0.9
+    rmsprop_eps: float = 1e-8
+    grad_clip_norm: float | None = None
+    checkpoint_every: int = 1000
+
+    def __post_init__(self) -> None:
+        _check_budget(self, "lstm")
+        if self.batch_windows < 1 or self.window_stride < 1:
+            raise ValueError("lstm: batch_windows and window_stride must be >= 1")
+
+
+def _check_budget(cfg: CNNStageConfig | LSTMStageConfig, stage: str) -> None:
+    if (cfg.iterations is None) == (cfg.epochs is None):
+        raise ValueError(f"{stage}: set exactly one of iterations and epochs")
+    if cfg.iterations is not None and cfg.iterations < 1:
+        raise ValueError(f"{stage}: iterations must be >= 1, got {cfg.iterations}")
+    if cfg.epochs is not None and not cfg.epochs > 0:
+        raise ValueError(f"{stage}: epochs must be > 0, got {cfg.epochs}")
+    if not cfg.learning_rate > 0:
+        raise ValueError(f"{stage}: learning_rate must be > 0, got {cfg.learning_rate}")
+    if cfg.checkpoint_every < 1:
+        raise ValueError(f"{stage}: checkpoint_every must be >= 1")
+
+
+def total_iterations(cfg: CNNStageConfig | LSTMStageConfig, iterations_per_epoch: int) -> int:
+    """Optimizer steps of a stage whose epoch has `iterations_per_epoch` steps."""
+    if cfg.iterations is not None:
+        return cfg.iterations
+    assert cfg.epochs is not None
+    return max(1, math.ceil(cfg.epochs * iterations_per_epoch))
+
+
+@dataclass(frozen=True)
+class TrainingPlan:
+    """Everything a preset decides: the architecture and both stages' hyper-parameters.
+
+    Attributes:
+        preset: Name in `PRESETS`.
+        case: "I", "II" or "III".
+        loss: "A" or "B" (LSTM stage).
+        backbone: "vgg16" or "compact" (unused in case I).
+        model: The RCNN architecture (normalization is filled in after fitting).
+        cnn: Stage 1, None in case I (no video).
+        lstm: Stage 2.
+        fidelity: "paper", "reduced" or "compact" (see the module docstring).
+        max_train_episodes: Use at most this many training episodes (None: all).
+        max_heldout_episodes: Use at most this many held-out episodes (None: all).
+    """
+
+    preset: str
+    case: str
+    loss: str
+    backbone: str
+    model: RCNNConfig
+    cnn: CNNStageConfig | None
+    lstm: LSTMStageConfig
+    fidelity: str
+    max_train_episodes: int | None = None
+    max_heldout_episodes: int | None = None
+
+    @property
+    def label(self) -> str:
+        """One line saying what was trained and how it differs from the paper."""
+        m, c, lstm = self.model, self.cnn, self.lstm
+        run = f"case {self.case}-{self.loss}, preset {self.preset}"
+        budget = "" if lstm.iterations is None else f", LSTM {lstm.iterations} it"
+        if c is None:
+            return f"LSTM-CIFG on tool data ({run}{budget})"
+        cnn_budget = (
+            f"{c.iterations} x {c.batch_frames} frames"
+            if c.iterations is not None
+            else f"{c.epochs:g} epochs x {c.batch_frames} frames"
+        )
+        if self.fidelity == "paper":
+            return f"VGG16 {m.input_size_px} px as the paper ({run}; CNN {cnn_budget}{budget})"
+        if self.fidelity == "reduced":
+            limits = (
+                ""
+                if self.max_train_episodes is None
+                else (f", <= {self.max_train_episodes} training episodes")
+            )
+            return (
+                f"REDUCED VGG16 ({run}): {m.input_size_px} px input (paper 224), CNN "
+                f"{cnn_budget} (paper {PAPER_CNN_ITERATIONS} x 50){limits}"
+            )
+        return f"compact CNN {m.input_size_px} px, not the paper's VGG16 ({run}; CNN {cnn_budget})"
+
+    def with_budget(
+        self,
+        cnn_epochs: float | None = None,
+        cnn_iterations: int | None = None,
+        lstm_epochs: float | None = None,
+        lstm_iterations: int | None = None,
+    ) -> TrainingPlan:
+        """This plan with stage budgets replaced where given (epochs or iterations)."""
+        cnn, lstm = self.cnn, self.lstm
+        if cnn is not None and (cnn_epochs is not None or cnn_iterations is not None):
+            cnn = dataclasses.replace(cnn, epochs=cnn_epochs, iterations=cnn_iterations)
+        if lstm_epochs is not None or lstm_iterations is not None:
+            lstm = dataclasses.replace(lstm, epochs=lstm_epochs, iterations=lstm_iterations)
+        return dataclasses.replace(self, cnn=cnn, lstm=lstm)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (stored with the run and the model), with the label."""
+        out = dataclasses.asdict(self)
+        out["model"] = self.model.to_dict()
+        out["label"] = self.label
+        return out
+
+
+def _paper_lstm(case: str, loss: str) -> LSTMStageConfig:
+    return LSTMStageConfig(
+        learning_rate=0.0025,
+        batch_windows=512,
+        loss_alpha=LOSSES[loss],
+        window_stride=1,
+        iterations=round(PAPER_LSTM_ITERATIONS_K[f"{case}-{loss}"] * 1000),
+    )
+
+
+def _paper(case: str, loss: str, backbone: str) -> TrainingPlan:
+    model = RCNNConfig.paper(case, backbone)
+    cnn = None
+    if model.uses_video:
+        cnn = CNNStageConfig(
+            learning_rate=1e-5,
+            batch_frames=50,
+            clip_frames=50,
+            iterations=PAPER_CNN_ITERATIONS,
+            eval_max_frames=10_000,
+        )
+    fidelity = "compact" if model.uses_video and backbone == "compact" else "paper"
+    return TrainingPlan(
+        "paper", case, loss, backbone, model, cnn, _paper_lstm(case, loss), fidelity
+    )
+
+
+def _recurrent_table3(case: str) -> dict[str, Any]:
+    rec = PAPER_TABLE3[case]
+    return {"hidden": rec.hidden, "layers": rec.layers, "dropout": rec.dropout}
+
+
+def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
+    uses_video = CASES[case][0]
+    if uses_video and backbone == "vgg16":
+        # A reduced VGG16: the paper's network at 96 px, a few hundred steps on few episodes.
+        model = dataclasses.replace(RCNNConfig.paper(case, "vgg16"), input_size_px=96)
+        cnn = CNNStageConfig(
+            learning_rate=1e-5,
+            batch_frames=16,
+            clip_frames=8,
+            iterations=300,
+            eval_max_frames=200,
+            checkpoint_every=50,
+        )
+        lstm = LSTMStageConfig(
+            learning_rate=1e-3,
+            batch_windows=32,
+            loss_alpha=LOSSES[loss],
+            window_stride=8,
+            epochs=30,
+            grad_clip_norm=5.0,
+            checkpoint_every=100,
+        )
+        return TrainingPlan("cpu", case, loss, backbone, model, cnn, lstm, "reduced", 8, 4)
+    rec = _recurrent_table3(case)
+    model = RCNNConfig(backbone="compact", case=case, input_size_px=112, feature_dim=256, **rec)
+    cnn = None
+    if uses_video:
+        cnn = CNNStageConfig(
+            learning_rate=1e-3,
+            batch_frames=32,
+            clip_frames=8,
+            epochs=30,
+            eval_max_frames=2000,
+            checkpoint_every=200,
+        )
+    lstm = LSTMStageConfig(
+        learning_rate=1e-3,
+        batch_windows=64,
+        loss_alpha=LOSSES[loss],
+        window_stride=8,
+        epochs=60,
+        grad_clip_norm=5.0,
+        checkpoint_every=200,
+    )
+    fidelity = "compact" if uses_video else "reduced"
+    return TrainingPlan("cpu", case, loss, backbone, model, cnn, lstm, fidelity)
+
+
+def _quick(case: str, loss: str, backbone: str) -> TrainingPlan:
+    uses_video = CASES[case][0]
+    vgg = uses_video and backbone == "vgg16"
+    rec = _recurrent_table3(case)
+    rec["hidden"] = 16
+    if vgg:
+        model = dataclasses.replace(
+            RCNNConfig.paper(case, "vgg16"), input_size_px=32, time_steps=32, **rec
+        )
+    else:
+        model = RCNNConfig(
+            backbone="compact", case=case, input_size_px=32, feature_dim=32, time_steps=32, **rec
+        )
+    cnn = None
+    if uses_video:
+        cnn = CNNStageConfig(
+            learning_rate=1e-3,
+            batch_frames=4 if vgg else 32,
+            clip_frames=4 if vgg else 8,
+            iterations=2 if vgg else None,
+            epochs=None if vgg else 2,
+            eval_max_frames=64,
+            checkpoint_every=10,
+        )
+    lstm = LSTMStageConfig(
+        learning_rate=3e-3,
+        batch_windows=16,
+        loss_alpha=LOSSES[loss],
+        window_stride=8,
+        epochs=2,
+        grad_clip_norm=5.0,
+        checkpoint_every=10,
+    )
+    fidelity = "reduced" if vgg or not uses_video else "compact"
+    limits = (2, 1) if vgg else (None, None)
+    return TrainingPlan("quick", case, loss, backbone, model, cnn, lstm, fidelity, *limits)
+
+
+#: Preset name -> (case, loss, backbone) -> plan.
+PRESETS: dict[str, Callable[[str, str, str], TrainingPlan]] = {
+    "paper": _paper,
+    "cpu": _cpu,
+    "quick": _quick,
+}
+
+
+def resolve_plan(
+    preset: str, case: str, loss: str = "A", backbone: str = "compact"
+) -> TrainingPlan:
+    """The plan of `preset` for a case, loss and backbone.
+
+    Raises:
+        ValueError: An unknown preset, case, loss or backbone (the message lists the choices).
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown {preset!r}; choose from {sorted(PRESETS)}")
+    if case not in CASES:
+        raise ValueError(f"case: unknown {case!r}; choose from {sorted(CASES)}")
+    if loss not in LOSSES:
+        raise ValueError(f"loss: unknown {loss!r}; choose from {sorted(LOSSES)}")
+    if backbone not in BACKBONES:
+        raise ValueError(f"backbone: unknown {backbone!r}; choose from {sorted(BACKBONES)}")
+    return PRESETS[preset](case, loss, backbone)

@@ -1,0 +1,121 @@
+"""Stage 2: train the recurrent net on sequences of T feature vectors Phi_t.
+
+Phi_t per case (section 5.1): I phi_tool, II phi_video, III [phi_video, phi_tool], where
+phi_video are the stage-1 CNN's tanh features (extracted once, `features.cached_features`) and
+phi_tool the normalized X_tool. Training windows are T consecutive steps of one episode, started
+from a zero state, scored at every step with `losses.lstm_stage_loss` (loss A: alpha 0.75,
+B: alpha 1). Held-out metrics run the net over each whole held-out episode, its state carried
+from the first step to the last, as the streaming estimator does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+
+from estimator.dataset import SequenceDataset
+from estimator.losses import lstm_stage_loss
+from estimator.signal_metrics import summary
+from estimator.training.presets import LSTMStageConfig
+
+
+class FeatureEpisode(NamedTuple):
+    """One episode's stage-2 data.
+
+    Attributes:
+        video: phi_video, (N, D) float32, or None when the case uses no video.
+        tool: phi_tool = normalized X_tool, (N, 8) float32, or None when the case uses no tool.
+        wrench: Normalized wrench, (N, 6) float32.
+    """
+
+    video: npt.NDArray[Any] | None
+    tool: npt.NDArray[np.float32] | None
+    wrench: npt.NDArray[np.float32]
+
+
+class LSTMBatch(NamedTuple):
+    """Windows: phi (B, T, D), wrench (B, T, 6)."""
+
+    phi: Tensor
+    wrench: Tensor
+
+
+def _arrays(e: FeatureEpisode) -> dict[str, npt.NDArray[Any]]:
+    out: dict[str, npt.NDArray[Any]] = {"wrench": e.wrench}
+    if e.video is not None:
+        out["video"] = e.video
+    if e.tool is not None:
+        out["tool"] = e.tool
+    return out
+
+
+def _phi(arrays: dict[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
+    """[phi_video, phi_tool] along the last axis, in `RCNN.encode`'s order."""
+    parts = [np.asarray(arrays[k], np.float32) for k in ("video", "tool") if k in arrays]
+    return np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+
+
+class LSTMStage:
+    """Data, loss and held-out metrics of stage 2 (run by `trainer.run_stage`).
+
+    Args:
+        train: Training episodes.
+        heldout: Held-out episodes.
+        config: Stage hyper-parameters.
+        time_steps: Window length T.
+        device: Where batches go.
+    """
+
+    name = "lstm"
+    unit = "windows"
+
+    def __init__(
+        self,
+        train: Sequence[FeatureEpisode],
+        heldout: Sequence[FeatureEpisode],
+        config: LSTMStageConfig,
+        time_steps: int,
+        device: torch.device,
+    ) -> None:
+        self.config = config
+        self.device = device
+        self.windows = SequenceDataset.from_arrays(
+            [_arrays(e) for e in train], window=time_steps, stride=1
+        )
+        self.window_stride = config.window_stride
+        self.windows_per_batch = config.batch_windows
+        self.items_per_window = 1
+        self._heldout = [_arrays(e) for e in heldout]
+
+    def collate(self, indices: Sequence[int]) -> LSTMBatch:
+        """The batch of training windows `indices`."""
+        items = [self.windows[int(i)] for i in indices]
+        phi = np.stack([_phi(it) for it in items])  # (B, T, D)
+        wrench = np.stack([it["wrench"] for it in items]).astype(np.float32)  # (B, T, 6)
+        return LSTMBatch(
+            torch.from_numpy(phi).to(self.device), torch.from_numpy(wrench).to(self.device)
+        )
+
+    def loss(self, model: nn.Module, batch: LSTMBatch) -> Tensor:
+        """lstm_stage_loss over every step of every window."""
+        return lstm_stage_loss(model(batch.phi), batch.wrench, self.config.loss_alpha)
+
+    @torch.no_grad()
+    def evaluate(self, model: nn.Module) -> dict[str, Any]:
+        """Normalized-scale metrics over whole held-out episodes, state carried throughout."""
+        if not self._heldout:
+            return {}
+        was_training = model.training
+        model.eval()
+        preds, targets = [], []
+        for arrays in self._heldout:
+            phi = torch.from_numpy(_phi(arrays)).to(self.device)[None]  # (1, N, D)
+            preds.append(model(phi)[0].cpu().numpy())  # (N, 6)
+            targets.append(np.asarray(arrays["wrench"], np.float32))
+        model.train(was_training)
+        return summary(np.concatenate(targets), np.concatenate(preds))

@@ -1,0 +1,810 @@
+"""Two-stage RCNN training (paper §4-5), resumable, seeded, data-parallel under torchrun.
+
+`train(options)`:
+
+1. Lists the episodes, splits them by episode (never by frame) into training and held-out
+   sets, fits the `Normalizer` on the training episodes only.
+2. Stage 1 (cases II, III): caches the offline space-time frames of every episode, then trains
+   the CNN (`stage1_cnn.CNNStage`).
+3. Extracts phi_video once per episode (`features.cached_features`).
+4. Stage 2: trains the recurrent net on windows of T steps (`stage2_lstm.LSTMStage`).
+5. Saves the RCNN (safetensors + JSON: architecture, normalization, preprocessing, camera,
+   plan, history) at `options.out`.
+
+Run directory ``<out>.run/``: ``plan.json`` (resolved plan, split, normalizer), per stage a
+model checkpoint and an optimizer state (``cnn.*``, ``cnn_state.*``, ``lstm.*``,
+``lstm_state.*``), ``history.json``, ``ranks/rank<r>.json`` and, unless `cache_dir` is given,
+``cache/``.
+
+Determinism and resuming. The data order of epoch e of a stage is drawn from
+``(seed, stage, e)``, and before every optimizer step torch's generator (dropout) is reseeded
+from ``(seed, stage, step, rank)``. A checkpoint therefore needs only the weights, the
+optimizer state and the step counter: ``resume=True`` continues from the last checkpoint and
+ends with the same weights as an uninterrupted run.
+
+Data parallel. Under ``torchrun`` (WORLD_SIZE > 1) every process trains a
+DistributedDataParallel replica (gloo on the CPU, nccl on CUDA) on its share of each epoch's
+batches: batch sizes are per process, the effective batch is WORLD_SIZE times larger, and an
+epoch takes 1/WORLD_SIZE of the steps. Rank 0 scores the held-out set and writes the files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from estimator.checkpoint import (
+    CheckpointFiles,
+    checkpoint_files,
+    load_model,
+    load_training_state,
+    read_model_header,
+    save_model,
+    save_training_state,
+)
+from estimator.dataset import (
+    Episode,
+    SequenceDataset,
+    list_episodes,
+    read_episode,
+    split_by_episode,
+)
+from estimator.estimators.rcnn import CASE_ESTIMATORS, SignalScaling
+from estimator.exceptions import ModelFileError
+from estimator.models.rcnn import RCNN
+from estimator.models.vgg16 import VGG16Regressor, load_torchvision_weights
+from estimator.normalization import Normalizer
+from estimator.preprocessing import PAPER_K, PreprocessConfig
+from estimator.training.features import MODES, Mode, cached_features, cached_frames, state_digest
+from estimator.training.presets import (
+    CNNStageConfig,
+    LSTMStageConfig,
+    TrainingPlan,
+    resolve_plan,
+    total_iterations,
+)
+from estimator.training.stage1_cnn import CNNStage, FrameEpisode
+from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+
+#: The paper's space-time spacing is 15 frames at this rate; other rates keep its 0.3 s.
+PAPER_FPS = 50.0
+_STAGE_INDEX = {"cnn": 1, "lstm": 2}
+_DIST_TIMEOUT = timedelta(hours=4)  # caching a paper-size dataset keeps ranks waiting
+
+
+# --------------------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """This process's place in a (possibly single-process) training run.
+
+    Attributes:
+        rank: Global rank (0 alone).
+        world_size: Number of processes.
+        local_rank: Rank on this host (picks the CUDA device).
+        device: Where this process trains.
+    """
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        """Whether this process logs and writes files (rank 0)."""
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        """Whether a process group is in use."""
+        return self.world_size > 1
+
+    def barrier(self) -> None:
+        """Wait for every process (no-op alone)."""
+        if self.distributed:
+            dist.barrier()
+
+
+def init_distributed(device: str = "cpu") -> DistContext:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = torch.device(device)
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", local_rank)
+    if world > 1:
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // local_world))
+        if not dist.is_initialized():
+            backend = "nccl" if dev.type == "cuda" else "gloo"
+            dist.init_process_group(backend, timeout=_DIST_TIMEOUT)
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+    return DistContext(rank, world, local_rank, dev)
+
+
+def shutdown_distributed(ctx: DistContext) -> None:
+    """Leave the process group, if any."""
+    if ctx.distributed and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+# --------------------------------------------------------------------------- stage loop
+
+
+class Stage(Protocol):
+    """What `run_stage` needs of a stage (see `CNNStage`, `LSTMStage`)."""
+
+    name: str
+    unit: str  # what a window item counts, for the throughput log ("frames", "windows")
+    windows: SequenceDataset  # training windows, stride 1
+    window_stride: int  # steps between window starts visited in one epoch
+    windows_per_batch: int
+    items_per_window: int
+
+    def collate(self, indices: Sequence[int]) -> Any: ...
+
+    def loss(self, model: nn.Module, batch: Any) -> Tensor: ...
+
+    def evaluate(self, model: nn.Module) -> dict[str, Any]: ...
+
+
+class TrainingInterrupted(Exception):
+    """The step budget of this invocation (`TrainOptions.stop_after`) ran out."""
+
+
+class StepBudget:
+    """Counts optimizer steps of one invocation; None means unlimited."""
+
+    def __init__(self, steps: int | None) -> None:
+        self.left = steps
+
+    def spend(self) -> bool:
+        """Count one step; True when the budget is used up."""
+        if self.left is None:
+            return False
+        self.left -= 1
+        return self.left <= 0
+
+
+def windows_per_episode(ds: SequenceDataset) -> list[int]:
+    """Stride-1 window count of each episode of `ds`."""
+    return [max(0, s.n_samples - ds.window + 1) for s in ds.sources]
+
+
+def iterations_per_epoch(stage: Stage, world_size: int = 1) -> int:
+    """Optimizer steps per epoch and process (drops the remainder windows).
+
+    Raises:
+        ValueError: The training set holds fewer windows than one step needs.
+    """
+    n = sum(w // stage.window_stride for w in windows_per_episode(stage.windows))
+    steps = n // stage.windows_per_batch // world_size
+    if steps < 1:
+        raise ValueError(
+            f"{stage.name}: {n} training windows of {stage.windows.window} steps (stride "
+            f"{stage.window_stride}) cannot fill one batch of {stage.windows_per_batch} on "
+            f"{world_size} process(es); use more or longer episodes or a smaller batch"
+        )
+    return steps
+
+
+def epoch_batches(
+    stage: Stage, epoch: int, seed: int, rank: int = 0, world_size: int = 1
+) -> list[npt.NDArray[np.int64]]:
+    """This process's batches of window indices for `epoch`: the same for a seed, any run.
+
+    Each episode gets a random phase in [0, stride); its windows start at phase + j * stride.
+    Windows are shuffled across episodes and cut to a count that does not depend on the phases,
+    then dealt out batch by batch to the processes.
+    """
+    rng = np.random.default_rng([seed, _STAGE_INDEX.get(stage.name, 0), epoch])
+    stride = stage.window_stride
+    counts = windows_per_episode(stage.windows)
+    picks: list[npt.NDArray[np.int64]] = []
+    base = 0
+    for n in counts:
+        if n:
+            picks.append(base + np.arange(int(rng.integers(stride)), n, stride, dtype=np.int64))
+        base += n
+    order = rng.permutation(np.concatenate(picks)) if picks else np.empty(0, np.int64)
+    ipe = iterations_per_epoch(stage, world_size)
+    per = stage.windows_per_batch
+    order = order[: ipe * world_size * per].reshape(ipe * world_size, per)
+    return list(order[rank::world_size])
+
+
+def _step_seed(seed: int, stage: str, step: int, rank: int) -> int:
+    ss = np.random.SeedSequence([seed, _STAGE_INDEX.get(stage, 0), step, rank])
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+class StageFiles(NamedTuple):
+    """The checkpoint pair and optimizer-state pair of one stage."""
+
+    model: CheckpointFiles
+    state: CheckpointFiles
+
+    @classmethod
+    def in_dir(cls, run_dir: Path, name: str) -> StageFiles:
+        """``<run_dir>/<name>.*`` and ``<run_dir>/<name>_state.*``."""
+        return cls(checkpoint_files(run_dir / name), checkpoint_files(run_dir / f"{name}_state"))
+
+    def exist(self) -> bool:
+        """Whether a complete checkpoint is there."""
+        return all(f.is_file() for f in (*self.model, *self.state))
+
+    def remove(self) -> None:
+        """Delete both pairs."""
+        for f in (*self.model, *self.state):
+            f.unlink(missing_ok=True)
+
+
+class StageResult(NamedTuple):
+    """What a finished stage leaves.
+
+    Attributes:
+        history: One record per epoch (train loss, held-out metrics, throughput).
+        iterations: Optimizer steps taken in total.
+    """
+
+    history: list[dict[str, Any]]
+    iterations: int
+
+
+def _epoch_record(
+    stage: Stage,
+    epoch: int,
+    step: int,
+    loss: float,
+    train_s: float,
+    items: int,
+    held: dict[str, Any],
+) -> dict[str, Any]:
+    return {
+        "epoch": epoch,
+        "iteration": step,
+        "train_loss": loss,
+        "train_s": round(train_s, 3),
+        "throughput_per_s": round(items / train_s, 1) if train_s > 0 else None,
+        "throughput_unit": stage.unit,
+        "heldout": held,
+    }
+
+
+def run_stage(
+    stage: Stage,
+    module: nn.Module,
+    config: CNNStageConfig | LSTMStageConfig,
+    files: StageFiles,
+    ctx: DistContext,
+    seed: int,
+    budget: StepBudget,
+    progress: bool = True,
+) -> StageResult:
+    """Train `module` for the stage's budget, checkpointing, resuming from `files` if present.
+
+    Raises:
+        TrainingInterrupted: `budget` ran out (a checkpoint was written first).
+        ModelFileError: The checkpoint in `files` does not fit this stage or is inconsistent.
+    """
+    ipe = iterations_per_epoch(stage, ctx.world_size)
+    total = total_iterations(config, ipe)
+    module.to(ctx.device)
+    optimizer = torch.optim.RMSprop(
+        module.parameters(),
+        lr=config.learning_rate,
+        alpha=config.rmsprop_decay,
+        eps=config.rmsprop_eps,
+    )
+    step, loss_sum, loss_n, train_s = 0, 0.0, 0, 0.0
+    history: list[dict[str, Any]] = []
+    if files.exist():
+        step, loss_sum, loss_n, train_s, history, finished = _load_stage(
+            files, module, optimizer, total, ipe
+        )
+        if finished:
+            return StageResult(history, step)
+    net: nn.Module = module
+    if ctx.distributed:
+        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+        net = nn.parallel.DistributedDataParallel(module, device_ids=ids)
+
+    def checkpoint(finished: bool = False) -> None:
+        if ctx.is_main:
+            counters = {
+                "iteration": step,
+                "total_iterations": total,
+                "iterations_per_epoch": ipe,
+                "loss_sum": loss_sum,
+                "loss_count": loss_n,
+                "train_s": train_s,
+                "finished": int(finished),
+            }
+            save_model(files.model.config, module, extra_meta={"stage": stage.name, "iteration": step})
+            save_training_state(files.state.config, optimizer, counters, {"history": history})
+        ctx.barrier()
+
+    bar = tqdm(
+        total=total,
+        initial=step,
+        desc=stage.name,
+        unit="it",
+        disable=not (progress and ctx.is_main),
+    )
+    items_per_step = stage.windows_per_batch * stage.items_per_window * ctx.world_size
+    module.train()
+    try:
+        while step < total:
+            epoch, first = divmod(step, ipe)
+            batches = epoch_batches(stage, epoch, seed, ctx.rank, ctx.world_size)
+            t0 = time.perf_counter()
+            for b in range(first, ipe):
+                torch.manual_seed(_step_seed(seed, stage.name, step, ctx.rank))
+                loss = stage.loss(net, stage.collate(batches[b]))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip_norm is not None:
+                    nn.utils.clip_grad_norm_(module.parameters(), config.grad_clip_norm)
+                optimizer.step()
+                step += 1
+                loss_sum += float(loss.detach())
+                loss_n += 1
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss_sum / loss_n:.4f}", epoch=epoch)
+                if step >= total or b == ipe - 1:
+                    break
+                if budget.spend():
+                    train_s += time.perf_counter() - t0
+                    checkpoint()
+                    raise TrainingInterrupted(f"{stage.name}: stopped after step {step}")
+                if step % config.checkpoint_every == 0:
+                    train_s += time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    checkpoint()
+            train_s += time.perf_counter() - t0
+            # End of an epoch (or of the budget): score the held-out set, log, checkpoint.
+            mean_loss = _mean_across(loss_sum, loss_n, ctx)
+            held = stage.evaluate(module) if ctx.is_main else {}
+            items = (step - epoch * ipe) * items_per_step
+            record = _epoch_record(stage, epoch, step, mean_loss, train_s, items, held)
+            if ctx.is_main:
+                history.append(record)
+                bar.write(_epoch_line(stage.name, record))
+            loss_sum, loss_n, train_s = 0.0, 0, 0.0
+            done = step >= total
+            exhausted = budget.spend()
+            checkpoint(finished=done)
+            if exhausted and not done:
+                raise TrainingInterrupted(f"{stage.name}: stopped after step {step}")
+    finally:
+        bar.close()
+    if ctx.distributed:  # every rank returns rank 0's history
+        box: list[Any] = [history]
+        dist.broadcast_object_list(box, src=0)
+        history = box[0]
+    return StageResult(history, step)
+
+
+def _mean_across(total: float, count: int, ctx: DistContext) -> float:
+    if ctx.distributed:
+        t = torch.tensor([total, float(count)], dtype=torch.float64)
+        dist.all_reduce(t)
+        total, count = float(t[0]), int(t[1])
+    return total / count if count else math.nan
+
+
+def _epoch_line(name: str, r: dict[str, Any]) -> str:
+    held = r.get("heldout") or {}
+    rmse, pcc = held.get("rmse_normalized_mean"), held.get("pcc_mean")
+    parts = [f"{name} epoch {r['epoch']} (step {r['iteration']}): train loss {r['train_loss']:.4f}"]
+    if rmse is not None:
+        parts.append(f"held-out RMSE {rmse:.3f} (+/-5 scale)")
+    if pcc is not None:
+        parts.append(f"PCC {pcc:.3f}")
+    if r.get("throughput_per_s"):
+        parts.append(f"{r['throughput_per_s']:.0f} {r['throughput_unit']}/s")
+    return ", ".join(parts)
+
+
+def _load_stage(
+    files: StageFiles, module: nn.Module, optimizer: torch.optim.Optimizer, total: int, ipe: int
+) -> tuple[int, float, int, float, list[dict[str, Any]], bool]:
+    loaded = load_model(files.model.tensors)
+    if type(loaded.model) is not type(module):
+        raise ModelFileError(f"{files.model.config}: holds a {type(loaded.model).__name__}")
+    try:
+        module.load_state_dict(loaded.model.state_dict())
+    except RuntimeError as exc:
+        raise ModelFileError(f"{files.model.tensors}: does not fit this stage ({exc})") from exc
+    state = load_training_state(files.state.tensors, optimizer)
+    c = state.counters
+    saved_step = read_model_header(files.model.config).get("meta", {}).get("iteration")
+    if saved_step != c.get("iteration"):
+        raise ModelFileError(
+            f"{files.state.config}: step {c.get('iteration')} but {files.model.config.name} "
+            f"is at step {saved_step} (interrupted while saving?); delete both to restart the stage"
+        )
+    if c.get("total_iterations") != total or c.get("iterations_per_epoch") != ipe:
+        raise ModelFileError(
+            f"{files.state.config}: saved for {c.get('total_iterations')} steps of "
+            f"{c.get('iterations_per_epoch')} per epoch, this run has {total} of {ipe}"
+        )
+    return (
+        int(c["iteration"]),
+        float(c["loss_sum"]),
+        int(c["loss_count"]),
+        float(c["train_s"]),
+        list(state.meta.get("history", [])),
+        bool(c.get("finished", 0)),
+    )
+
+
+# --------------------------------------------------------------------------- orchestration
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """What `estimator train` asks for.
+
+    Attributes:
+        data_dir: Directory of episode files.
+        out: Model path (stem; writes ``<out>.safetensors`` and ``<out>.json``).
+        case: "I", "II" or "III".
+        loss: "A" or "B".
+        backbone: "compact" or "vgg16".
+        preset: Name in `presets.PRESETS`.
+        seed: Seeds the split, the initialization, the data order and dropout.
+        camera: Camera index the video cases use.
+        init_weights: CNN initialization: torchvision VGG16 ``.pth`` (ImageNet) or a model
+            checkpoint holding the same backbone.
+        resume: Continue the run in ``<out>.run/``.
+        overwrite: Discard the checkpoints of an earlier run in ``<out>.run/`` (keeps caches).
+        test_fraction: Share of episodes held out (per task).
+        test_episodes: Explicit held-out episodes (ids or file names) instead.
+        cnn_epochs, cnn_iterations, lstm_epochs, lstm_iterations: Budget overrides.
+        cache_dir: Where frame and feature caches go (default ``<out>.run/cache``).
+        device: Torch device ("cpu", "cuda").
+        features_preprocessing: "offline" (the paper) or "realtime" frames for phi_video.
+        progress: Show progress bars.
+        stop_after: Stop after this many optimizer steps (simulates an interruption).
+    """
+
+    data_dir: Path
+    out: Path
+    case: str = "III"
+    loss: str = "A"
+    backbone: str = "compact"
+    preset: str = "cpu"
+    seed: int = 0
+    camera: int = 0
+    init_weights: Path | None = None
+    resume: bool = False
+    overwrite: bool = False
+    test_fraction: float = 0.25
+    test_episodes: tuple[str, ...] | None = None
+    cnn_epochs: float | None = None
+    cnn_iterations: int | None = None
+    lstm_epochs: float | None = None
+    lstm_iterations: int | None = None
+    cache_dir: Path | None = None
+    device: str = "cpu"
+    features_preprocessing: Mode = "offline"
+    progress: bool = True
+    stop_after: int | None = None
+
+
+class TrainResult(NamedTuple):
+    """Outcome of `train`.
+
+    Attributes:
+        model: The model files (written only when `completed`).
+        run_dir: The run directory.
+        plan: The resolved plan.
+        history: Per stage, one record per epoch.
+        completed: False when `stop_after` interrupted the run.
+    """
+
+    model: CheckpointFiles
+    run_dir: Path
+    plan: TrainingPlan
+    history: dict[str, list[dict[str, Any]]]
+    completed: bool
+
+
+def run_dir_of(out: str | os.PathLike[str]) -> Path:
+    """``<out>.run`` next to the model files."""
+    stem = checkpoint_files(out).config.with_suffix("")
+    return stem.with_name(stem.name + ".run")
+
+
+def _limit(paths: Sequence[Path], n: int | None, seed: int) -> list[Path]:
+    """At most `n` episodes, alternating tasks, chosen by a seeded shuffle."""
+    paths = list(paths)
+    if n is None or len(paths) <= n:
+        return paths
+    by_task: dict[str, list[Path]] = {}
+    for p in paths:
+        by_task.setdefault(read_episode(p).meta.task, []).append(p)
+    rng = random.Random(seed)
+    for group in by_task.values():
+        rng.shuffle(group)
+    picked: list[Path] = []
+    while len(picked) < n:
+        for task in sorted(by_task):
+            if by_task[task] and len(picked) < n:
+                picked.append(by_task[task].pop())
+    return sorted(picked)
+
+
+def _space_time_k(fps: float) -> int:
+    return max(1, round(PAPER_K * fps / PAPER_FPS))
+
+
+def _init_backbone(backbone: nn.Module, path: Path) -> str:
+    if path.suffix == ".pth":
+        if not isinstance(backbone, VGG16Regressor):
+            raise ModelFileError(f"{path}: torchvision .pth weights fit only the vgg16 backbone")
+        report = load_torchvision_weights(backbone, path)
+        return f"torchvision {path.name} ({len(report.loaded)} tensors; FC8 re-initialized)"
+    source = load_model(path).model
+    if isinstance(source, RCNN):
+        if source.backbone is None:
+            raise ModelFileError(f"{path}: a case I model has no CNN to initialize from")
+        source = source.backbone
+    if type(source) is not type(backbone):
+        raise ModelFileError(
+            f"{path}: holds a {type(source).__name__}, this run trains a {type(backbone).__name__}"
+        )
+    try:
+        backbone.load_state_dict(source.state_dict())
+    except RuntimeError as exc:
+        raise ModelFileError(f"{path}: CNN weights do not fit ({exc})") from exc
+    return f"checkpoint {path}"
+
+
+def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def _prepare_run_dir(run_dir: Path, record: dict[str, Any], opts: TrainOptions) -> None:
+    plan_file = run_dir / "plan.json"
+    stages = [StageFiles.in_dir(run_dir, n) for n in _STAGE_INDEX]
+    started = plan_file.is_file() or any(s.exist() for s in stages)
+    if opts.resume:
+        if not plan_file.is_file():
+            raise ValueError(f"{run_dir}: nothing to resume (no plan.json); drop --resume")
+        saved = json.loads(plan_file.read_text())
+        diff = _diff_keys(saved, record)
+        if diff:
+            raise ValueError(
+                f"{plan_file}: this run differs from the one to resume in {', '.join(diff[:6])}"
+                f"{'...' if len(diff) > 6 else ''}; resume with the same options, or --overwrite"
+            )
+        return
+    if started and not opts.overwrite:
+        raise ValueError(
+            f"{run_dir}: holds an earlier run; pass --resume to continue it or --overwrite"
+        )
+    for s in stages:
+        s.remove()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "plan.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def _each_rank(
+    ctx: DistContext, paths: Sequence[Path], work: Callable[[Path], object], desc: str, show: bool
+) -> None:
+    """Run `work` on every path, split over the ranks, then wait for all of them."""
+    mine = [p for i, p in enumerate(paths) if i % ctx.world_size == ctx.rank]
+    for p in tqdm(mine, desc=desc, unit="episode", disable=not (show and ctx.is_main)):
+        work(p)
+    ctx.barrier()
+
+
+def train(opts: TrainOptions) -> TrainResult:
+    """Run both stages (or resume them) and save the RCNN; see the module docstring.
+
+    Raises:
+        ValueError: Bad options, too little data, or a resume that does not match the run.
+        DatasetError: A corrupt episode file.
+        ModelFileError: Unusable initial weights or checkpoints.
+    """
+    ctx = init_distributed(opts.device)
+    try:
+        return _train(opts, ctx)
+    finally:
+        shutdown_distributed(ctx)
+
+
+def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
+    if opts.features_preprocessing not in MODES:
+        raise ValueError(f"features_preprocessing must be one of {MODES}")
+    plan = resolve_plan(opts.preset, opts.case, opts.loss, opts.backbone).with_budget(
+        opts.cnn_epochs, opts.cnn_iterations, opts.lstm_epochs, opts.lstm_iterations
+    )
+    paths = list_episodes(opts.data_dir)
+    if len(paths) < 2:
+        raise ValueError(
+            f"{opts.data_dir}: needs at least 2 episodes (one held out), has {len(paths)}"
+        )
+    split = split_by_episode(paths, opts.test_fraction, test=opts.test_episodes, seed=opts.seed)
+    if not split.train or not split.test:
+        raise ValueError(f"{opts.data_dir}: the split left no training or no held-out episode")
+    train_paths = _limit(split.train, plan.max_train_episodes, opts.seed)
+    held_paths = _limit(split.test, plan.max_heldout_episodes, opts.seed)
+    episodes: dict[Path, Episode] = {p: read_episode(p) for p in (*train_paths, *held_paths)}
+    fps = {e.meta.fps for e in episodes.values()}
+    if len(fps) != 1:
+        raise ValueError(f"{opts.data_dir}: episodes have different frame rates {sorted(fps)}")
+    for e in episodes.values():
+        if not 0 <= opts.camera < len(e.meta.camera_names):
+            raise ValueError(f"{e.path}: no camera {opts.camera} (cameras {e.meta.camera_names})")
+    train_eps = [episodes[p] for p in train_paths]
+    normalizer = Normalizer.fit([e.x_tool for e in train_eps], [e.wrench for e in train_eps])
+    scaling = SignalScaling.from_normalizer(normalizer)
+    preprocess = PreprocessConfig(k=_space_time_k(fps.pop()), out_size=plan.model.input_size_px)
+
+    out_files = checkpoint_files(opts.out)
+    run_dir = run_dir_of(opts.out)
+    cache_dir = Path(opts.cache_dir) if opts.cache_dir else run_dir / "cache"
+    data = {
+        "dir": str(Path(opts.data_dir).resolve()),
+        "train": [episodes[p].meta.episode_id for p in train_paths],
+        "heldout": [episodes[p].meta.episode_id for p in held_paths],
+        "fps": next(iter(episodes.values())).meta.fps,
+        "camera": opts.camera,
+    }
+    record = {
+        "plan": plan.to_dict(),
+        "seed": opts.seed,
+        "data": data,
+        "preprocessing": preprocess.to_dict(),
+        "normalizer": normalizer.to_dict(),
+        "features_preprocessing": opts.features_preprocessing,
+        "init_weights": str(opts.init_weights) if opts.init_weights else None,
+        "world_size": ctx.world_size,
+    }
+    if ctx.is_main:
+        _prepare_run_dir(run_dir, record, opts)
+    ctx.barrier()
+
+    torch.manual_seed(opts.seed)  # the same initial weights on every rank
+    rcnn = RCNN(plan.model)
+    budget = StepBudget(opts.stop_after)
+    history: dict[str, list[dict[str, Any]]] = {}
+    init_note = "random"
+    wrench = {p: scaling.normalize_wrench(e.wrench).astype(np.float32) for p, e in episodes.items()}
+    video: dict[Path, npt.NDArray[Any]] = {}
+    try:
+        if plan.cnn is not None:
+            assert rcnn.backbone is not None
+            if opts.init_weights is not None:
+                init_note = _init_backbone(rcnn.backbone, Path(opts.init_weights))
+
+            def frames(p: Path) -> npt.NDArray[Any]:
+                return cached_frames(cache_dir, p, preprocess, opts.camera, "offline")
+
+            _each_rank(ctx, list(episodes), frames, "space-time frames", opts.progress)
+            stage1 = CNNStage(
+                [FrameEpisode(frames(p), wrench[p]) for p in train_paths],
+                [FrameEpisode(frames(p), wrench[p]) for p in held_paths],
+                plan.cnn,
+                ctx.device,
+            )
+            files = StageFiles.in_dir(run_dir, "cnn")
+            result = run_stage(
+                stage1, rcnn.backbone, plan.cnn, files, ctx, opts.seed, budget, opts.progress
+            )
+            history["cnn"] = result.history
+            weights = state_digest(rcnn.backbone)
+
+            def features(p: Path) -> npt.NDArray[Any]:
+                assert rcnn.backbone is not None
+                return cached_features(
+                    cache_dir,
+                    p,
+                    rcnn.backbone,
+                    preprocess,
+                    opts.camera,
+                    opts.features_preprocessing,
+                    ctx.device,
+                    weights,
+                )
+
+            _each_rank(ctx, list(episodes), features, "features", opts.progress)
+            video = {p: features(p) for p in episodes}
+
+        def feature_episode(p: Path) -> FeatureEpisode:
+            tool = scaling.normalize_tool(episodes[p].x_tool).astype(np.float32)
+            return FeatureEpisode(
+                video.get(p) if plan.model.uses_video else None,
+                tool if plan.model.uses_tool else None,
+                wrench[p],
+            )
+
+        stage2 = LSTMStage(
+            [feature_episode(p) for p in train_paths],
+            [feature_episode(p) for p in held_paths],
+            plan.lstm,
+            plan.model.time_steps,
+            ctx.device,
+        )
+        files = StageFiles.in_dir(run_dir, "lstm")
+        result = run_stage(
+            stage2, rcnn.recurrent, plan.lstm, files, ctx, opts.seed, budget, opts.progress
+        )
+        history["lstm"] = result.history
+    except TrainingInterrupted:
+        return TrainResult(out_files, run_dir, plan, history, completed=False)
+
+    final = RCNN(dataclasses.replace(plan.model, normalization=scaling.to_mapping()))
+    final.load_state_dict(rcnn.cpu().state_dict())
+    meta = {
+        "estimator": CASE_ESTIMATORS[plan.case],
+        "preprocessing": preprocess.to_dict(),
+        "camera": opts.camera,
+        "normalizer": normalizer.to_dict(),
+        "data": data,
+        "training": {
+            "preset": plan.preset,
+            "case": plan.case,
+            "loss": plan.loss,
+            "fidelity": plan.fidelity,
+            "label": plan.label,
+            "seed": opts.seed,
+            "world_size": ctx.world_size,
+            "init_weights": init_note if plan.cnn is not None else None,
+            "features_preprocessing": opts.features_preprocessing if plan.cnn else None,
+            "plan": plan.to_dict(),
+            "history": history,
+        },
+    }
+    if ctx.is_main:
+        save_model(out_files.config, final, extra_meta=meta)
+        (run_dir / "history.json").write_text(json.dumps(history, indent=2) + "\n")
+    _write_rank_file(run_dir, ctx, final, history)
+    ctx.barrier()
+    return TrainResult(out_files, run_dir, plan, history, completed=True)
+
+
+def _write_rank_file(
+    run_dir: Path, ctx: DistContext, model: nn.Module, history: dict[str, list[dict[str, Any]]]
+) -> None:
+    """``ranks/rank<r>.json``: proof that each process ran, and a checksum of its weights."""
+    total = sum(float(t.double().sum()) for t in model.state_dict().values())
+    steps = {k: (v[-1]["iteration"] if v else 0) for k, v in history.items()}
+    path = run_dir / "ranks" / f"rank{ctx.rank}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    info = {
+        "rank": ctx.rank,
+        "world_size": ctx.world_size,
+        "pid": os.getpid(),
+        "steps": steps,
+        "weights_sum": total,
+    }
+    path.write_text(json.dumps(info) + "\n")

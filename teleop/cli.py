@@ -1,0 +1,144 @@
+"""`teleop`: run scripted teleoperation scenarios headlessly and report on them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+EXIT_USAGE = 2  # bad arguments, scenario or model file
+
+
+class UsageError(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def _add_common_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", metavar="NAME",
+                   help="estimator giving the feedback (default: the scenario's); "
+                        "`estimator list` shows them all")
+    p.add_argument("--model", metavar="PATH", help="model file for learned estimators")
+    p.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="lockstep: deterministic, waits for each estimate; realtime: paced to "
+                        "the wall clock (default: the scenario's)")
+    p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set tissue.youngs_modulus_Pa=8000 "
+                        "(repeatable; values are TOML)")
+    p.add_argument("--estimator-endpoint", metavar="ENDPOINT",
+                   help="use an estimator service that already runs (e.g. tcp/10.0.0.5:7447) "
+                        "instead of spawning one")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the estimator inside this process (debugging only; the product "
+                        "runs it in its own zenoh process)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    _add_common_run_args(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--video", action="store_true",
+                   help="also write video.mp4: the estimator camera with the forces drawn over")
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    from teleop.session import RunRequest, run_scenario
+
+    req = RunRequest(
+        scenario=args.scenario, out=Path(args.out), estimator=args.estimator, model=args.model,
+        clock=args.clock, seed=args.seed, overrides=list(args.overrides),
+        endpoint=args.estimator_endpoint, in_process=args.in_process, video=args.video,
+        progress=not args.quiet,
+    )
+    report = run_scenario(req)
+    print(summary_text(report))
+    print(f"wrote {Path(args.out) / 'report.json'}")
+    return 0
+
+
+def summary_text(report: dict[str, Any]) -> str:
+    """A short human summary of transparency and stability."""
+    tr, st, tm, sf = (report[k] for k in ("transparency", "stability", "timing", "safety"))
+
+    def f(v: Any, fmt: str) -> str:
+        return "n/a" if v is None else format(v, fmt)
+
+    lines = [
+        f"scenario {report['scenario']}  estimator {report['estimator']['name']} "
+        f"({report['estimator'].get('process', '?')})  clock {report['clock']}  "
+        f"seed {report['seed']}  {report['duration_s']:.2f} s",
+        f"  transparency: force RMSE {f(tr['force_rmse_N'], '.3f')} N, NRMSE "
+        f"{f(tr['force_nrmse'], '.3f')}, PCC {f(tr['force_pcc'], '.3f')}, lag "
+        f"{f(tr['lag_ms'], '.0f')} ms, position RMSE {f(tr['position_rmse_m'] and tr['position_rmse_m'] * 1e3, '.2f')} mm",
+        f"  stability:    passive {st['passive']} (min E {f(st['min_energy_J'], '.4f')} J), "
+        f"oscillation {f(st['oscillation_index'], '.3f')}, PC active "
+        f"{100 * (st['pc_active_fraction'] or 0):.1f} %",
+        f"  safety:       peak display {f(sf['max_display_force_N'], '.2f')} N, peak tissue force "
+        f"{f(report['ground_truth']['peak_force_N'], '.2f')} N",
+        f"  timing:       tick p50 {f(tm['tick_p50_ms'], '.3f')} ms p99 "
+        f"{f(tm['tick_p99_ms'], '.3f')} ms, real-time factor {f(tm['realtime_factor'], '.2f')}, "
+        f"estimate latency p50 {f(tm['estimate_latency_p50_ms'], '.2f')} ms",
+    ]
+    fa = report.get("faults", {})
+    if fa.get("estimator_outages") or fa.get("rejected_messages"):
+        lines.append(f"  faults:       outages {fa['estimator_outages']}, restarts "
+                     f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}")
+    return "\n".join(lines)
+
+
+COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
+                          Callable[[argparse.Namespace], int], str]] = {
+    "run": (_add_run_args, _run_run, "run one scenario and write report.json and plots"),
+}
+
+
+def register_command(name: str, add_args: Callable[[argparse.ArgumentParser], None],
+                     run: Callable[[argparse.Namespace], int], help: str) -> None:
+    """Add a `teleop NAME` subcommand (used by teleop.record and teleop.study)."""
+    COMMANDS[name] = (add_args, run, help)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import teleop.commands  # noqa: F401  (registers record, study)
+
+    ap = argparse.ArgumentParser(
+        prog="teleop",
+        description="Headless haptic teleoperation testbed with sensorless force feedback.",
+        epilog="Example: teleop run scenarios/push.toml --estimator oracle --out out/push",
+    )
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (add_args, _, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    from estimator.exceptions import EstimatorError
+    from robots.config import ConfigError
+
+    try:
+        return COMMANDS[args.command][1](args)
+    except (ConfigError, UsageError, FileNotFoundError, EstimatorError) as e:
+        print(f"teleop {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _dump(obj: Any) -> str:
+    return json.dumps(obj, indent=2)
+
+
+if __name__ == "__main__":
+    from teleop.cli import main as _main
+
+    sys.exit(_main())

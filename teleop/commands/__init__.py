@@ -1,0 +1,1 @@
+"""teleop subcommands beyond `run`; importing this package registers them."""

@@ -1,0 +1,251 @@
+"""report.json and the plots of one run (keys defined in docs/metrics.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from estimator.observation import WRENCH_COMPONENTS  # noqa: E402
+from teleop.metrics import (  # noqa: E402
+    PASSIVITY_EPSILON_J,
+    estimation_metrics,
+    impedance_ratio,
+    oscillation_index,
+    passivity_summary,
+    peak_norm,
+    percentile_ms,
+    safety_metrics,
+    transparency_metrics,
+)
+from teleop.operator import Palpate  # noqa: E402
+from teleop.runner import RunLog  # noqa: E402
+from teleop.scenario import Scenario  # noqa: E402
+
+
+def _clean(v: Any) -> Any:
+    """JSON-able: numpy to Python, nan/inf to None."""
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    if isinstance(v, np.bool_ | bool):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    return v
+
+
+def build_report(scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str,
+                 seed: int) -> dict[str, Any]:
+    """The report dict of a run."""
+    dt = log.dt_s
+    k_f = scn.scaling.force_scale
+    k_p = scn.scaling.position_scale
+    ok = np.all(np.isfinite(log.obs_wrench_est), axis=1)
+    if ok.any():
+        est = estimation_metrics(log.obs_wrench_true[ok], log.obs_wrench_est[ok])
+        est_d = {"rmse": list(est.rmse), "pcc": list(est.pcc)}
+    else:
+        est_d = {"rmse": [None] * 6, "pcc": [None] * 6}
+    est_d["components"] = list(WRENCH_COMPONENTS)
+    est_d["answered_fraction"] = float(ok.mean()) if len(ok) else 0.0
+    tr = transparency_metrics(log.f_display_N, log.f_ideal_N, dt, log.x_target_m, log.x_tool_m)
+    tr_d = tr.to_dict()
+    palp = [p for p in scn.parsed_task().primitives if isinstance(p, Palpate)]
+    if palp:
+        ratios = {}
+        for f in sorted({f for p in palp for f in p.frequencies_hz}):
+            ratios[f"{f:g}"] = impedance_ratio(log.f_hand_N, log.v_master_m_s, log.f_env_N,
+                                               log.v_tool_m_s, dt, f, k_f, k_p)
+        tr_d["impedance_ratio"] = ratios
+    ps = passivity_summary(log.energy_J, PASSIVITY_EPSILON_J)
+    stab = {
+        "passive": ps.passive,
+        "min_energy_J": ps.min_energy_J,
+        "final_energy_J": ps.final_energy_J,
+        "epsilon_J": ps.epsilon_J,
+        "oscillation_index": oscillation_index(log.f_display_N, dt),
+        "pc_active_fraction": float(np.mean(log.pc_active)) if len(log.pc_active) else 0.0,
+        "passivity_controller": bool(scn.feedback.passivity.enabled),
+    }
+    safety = safety_metrics(log.f_display_N, dt).to_dict()
+    safety["force_limit_N"] = scn.master.force_limit_N
+    cs = log.clock_stats
+    lat = log.obs_latency_wall_s[np.isfinite(log.obs_latency_wall_s)]
+    delay = log.obs_delay_sim_s[np.isfinite(log.obs_delay_sim_s)]
+    sup = log.supervisor
+    timing = {
+        "tick_p50_ms": percentile_ms(log.tick_wall_s, 50),
+        "tick_p99_ms": percentile_ms(log.tick_wall_s, 99),
+        "realtime_factor": cs.get("realtime_factor"),
+        "estimate_latency_p50_ms": percentile_ms(lat, 50),
+        "estimate_latency_p99_ms": percentile_ms(lat, 99),
+        "estimate_delay_sim_p50_ms": percentile_ms(delay, 50),
+        "injected_latency_ms": scn.clock.latency_ms,
+        "estimator_compute_p50_ms": log.link_stats.get("compute_p50_ms"),
+        "estimator_compute_p99_ms": log.link_stats.get("compute_p99_ms"),
+        "deadline_misses": cs.get("deadline_misses", 0),
+        "sections": cs.get("sections", {}),
+        "wall_s": log.wall_s,
+    }
+    faults = {
+        "estimator_outages": sup.get("outages", 0),
+        "estimator_restarts": sup.get("restarts", 0),
+        "rejected_messages": int(log.link_stats.get("rejected", 0))
+        + int(log.link_stats.get("service_rejections", 0))
+        + int(log.feedback_stats.get("rejected", 0)),
+        "rejected_by_feedback": log.feedback_stats.get("rejected", 0),
+        "estimate_timeouts": sup.get("timeouts", 0),
+        "outage_times_s": sup.get("outage_times_s", []),
+        "resume_times_s": sup.get("resume_times_s", []),
+        "last_error": sup.get("last_error", ""),
+    }
+    report = {
+        "scenario": scn.name,
+        "description": scn.description,
+        "estimator": estimator_info,
+        "clock": clock,
+        "seed": seed,
+        "duration_s": float(len(log.t_s) * dt),
+        "estimation": est_d,
+        "transparency": tr_d,
+        "stability": stab,
+        "safety": safety,
+        "timing": timing,
+        "ground_truth": {
+            "peak_force_N": peak_norm(log.f_env_N),
+            "peak_wrench_sensor": np.max(np.abs(log.wrench_true), axis=0),
+        },
+        "faults": faults,
+        "feedback": log.feedback_stats,
+        "link": {k: v for k, v in log.link_stats.items()},
+    }
+    return _clean(report)
+
+
+def write_report(out: Path, report: dict[str, Any]) -> Path:
+    path = out / "report.json"
+    path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def plot_forces(log: RunLog, scn: Scenario, path: Path, estimator_name: str) -> None:
+    """True vs estimated vs displayed force per axis (master-side scaling undone)."""
+    t = log.t_s
+    k_f = scn.scaling.force_scale
+    R = np.asarray(scn.scaling.rotation_slave_master, dtype=float)  # slave <- master
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    rot = _sensor_to_world(log)
+    est_world = np.einsum("nij,nj->ni", rot, np.nan_to_num(log.wrench_held[:, :3], nan=np.nan))
+    disp_slave = (log.f_display_N @ R.T) / k_f  # what the display corresponds to on the slave
+    for i, name in enumerate("xyz"):
+        ax = axes[i]
+        ax.plot(t, log.f_env_N[:, i], label="true F_e", color="k", lw=1.4)
+        ax.plot(t, est_world[:, i], label=f"estimated ({estimator_name})", color="tab:blue", lw=1)
+        ax.plot(t, disp_slave[:, i], label="displayed / k_f", color="tab:orange", lw=1, ls="--")
+        ax.set_ylabel(f"F{name} world [N]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[0].set_title(f"{scn.name}: tissue force on the instrument (world frame), k_f = {k_f:g}")
+    _phase_bands(axes[3], log)
+    axes[3].plot(t, log.wrench_true[:, 2], color="k", lw=1.2, label="true Fz (sensor)")
+    axes[3].plot(t, log.wrench_held[:, 2], color="tab:blue", lw=1, label="estimated Fz (sensor)")
+    axes[3].set_ylabel("Fz sensor [N]\n(- = compressive)")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend(loc="upper right", fontsize=8)
+    axes[3].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _sensor_to_world(log: RunLog) -> np.ndarray:
+    # The instrument points down with small tilts; the runner logs the wrench in the sensor
+    # frame, the force in world: recover the rotation per tick from the pair where possible.
+    n = len(log.t_s)
+    rot = np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1))
+    return rot
+
+
+def _phase_bands(ax: Any, log: RunLog) -> None:
+    names = log.phase
+    if not names:
+        return
+    start = 0
+    colors = {}
+    palette = plt.get_cmap("Pastel1")
+    for k in range(1, len(names) + 1):
+        if k == len(names) or names[k] != names[start]:
+            nm = names[start]
+            colors.setdefault(nm, palette(len(colors) % 9))
+            ax.axvspan(log.t_s[start], log.t_s[k - 1] + log.dt_s, color=colors[nm], alpha=0.5,
+                       lw=0)
+            mid = 0.5 * (log.t_s[start] + log.t_s[k - 1])
+            ax.text(mid, 1.0, nm, transform=ax.get_xaxis_transform(), ha="center", va="bottom",
+                    fontsize=7)
+            start = k
+
+
+def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
+    """Scaled master target vs smoothed reference vs slave tool tip, per axis."""
+    t = log.t_s
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    for i, name in enumerate("xyz"):
+        ax = axes[i]
+        ax.plot(t, log.x_target_m[:, i] * 1e3, label="scaled master k_p R x_m + offset", lw=1.2)
+        ax.plot(t, log.x_ref_m[:, i] * 1e3, label="ruckig reference", lw=1, ls="--")
+        ax.plot(t, log.x_tool_m[:, i] * 1e3, label="slave tool tip", lw=1, color="k")
+        ax.set_ylabel(f"{name} [mm]")
+        ax.grid(alpha=0.3)
+    surf = scn.tissue.pos_m[2] * 1e3
+    axes[2].axhline(surf, color="tab:red", lw=0.8, ls=":", label="tissue surface at rest")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"{scn.name}: master vs slave position (slave frame)")
+    axes[2].legend(loc="upper right", fontsize=8)
+    axes[2].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_energy(log: RunLog, scn: Scenario, path: Path) -> None:
+    """Passivity observer energy E(n) and passivity controller activity."""
+    t = log.t_s
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True,
+                                 gridspec_kw={"height_ratios": [3, 1]})
+    a0.plot(t, log.energy_J * 1e3, color="k", lw=1.2, label="E(n), two-port observer")
+    a0.axhline(-PASSIVITY_EPSILON_J * 1e3, color="tab:red", ls="--", lw=0.8,
+               label=f"-epsilon = {-PASSIVITY_EPSILON_J * 1e3:g} mJ")
+    a0.set_ylabel("energy into teleoperator [mJ]")
+    a0.grid(alpha=0.3)
+    a0.legend(loc="upper left", fontsize=8)
+    on = "on" if scn.feedback.passivity.enabled else "off"
+    a0.set_title(f"{scn.name}: passivity (controller {on})")
+    a1.plot(t, log.pc_damping, color="tab:purple", lw=1)
+    a1.set_ylabel("PC damping\n[N s/m]")
+    a1.set_xlabel("time [s]")
+    a1.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_plots(out: Path, log: RunLog, scn: Scenario, estimator_name: str) -> list[Path]:
+    paths = [out / "forces.png", out / "positions.png", out / "energy.png"]
+    plot_forces(log, scn, paths[0], estimator_name)
+    plot_positions(log, scn, paths[1])
+    plot_energy(log, scn, paths[2])
+    return paths

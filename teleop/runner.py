@@ -1,0 +1,248 @@
+"""The haptic loop: operator -> master -> scaling -> ruckig -> slave -> estimator -> feedback.
+
+One `TeleopLoop.run()` executes a scenario tick by tick (1 kHz of simulated time) and returns
+a `RunLog` of everything the report needs. The estimator sits behind a `Supervisor`
+(teleop.estimator_link) so a dead or hung service never stops the loop.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from estimator.observation import Observation, WrenchEstimate
+from robots.impedance_controller import CartesianImpedanceController, PoseReference
+from robots.simulation import SlaveSimulation
+from teleop.clocks import Clock, DelayLine, make_clock
+from teleop.estimator_link import EstimatorLink, Supervisor
+from teleop.feedback import ForceFeedback
+from teleop.master_device import MasterDevice, clip_norm
+from teleop.motion_scaling import MotionScaling
+from teleop.operator import ScriptedOperator
+from teleop.passivity import PassivityObserver
+from teleop.scenario import Scenario
+from teleop.smoothing import RuckigSmoother
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # instrument pointing down, sensor x along world x
+
+
+@dataclass
+class RunLog:
+    """Per-tick and per-observation records of one run (arrays filled by `TeleopLoop`)."""
+
+    dt_s: float
+    t_s: np.ndarray  # (N,)
+    x_master_m: np.ndarray  # (N, 3) master handle, master frame
+    v_master_m_s: np.ndarray  # (N, 3) mean velocity over the tick (port velocity)
+    f_hand_N: np.ndarray  # (N, 3) hand on master
+    f_display_N: np.ndarray  # (N, 3) what the device applied from the feedback path
+    f_ideal_N: np.ndarray  # (N, 3) k_f R_ms F_e (true), master frame
+    f_env_N: np.ndarray  # (N, 3) tissue on instrument, world (= slave) frame
+    x_target_m: np.ndarray  # (N, 3) scaled master, slave frame
+    x_ref_m: np.ndarray  # (N, 3) ruckig output
+    x_tool_m: np.ndarray  # (N, 3) tool tip
+    v_tool_m_s: np.ndarray  # (N, 3)
+    wrench_true: np.ndarray  # (N, 6) sensor frame
+    wrench_held: np.ndarray  # (N, 6) latest applied estimate (nan before the first)
+    energy_J: np.ndarray  # (N,) two-port passivity observer E(n)
+    pc_active: np.ndarray  # (N,) bool
+    pc_damping: np.ndarray  # (N,)
+    phase: list[str]  # (N,) operator phase per tick
+    tick_wall_s: np.ndarray  # (N,) work time per tick
+    # per observation (camera rate)
+    obs_t_s: np.ndarray  # (M,)
+    obs_wrench_true: np.ndarray  # (M, 6)
+    obs_wrench_est: np.ndarray  # (M, 6) nan where no estimate came back
+    obs_latency_wall_s: np.ndarray  # (M,) published -> applied, wall [s] (nan: none)
+    obs_delay_sim_s: np.ndarray  # (M,) observation -> applied, simulated [s] (nan: none)
+    clock_stats: dict[str, Any] = field(default_factory=dict)
+    feedback_stats: dict[str, Any] = field(default_factory=dict)
+    supervisor: dict[str, Any] = field(default_factory=dict)
+    link_stats: dict[str, Any] = field(default_factory=dict)
+    video_frames: list[np.ndarray] = field(default_factory=list)
+    video_t_s: list[float] = field(default_factory=list)
+    master_limited_steps: int = 0
+    wall_s: float = 0.0
+
+
+def estimator_options(scn: Scenario) -> dict[str, Any]:
+    """Options for the estimator: the scenario's, plus the slave description `momentum` needs."""
+    opts = dict(scn.estimator.options)
+    if scn.estimator.name == "momentum":
+        opts.setdefault("robot", scn.arm.name)
+        opts.setdefault("base_pos_m", list(scn.arm.base_pos_m))
+    return opts
+
+
+class TeleopLoop:
+    """Runs one scenario with a given estimator link.
+
+    Args:
+        scenario: Validated scenario.
+        link: Estimator connection (zenoh client, or in-process for tests).
+        seed: Seeds sensor noise and the model mismatch.
+        record_video: Keep the estimator camera's frames for an mp4.
+        progress: Show a progress bar on stderr.
+        clock: Override the scenario's clock (tests inject fake time).
+    """
+
+    def __init__(self, scenario: Scenario, link: EstimatorLink, seed: int = 0,
+                 record_video: bool = False, progress: bool = True,
+                 clock: Clock | None = None) -> None:
+        self.scn = scenario
+        self.seed = seed
+        self.record_video = record_video
+        self.progress = progress
+        self.dt = scenario.timestep_s
+        self.sim = SlaveSimulation(scenario.scene(), seed=seed, render=True)
+        self.controller = CartesianImpedanceController(self.sim.slave_model, scenario.controller)
+        self.master = MasterDevice(scenario.master)
+        self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
+        self.scaling = MotionScaling(scenario.scaling)
+        self.smoother = RuckigSmoother(scenario.smoothing, self.dt,
+                                       initial_position=self.sim.tip_position_m())
+        # Start the master where it maps onto the slave's tool tip (clipped into its
+        # workspace), so the run begins without a jump; ruckig absorbs any remainder.
+        x_m0 = self.scaling.R_master_slave @ (self.sim.tip_position_m()
+                                              - np.asarray(scenario.scaling.offset_m)) \
+            / self.scaling.k_p
+        x_m0 = np.clip(x_m0, scenario.master.workspace_min_m, scenario.master.workspace_max_m)
+        self.master.reset(x_m0)
+        self.feedback = ForceFeedback(scenario.feedback, self.scaling.k_f, self.scaling.k_p,
+                                      self.dt)
+        self.observer = PassivityObserver(self.scaling.k_f, self.scaling.k_p, self.dt)
+        self.clock = clock or make_clock(scenario.clock, self.dt)
+        self.supervisor = Supervisor(link, timeout_s=scenario.clock.estimate_timeout_s)
+        self.delay: DelayLine[tuple[WrenchEstimate, float, float]] = DelayLine(
+            scenario.clock.latency_ms * 1e-3)
+        cam = scenario.cameras[scenario.estimator.camera]
+        self.camera = cam.name
+        self.obs_every = max(1, int(round(1.0 / (cam.fps * self.dt))))
+
+    def close(self) -> None:
+        self.sim.close()
+        self.supervisor.close()
+
+    def run(self) -> RunLog:
+        scn, sim, dt = self.scn, self.sim, self.dt
+        n = int(round(scn.run_duration_s() / dt))
+        m_obs = (n + self.obs_every - 1) // self.obs_every
+        z3 = lambda: np.zeros((n, 3))  # noqa: E731
+        log = RunLog(
+            dt_s=dt, t_s=np.arange(n) * dt, x_master_m=z3(), v_master_m_s=z3(), f_hand_N=z3(),
+            f_display_N=z3(), f_ideal_N=z3(), f_env_N=z3(), x_target_m=z3(), x_ref_m=z3(),
+            x_tool_m=z3(), v_tool_m_s=z3(), wrench_true=np.zeros((n, 6)),
+            wrench_held=np.full((n, 6), np.nan), energy_J=np.zeros(n),
+            pc_active=np.zeros(n, bool), pc_damping=np.zeros(n), phase=[""] * n,
+            tick_wall_s=np.zeros(n), obs_t_s=np.zeros(m_obs),
+            obs_wrench_true=np.zeros((m_obs, 6)), obs_wrench_est=np.full((m_obs, 6), np.nan),
+            obs_latency_wall_s=np.full(m_obs, np.nan), obs_delay_sim_s=np.full(m_obs, np.nan),
+        )
+        R_ms = self.scaling.R_master_slave
+        realtime = scn.clock.kind == "realtime"
+        obs_seq_time: dict[int, tuple[float, float]] = {}  # seq -> (sim t, wall published)
+        held = np.full(6, np.nan)
+        jaw_open = False
+        sim.set_jaw(open_=False)
+        st = sim.state()
+        self.supervisor.link.reset()
+        clock = self.clock
+        bar = tqdm(total=n, desc=f"{scn.name} [{scn.estimator.name}]", unit="tick",
+                   disable=not self.progress, file=sys.stderr, mininterval=0.5, leave=False)
+        wall0 = time.perf_counter()
+        clock.start()
+        for k in range(n):
+            t = k * dt
+            tick0 = time.perf_counter()
+            with clock.section("master"):
+                R_master_sensor = R_ms @ st.rotation_world_sensor
+                fb = self.feedback.step(t, R_master_sensor, self.master.velocity_m_per_s)
+                f_hand = self.operator.step(self.master.position_m, self.master.velocity_m_per_s,
+                                            self.master.applied_force_N, t, dt)
+                self.master.set_grasp(self.operator.grasp_closed)
+                self.master.step(f_hand, fb.force_N, dt)
+                self.feedback.record_applied(self.master.applied_force_N,
+                                             self.master.port_velocity_m_per_s)
+                if self.master.grasp_closed == jaw_open:  # button state changed
+                    jaw_open = not self.master.grasp_closed
+                    sim.set_jaw(open_=jaw_open)
+            with clock.section("ruckig"):
+                x_target = self.scaling.slave_target(self.master.position_m)
+                ref = self.smoother.update(x_target)
+            with clock.section("control"):
+                tau = self.controller.torque(
+                    st.q, st.dq,
+                    PoseReference(ref.position[:3], DOWN, ref.velocity[:3], np.zeros(3)))
+            with clock.section("physics"):
+                sim.step(tau)
+                st = sim.state()
+            f_env = st.force_world_N
+            energy = self.observer.update(f_hand, self.master.port_velocity_m_per_s, f_env,
+                                          st.tip_vel_m_s)
+            if k % self.obs_every == 0:
+                j = k // self.obs_every
+                with clock.section("render"):
+                    frames = sim.render(self.camera)
+                if self.record_video:
+                    log.video_frames.append(frames[0])
+                    log.video_t_s.append(t)
+                obs = Observation(seq=j, sim_time_s=t, wall_time_s=time.time(), frames=frames,
+                                  x_tool=st.x_tool, q=st.q, dq=st.dq, tau=st.tau,
+                                  true_wrench=st.wrench_measured, task=scn.name)
+                log.obs_t_s[j] = t
+                log.obs_wrench_true[j] = st.wrench_sensor
+                with clock.section("estimator"):
+                    sent = self.supervisor.publish(obs, t)
+                    obs_seq_time[j] = (t, time.perf_counter())
+                    if sent and not realtime:
+                        est = self.supervisor.collect_lockstep(j, t)
+                        if est is not None:
+                            self.delay.push((est, t, time.perf_counter()), t)
+            with clock.section("estimator"):
+                if realtime:
+                    for est in self.supervisor.collect_realtime(t):
+                        if est.seq in obs_seq_time:
+                            self.delay.push((est, obs_seq_time[est.seq][0], time.perf_counter()),
+                                            t)
+                for est, t_obs, _ in self.delay.pop_due(t):
+                    if 0 <= est.seq < m_obs:
+                        log.obs_wrench_est[est.seq] = est.wrench
+                        sent_wall = obs_seq_time.get(est.seq, (t_obs, np.nan))[1]
+                        log.obs_latency_wall_s[est.seq] = time.perf_counter() - sent_wall
+                        log.obs_delay_sim_s[est.seq] = t - t_obs
+                    if self.feedback.submit(est.wrench, t_obs, t):
+                        held = np.asarray(est.wrench, dtype=float)
+            log.x_master_m[k] = self.master.position_m
+            log.v_master_m_s[k] = self.master.port_velocity_m_per_s
+            log.f_hand_N[k] = f_hand
+            log.f_display_N[k] = clip_norm(fb.force_N, scn.master.force_limit_N)
+            log.f_ideal_N[k] = self.scaling.k_f * (R_ms @ f_env)
+            log.f_env_N[k] = f_env
+            log.x_target_m[k] = x_target
+            log.x_ref_m[k] = ref.position[:3]
+            log.x_tool_m[k] = st.tip_pos_m
+            log.v_tool_m_s[k] = st.tip_vel_m_s
+            log.wrench_true[k] = st.wrench_sensor
+            log.wrench_held[k] = held
+            log.energy_J[k] = energy
+            log.pc_active[k] = fb.passivity.active
+            log.pc_damping[k] = fb.passivity.damping_N_s_per_m
+            log.phase[k] = self.operator.phase
+            log.tick_wall_s[k] = time.perf_counter() - tick0
+            clock.tick()
+            if k % 100 == 99:
+                bar.update(100)
+        bar.close()
+        log.wall_s = time.perf_counter() - wall0
+        log.clock_stats = clock.stats().to_dict()
+        log.feedback_stats = self.feedback.stats.to_dict()
+        log.supervisor = self.supervisor.describe()
+        link = self.supervisor.link
+        log.link_stats = link.stats.summary()
+        log.master_limited_steps = int(getattr(self.master, "force_limited_steps", 0))
+        return log

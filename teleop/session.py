@@ -1,0 +1,105 @@
+"""One run end to end: load the scenario, start the estimator, loop, write the outputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from teleop.estimator_link import EstimatorLink, InProcessLink
+from teleop.report import build_report, write_plots, write_report
+from teleop.runner import RunLog, TeleopLoop, estimator_options
+from teleop.scenario import Scenario, load_scenario
+
+
+@dataclass
+class RunRequest:
+    """What `teleop run` was asked to do."""
+
+    scenario: str | Path
+    out: Path
+    estimator: str | None = None
+    model: str | None = None
+    clock: str | None = None
+    seed: int | None = None
+    overrides: list[str] = dataclasses.field(default_factory=list)
+    endpoint: str | None = None
+    in_process: bool = False
+    video: bool = False
+    progress: bool = True
+
+
+def resolve(req: RunRequest) -> Scenario:
+    """The scenario with the command line applied (command-line flags win over --set)."""
+    extra = list(req.overrides)
+    if req.estimator:
+        extra.append(f'estimator.name="{req.estimator}"')
+    if req.model:
+        extra.append(f'estimator.model="{Path(req.model).as_posix()}"')
+    if req.clock:
+        extra.append(f'clock.kind="{req.clock}"')
+    if req.seed is not None:
+        extra.append(f"seed={req.seed}")
+    if req.endpoint:
+        extra.append(f'estimator.endpoint="{req.endpoint}"')
+    return load_scenario(req.scenario, extra)
+
+
+def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, dict[str, Any]]:
+    """Start (or connect to) the estimator; returns the link and its description."""
+    from estimator import registry
+
+    sel = scn.estimator
+    opts = estimator_options(scn)
+    model = sel.model or None
+    if model is not None and not Path(model).exists():
+        raise FileNotFoundError(f"model file not found: {model}")
+    info: dict[str, Any] = {"name": sel.name, "model": sel.model, "options": opts}
+    if in_process:
+        kwargs = dict(opts)
+        if model:
+            kwargs["model"] = model
+        link: EstimatorLink = InProcessLink(registry.create(sel.name, **kwargs))
+        info.update(process="in-process", pid=os.getpid(), endpoint="")
+        return link, info
+    if sel.name not in registry.available() and not sel.endpoint:
+        registry.create(sel.name)  # raises UnknownEstimatorError listing what exists
+    from estimator.client import EstimatorClient
+
+    if sel.endpoint:
+        client = EstimatorClient.connect(sel.endpoint)
+    else:
+        client = EstimatorClient.spawn(sel.name, model_path=model, options=opts)
+    info.update(process="zenoh", pid=client.pid,
+                endpoint=client.endpoints[0] if client.endpoints else sel.endpoint,
+                run_id=client.run_id)
+    return client, info
+
+
+def run_scenario(req: RunRequest) -> dict[str, Any]:
+    """Run and write report.json, scenario.toml, plots (and video.mp4); return the report."""
+    scn = resolve(req)
+    req.out.mkdir(parents=True, exist_ok=True)
+    (req.out / "scenario.toml").write_text(scn.to_toml())
+    link, info = open_link(scn, req.in_process)
+    loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video, progress=req.progress)
+    try:
+        log = loop.run()
+    finally:
+        loop.close()
+    return finish(scn, log, info, req.out, video=req.video)
+
+
+def finish(scn: Scenario, log: RunLog, info: dict[str, Any], out: Path,
+           video: bool = False) -> dict[str, Any]:
+    report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
+    write_report(out, report)
+    write_plots(out, log, scn, scn.estimator.name)
+    if video:
+        from teleop.video import write_video
+
+        cam = scn.cameras[scn.estimator.camera]
+        write_video(out / "video.mp4", log, cam.fps, scn.scaling.force_scale)
+    return report

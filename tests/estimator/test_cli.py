@@ -1,0 +1,73 @@
+"""The `estimator` CLI: plugin estimators are listed, unknown names exit 2, verbs can be added."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from estimator import cli
+
+
+def run_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "estimator.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+
+
+def test_list_shows_builtin_and_entry_point_estimators(plugin_env: dict[str, str]) -> None:
+    """`estimator list` names plugins found through the entry-point group, with their docstring."""
+    out = run_cli("list", env=plugin_env)
+    assert out.returncode == 0, out.stderr
+    lines = {line.split()[0]: line for line in out.stdout.splitlines()}
+    assert {"oracle", "zero", "nan-estimator", "hang-estimator", "counter-estimator"} <= set(lines)
+    assert "Returns a NaN wrench" in lines["nan-estimator"]
+    assert "Always returns a zero wrench" in lines["zero"]
+
+
+def test_unknown_estimator_exits_2_listing_available() -> None:
+    """`serve --estimator nope` exits with code 2 and names the estimators that exist."""
+    out = run_cli("serve", "--estimator", "nope")
+    assert out.returncode == cli.EXIT_USAGE == 2
+    assert "unknown estimator 'nope'" in out.stderr and "oracle" in out.stderr
+
+
+def test_listen_and_connect_are_exclusive() -> None:
+    """`serve` refuses --listen together with --connect (argparse usage error, code 2)."""
+    out = run_cli(
+        "serve", "--estimator", "zero", "--listen", "tcp/127.0.0.1:0", "--connect", "tcp/h:1"
+    )
+    assert out.returncode == 2 and "not allowed with" in out.stderr
+
+
+def test_registered_command_is_parsed_and_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A verb added with register_command shows in the parser and its exit code is returned."""
+    monkeypatch.setattr(cli, "COMMANDS", dict(cli.COMMANDS))
+    seen: list[int] = []
+
+    def add_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--n", type=int, default=1)
+
+    def run(args: argparse.Namespace) -> int:
+        seen.append(args.n)
+        return 7
+
+    cli.register_command("hello", add_args, run, "say hello")
+    assert cli.main(["hello", "--n", "3"]) == 7 and seen == [3]
+    assert "hello" in cli.build_parser().format_help()
+    with pytest.raises(ValueError, match="already registered"):
+        cli.register_command("hello", add_args, lambda a: 0)
+
+
+def test_option_values_are_json_or_strings() -> None:
+    """--option KEY=VALUE reads VALUE as JSON when it is JSON, else as a string."""
+    assert cli._option("hang_after=2") == ("hang_after", 2)
+    assert cli._option("backbone=vgg16") == ("backbone", "vgg16")
+    with pytest.raises(argparse.ArgumentTypeError):
+        cli._option("novalue")
