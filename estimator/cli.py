@@ -116,7 +116,7 @@ def _run_serve(args: argparse.Namespace) -> int:
     from estimator.protocol import Keys
     from estimator.registry import create
     from estimator.service import EstimatorService
-    from estimator.zenoh_session import DEFAULT_LISTEN, is_loopback, resolve_port
+    from estimator.zenoh_session import DEFAULT_LISTEN, error_text, is_loopback, resolve_port
 
     options = dict(args.option)
     if args.model is not None:
@@ -144,7 +144,8 @@ def _run_serve(args: argparse.Namespace) -> int:
         service.open()
     except zenoh.ZError as e:
         print(
-            f"estimator serve: cannot open the zenoh session on {listen or connect}: {e}",
+            f"estimator serve: cannot open the zenoh session on {listen or connect}: "
+            f"{error_text(e)}",
             file=sys.stderr,
         )
         return EXIT_OPEN_FAILED

@@ -46,7 +46,7 @@ from estimator.protocol import (
     encode_observation,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, direct_callback, free_loopback_port, session_config
+from estimator.zenoh_session import PRIORITY, error_text, free_loopback_port, session_config
 
 #: Default wait for a spawned service to print its ready line (a model may load first) [s].
 START_TIMEOUT_S = 30.0
@@ -67,6 +67,8 @@ _MAX_PENDING = 4096
 #: Spawn attempts when the chosen port was taken between choosing and binding.
 _SPAWN_ATTEMPTS = 3
 _OUTPUT_TAIL_LINES = 40
+#: connect() without a run id: pause between the two liveliness queries that must agree [s].
+_DISCOVERY_SETTLE_S = 0.1
 
 _LIVE_CLIENTS: set[EstimatorClient] = set()
 
@@ -319,11 +321,9 @@ class EstimatorClient:
             inbox.put(("alive", self._token_alive, time.perf_counter()))
 
         self._declared = [
-            session.declare_subscriber(self.keys.wrench, direct_callback(on_wrench)),
-            session.declare_subscriber(self.keys.status, direct_callback(on_status)),
-            session.liveliness().declare_subscriber(
-                self.keys.alive, direct_callback(on_alive), history=True
-            ),
+            session.declare_subscriber(self.keys.wrench, on_wrench),
+            session.declare_subscriber(self.keys.status, on_status),
+            session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True),
         ]
         self._obs_pub = session.declare_publisher(self.keys.obs, express=True, priority=PRIORITY)
         self._control_pub = session.declare_publisher(
@@ -626,22 +626,28 @@ def _open(endpoints: Sequence[str]) -> zenoh.Session:
         return zenoh.open(session_config(connect=endpoints))
     except zenoh.ZError as e:
         raise ServiceUnavailableError(
-            f"cannot reach {', '.join(endpoints)}: {str(e).split(' at ')[0]}"
+            f"cannot reach {', '.join(endpoints)}: {error_text(e)}"
         ) from None
 
 
 def _discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> str:
-    """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`."""
+    """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`.
+
+    One service must be the only one in two queries `_DISCOVERY_SETTLE_S` apart: tokens of
+    services that started a moment ago may still be on their way through a router.
+    """
     deadline = time.monotonic() + timeout_s
     session = _open(endpoints)
+    previous: set[str] = set()
     try:
         while True:
             found = set()
             for reply in session.liveliness().get(f"{prefix}/*/alive", timeout=0.5):
                 if reply.ok is not None:
                     found.add(str(reply.ok.key_expr).split("/")[-2])
-            if len(found) == 1:
+            if len(found) == 1 and found == previous:
                 return found.pop()
+            previous = found
             if len(found) > 1:
                 raise ServiceUnavailableError(
                     f"several estimator services under {prefix!r}: {sorted(found)}; "
@@ -652,12 +658,21 @@ def _discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) ->
                     f"no estimator service announced itself under {prefix!r} at "
                     f"{', '.join(endpoints)} within {timeout_s:g} s"
                 )
-            time.sleep(0.05)
+            time.sleep(_DISCOVERY_SETTLE_S)
     finally:
         session.close()
 
 
-@atexit.register
 def _close_all() -> None:
     for client in list(_LIVE_CLIENTS):
         client.close()
+
+
+# zenoh-python runs each subscriber callback on a Python thread of its own, and those threads are
+# not daemons: the interpreter joins them at exit *before* it runs `atexit` handlers, so with a
+# session still open it would wait forever and the child would never be stopped. The hook that
+# runs before that join (the one concurrent.futures uses) closes our clients first.
+_register_early = getattr(threading, "_register_atexit", None)
+if _register_early is not None:
+    _register_early(_close_all)
+atexit.register(_close_all)

@@ -36,7 +36,7 @@ from estimator.protocol import (
     encode_wrench,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, direct_callback, session_config
+from estimator.zenoh_session import PRIORITY, session_config
 
 #: Most queued, not yet handled messages; beyond it observations are refused as overload.
 MAX_BACKLOG = 256
@@ -112,8 +112,8 @@ class EstimatorService:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         self._subscribers = [
-            session.declare_subscriber(self.keys.obs, direct_callback(self._on_obs)),
-            session.declare_subscriber(self.keys.control, direct_callback(self._on_control)),
+            session.declare_subscriber(self.keys.obs, self._on_obs),
+            session.declare_subscriber(self.keys.control, self._on_control),
         ]
         # Declared last: once a client sees the token, everything above is in place.
         self._token = session.liveliness().declare_token(self.keys.alive)

@@ -127,9 +127,9 @@ def summary(
     return {
         "pcc": json_floats(m.pcc),
         "rmse_normalized": json_floats(m.rmse),
-        "pcc_mean": json_float(np.nanmean(m.pcc)) if np.isfinite(m.pcc).any() else None,
+        "pcc_mean": json_float(float(np.nanmean(m.pcc))) if np.isfinite(m.pcc).any() else None,
         "rmse_normalized_mean": (
-            json_float(np.nanmean(m.rmse)) if np.isfinite(m.rmse).any() else None
+            json_float(float(np.nanmean(m.rmse))) if np.isfinite(m.rmse).any() else None
         ),
         "mre": json_float(m.mre),
         "n_samples": m.n_samples,

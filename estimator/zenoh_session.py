@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 import re
 import socket
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import zenoh
 
@@ -80,11 +79,6 @@ def session_config(
     return conf
 
 
-def direct_callback(fn: Callable[[Any], Any]) -> zenoh.handlers.Callback[Any]:
-    """A zenoh callback run on zenoh's own network thread, for tiny callbacks (queue a payload).
-
-    zenoh-python's default (`indirect=True`) runs each subscriber's callback on a Python thread
-    of its own: one more thread hop per message, and those threads are not daemons, so an
-    interpreter whose sessions are still open blocks at exit before `atexit` handlers run.
-    """
-    return zenoh.handlers.Callback(fn, indirect=False)
+def error_text(e: BaseException) -> str:
+    """A zenoh error without the Rust source location zenoh appends (`... at src/x.rs:41.`)."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?\s*$", "", str(e)).strip()

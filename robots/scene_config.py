@@ -11,14 +11,19 @@ ROBOT_NAMES = ("panda", "ur5")
 
 @dataclass
 class ArmConfig:
-    """The slave arm and how far its true dynamics differ from the model."""
+    """The slave arm and how far its true dynamics differ from the model.
+
+    The true (MuJoCo) arm has joint friction and link masses off by up to +-mass_mismatch
+    (a seeded pattern); the controller and the momentum observer use the nominal Pinocchio
+    model, as on a real robot.
+    """
 
     name: str = field("panda", choices=ROBOT_NAMES)  # example-robot-data robot
     base_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # arm base in world [m]
     q_home_rad: list[float] | None = None  # start configuration [rad]; None: per-robot default
-    joint_friction_Nm: float = field(0.0, min=0.0)  # Coulomb friction per joint (true arm) [N m]
-    joint_damping_Nms: float = field(0.0, min=0.0)  # viscous friction per joint (true arm) [N m s]
-    mass_mismatch: float = field(0.0, min=0.0, max=0.5)  # relative link-mass error of the true arm [-]
+    joint_friction_Nm: float = field(0.1, min=0.0)  # Coulomb friction per joint (true arm) [N m]
+    joint_damping_Nms: float = field(0.05, min=0.0)  # viscous friction per joint (true arm) [N m s]
+    mass_mismatch: float = field(0.03, min=0.0, max=0.5)  # link-mass error of the true arm, +- [-]
 
 
 @dataclass

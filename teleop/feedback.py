@@ -263,7 +263,11 @@ class ForceFeedback:
         return True
 
     def step(
-        self, t_s: float, R_master_sensor: FloatArray, v_master_m_per_s: FloatArray
+        self,
+        t_s: float,
+        R_master_sensor: FloatArray,
+        v_master_m_per_s: FloatArray,
+        f_hand_N: FloatArray | None = None,
     ) -> FeedbackOutput:
         """One haptic tick.
 
@@ -273,6 +277,8 @@ class ForceFeedback:
                 (3, 3) (R_master_slave · R_slave_sensor).
             v_master_m_per_s: Master velocity now [m/s], (3,) (`MasterDevice.velocity_m_per_s`),
                 for the passivity controller's prediction of this tick's energy.
+            f_hand_N: Hand force on the master this tick [N], (3,): the master port of the
+                two-port observers (`passivity.observer` "two_port", "two_port_true").
         """
         c = self.config
         self._n["ticks"] += 1
@@ -300,8 +306,11 @@ class ForceFeedback:
         max_delta = c.rate_limit_N_per_s * self.dt_s
         self._rate_limited = self._rate_limited + clip_norm(faded - self._rate_limited, max_delta)
         f_fb = self._rate_limited.copy()
-        # Power into the network behind the device is -F_fb · v_m (F_fb acts on the master).
-        action = self._pc.step(-f_fb, v_master_m_per_s)
+        if self.two_port and f_hand_N is not None:
+            action = self._pc.step(np.asarray(f_hand_N, dtype=float), v_master_m_per_s)
+        else:
+            # Power into the network behind the device is -F_fb · v_m (F_fb acts on the master).
+            action = self._pc.step(-f_fb, v_master_m_per_s)
         return FeedbackOutput(
             force_N=f_fb + action.force_N,
             held_sensor_N=held.copy(),
@@ -315,8 +324,35 @@ class ForceFeedback:
             passivity=action,
         )
 
+    @property
+    def two_port(self) -> bool:
+        """The passivity ledger watches the teleoperator two-port, not the display one-port."""
+        return self.config.passivity.observer != "display"
+
+    def book_slave_port(self, wrench_estimate: FloatArray, R_slave_sensor: FloatArray,
+                        tool_displacement_m: FloatArray) -> None:
+        """Observer "two_port": book (k_f/k_p) F_hat . dx_s for an estimate that just arrived.
+
+        Args:
+            wrench_estimate: The estimate [N, N m], sensor frame, (6,) (forces used).
+            R_slave_sensor: Sensor orientation in the slave frame at its observation, (3, 3).
+            tool_displacement_m: Tool-tip motion over the frame the estimate answers [m], (3,).
+        """
+        if self.config.passivity.observer != "two_port":
+            return
+        w = np.asarray(wrench_estimate, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            return
+        f = np.asarray(R_slave_sensor, dtype=float) @ w[:3]
+        self._pc.book(self._pc.env_weight * float(f @ np.asarray(tool_displacement_m, float)))
+
     def record_applied(
-        self, applied_force_N: FloatArray, port_velocity_m_per_s: FloatArray
+        self,
+        applied_force_N: FloatArray,
+        port_velocity_m_per_s: FloatArray,
+        f_hand_N: FloatArray | None = None,
+        f_env_N: FloatArray | None = None,
+        v_tool_m_per_s: FloatArray | None = None,
     ) -> None:
         """Tell the passivity ledger what really acted over the tick that `step` prepared.
 
@@ -325,4 +361,9 @@ class ForceFeedback:
         books `step`'s prediction (force about to be displayed times the velocity at the
         tick's start), which misses what the device's mass and force limit do within the tick.
         """
+        if self.two_port and f_hand_N is not None:
+            true_env = self.config.passivity.observer == "two_port_true"
+            self._pc.record(np.asarray(f_hand_N, dtype=float), port_velocity_m_per_s,
+                            f_env_N if true_env else None, v_tool_m_per_s if true_env else None)
+            return
         self._pc.record(-np.asarray(applied_force_N, dtype=float), port_velocity_m_per_s)

@@ -24,6 +24,11 @@ from estimator.observation import FloatArray
 #: 1 mJ is about 2 % of the energy a 3 N press over 2 cm puts in, and well above the rounding
 #: of the energy sum over a minute at 1 kHz.
 PASSIVITY_EPSILON_J = 1e-3
+#: Relative part of the tolerance: a share of the energy that flowed through both ports
+#: (sum of |power| dt). Time discretization, the 50 Hz estimate hold and the estimate delay
+#: move energy around in proportion to what flows, so a long, forceful run gets a
+#: proportionally larger tolerance; epsilon = max(PASSIVITY_EPSILON_J, share * throughput).
+PASSIVITY_RELATIVE_EPSILON = 0.05
 
 #: Displayed-force power above this frequency counts as oscillation [Hz].
 OSCILLATION_CUTOFF_HZ = 10.0
@@ -260,13 +265,36 @@ class PassivitySummary(_Result):
 
 
 def passivity_summary(
-    energy_J: FloatArray, epsilon_J: float = PASSIVITY_EPSILON_J
+    energy_J: FloatArray,
+    epsilon_J: float = PASSIVITY_EPSILON_J,
+    throughput_J: float = 0.0,
+    relative: float = PASSIVITY_RELATIVE_EPSILON,
 ) -> PassivitySummary:
-    """Summarise an energy trace E(n), (N,) (E(0) = 0 is implied)."""
+    """Summarise an energy trace E(n), (N,) (E(0) = 0 is implied).
+
+    The tolerance is max(epsilon_J, relative * throughput_J), throughput_J the energy that
+    flowed through the ports in either direction [J] (`port_throughput_J`).
+    """
+    epsilon_J = max(epsilon_J, relative * max(throughput_J, 0.0))
     e = np.asarray(energy_J, dtype=float).reshape(-1)
     e_min = min(float(np.min(e, initial=0.0)), 0.0)
     final = float(e[-1]) if e.size else 0.0
     return PassivitySummary(bool(e_min >= -epsilon_J), e_min, final, epsilon_J)
+
+
+def port_throughput_J(
+    f_hand_N: FloatArray,
+    v_master_m_per_s: FloatArray,
+    f_env_N: FloatArray,
+    v_tool_m_per_s: FloatArray,
+    force_scale: float,
+    position_scale: float,
+    dt_s: float,
+) -> float:
+    """dT sum(|F_h . v_m| + (k_f/k_p) |F_e . v_s|): energy through both ports either way [J]."""
+    p_h = np.abs(np.einsum("ij,ij->i", _2d(f_hand_N), _2d(v_master_m_per_s)))
+    p_e = np.abs(np.einsum("ij,ij->i", _2d(f_env_N), _2d(v_tool_m_per_s)))
+    return float(np.sum(p_h + (force_scale / position_scale) * p_e) * dt_s)
 
 
 def oscillation_index(

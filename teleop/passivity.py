@@ -41,6 +41,15 @@ class PassivityConfig:
     """The passivity controller at the master port."""
 
     enabled: bool = field(True)  # add damping when the observed energy would go negative
+    # What the controller's energy ledger observes:
+    #  "display" (default): the one-port behind the device, power -F_fb . v_m (needs nothing
+    #     but the displayed force and the master velocity);
+    #  "two_port": DESIGN.md's two-port, F_h . v_m at the master plus (k_f/k_p) F_hat . dx_s at
+    #     the slave, each estimate booked when it arrives against the tool's motion over the
+    #     frame it answers (Ryu-Hannaford style delayed energy; implementable, no sensor);
+    #  "two_port_true": the same with the privileged true tissue force every tick: a testbed
+    #     upper bound that a sensorless system cannot build.
+    observer: str = field("display", choices=("display", "two_port", "two_port_true"))
     # [N s/m] alpha_max; keep alpha_max · dt / master mass < 1 so one tick of damping cannot
     # reverse the motion (1 ms and 0.15 kg: below 150 N s/m).
     max_damping_N_s_per_m: float = field(100.0, gt=0.0)
@@ -211,6 +220,12 @@ class PassivityController:
         self._ledger_J = predicted + dissipated
         self.min_energy_J = min(self.min_energy_J, self._ledger_J)
         return PassivityAction(-alpha * v, alpha, self._ledger_J, predicted, alpha > 0.0)
+
+    def book(self, energy_J: float) -> float:
+        """Add energy that became known late (a delayed port's); returns the ledger."""
+        self._ledger_J += float(energy_J)
+        self.min_energy_J = min(self.min_energy_J, self._ledger_J)
+        return self._ledger_J
 
     def record(
         self,

@@ -21,6 +21,7 @@ from teleop.metrics import (  # noqa: E402
     oscillation_index,
     passivity_summary,
     peak_norm,
+    port_throughput_J,
     percentile_ms,
     safety_metrics,
     transparency_metrics,
@@ -71,12 +72,15 @@ def build_report(scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], 
             ratios[f"{f:g}"] = impedance_ratio(log.f_hand_N, log.v_master_m_s, log.f_env_N,
                                                log.v_tool_m_s, dt, f, k_f, k_p)
         tr_d["impedance_ratio"] = ratios
-    ps = passivity_summary(log.energy_J, PASSIVITY_EPSILON_J)
+    throughput = port_throughput_J(log.f_hand_N, log.v_master_m_s, log.f_env_N,
+                                   log.v_tool_m_s, k_f, k_p, dt)
+    ps = passivity_summary(log.energy_J, PASSIVITY_EPSILON_J, throughput)
     stab = {
         "passive": ps.passive,
         "min_energy_J": ps.min_energy_J,
         "final_energy_J": ps.final_energy_J,
         "epsilon_J": ps.epsilon_J,
+        "throughput_J": throughput,
         "oscillation_index": oscillation_index(log.f_display_N, dt),
         "pc_active_fraction": float(np.mean(log.pc_active)) if len(log.pc_active) else 0.0,
         "passivity_controller": bool(scn.feedback.passivity.enabled),
@@ -221,14 +225,14 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_energy(log: RunLog, scn: Scenario, path: Path) -> None:
+def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
     """Passivity observer energy E(n) and passivity controller activity."""
     t = log.t_s
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True,
                                  gridspec_kw={"height_ratios": [3, 1]})
     a0.plot(t, log.energy_J * 1e3, color="k", lw=1.2, label="E(n), two-port observer")
-    a0.axhline(-PASSIVITY_EPSILON_J * 1e3, color="tab:red", ls="--", lw=0.8,
-               label=f"-epsilon = {-PASSIVITY_EPSILON_J * 1e3:g} mJ")
+    a0.axhline(-epsilon_J * 1e3, color="tab:red", ls="--", lw=0.8,
+               label=f"-epsilon = {-epsilon_J * 1e3:.3g} mJ")
     a0.set_ylabel("energy into teleoperator [mJ]")
     a0.grid(alpha=0.3)
     a0.legend(loc="upper left", fontsize=8)
@@ -243,9 +247,10 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path) -> None:
     plt.close(fig)
 
 
-def write_plots(out: Path, log: RunLog, scn: Scenario, estimator_name: str) -> list[Path]:
+def write_plots(out: Path, log: RunLog, scn: Scenario, estimator_name: str,
+                epsilon_J: float = PASSIVITY_EPSILON_J) -> list[Path]:
     paths = [out / "forces.png", out / "positions.png", out / "energy.png"]
     plot_forces(log, scn, paths[0], estimator_name)
     plot_positions(log, scn, paths[1])
-    plot_energy(log, scn, paths[2])
+    plot_energy(log, scn, paths[2], epsilon_J)
     return paths

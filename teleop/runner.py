@@ -146,10 +146,13 @@ class TeleopLoop:
         R_ms = self.scaling.R_master_slave
         realtime = scn.clock.kind == "realtime"
         obs_seq_time: dict[int, tuple[float, float]] = {}  # seq -> (sim t, wall published)
+        # seq -> (R_world_sensor, tool motion over the frame) for the two-port energy ledger
+        obs_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         held = np.full(6, np.nan)
         jaw_open = False
         sim.set_jaw(open_=False)
         st = sim.state()
+        last_obs_tip = st.tip_pos_m.copy()
         self.supervisor.link.reset()
         clock = self.clock
         bar = tqdm(total=n, desc=f"{scn.name} [{scn.estimator.name}]", unit="tick",
@@ -161,13 +164,14 @@ class TeleopLoop:
             tick0 = time.perf_counter()
             with clock.section("master"):
                 R_master_sensor = R_ms @ st.rotation_world_sensor
-                fb = self.feedback.step(t, R_master_sensor, self.master.velocity_m_per_s)
                 f_hand = self.operator.step(self.master.position_m, self.master.velocity_m_per_s,
                                             self.master.applied_force_N, t, dt)
+                fb = self.feedback.step(t, R_master_sensor, self.master.velocity_m_per_s, f_hand)
                 self.master.set_grasp(self.operator.grasp_closed)
                 self.master.step(f_hand, fb.force_N, dt)
                 self.feedback.record_applied(self.master.applied_force_N,
-                                             self.master.port_velocity_m_per_s)
+                                             self.master.port_velocity_m_per_s, f_hand,
+                                             st.force_world_N, st.tip_vel_m_s)
                 if self.master.grasp_closed == jaw_open:  # button state changed
                     jaw_open = not self.master.grasp_closed
                     sim.set_jaw(open_=jaw_open)
@@ -195,6 +199,8 @@ class TeleopLoop:
                                   x_tool=st.x_tool, q=st.q, dq=st.dq, tau=st.tau,
                                   true_wrench=st.wrench_measured, task=scn.name)
                 log.obs_t_s[j] = t
+                obs_pose[j] = (st.rotation_world_sensor, st.tip_pos_m - last_obs_tip)
+                last_obs_tip = st.tip_pos_m.copy()
                 log.obs_wrench_true[j] = st.wrench_sensor
                 with clock.section("estimator"):
                     sent = self.supervisor.publish(obs, t)
@@ -217,6 +223,9 @@ class TeleopLoop:
                         log.obs_delay_sim_s[est.seq] = t - t_obs
                     if self.feedback.submit(est.wrench, t_obs, t):
                         held = np.asarray(est.wrench, dtype=float)
+                        info = obs_pose.get(est.seq)
+                        if info is not None:
+                            self.feedback.book_slave_port(est.wrench, info[0], info[1])
             log.x_master_m[k] = self.master.position_m
             log.v_master_m_s[k] = self.master.port_velocity_m_per_s
             log.f_hand_N[k] = f_hand

@@ -96,7 +96,7 @@ def finish(scn: Scenario, log: RunLog, info: dict[str, Any], out: Path,
            video: bool = False) -> dict[str, Any]:
     report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     write_report(out, report)
-    write_plots(out, log, scn, scn.estimator.name)
+    write_plots(out, log, scn, scn.estimator.name, report["stability"]["epsilon_J"])
     if video:
         from teleop.video import write_video
 

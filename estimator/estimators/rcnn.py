@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -118,8 +119,8 @@ def load_rcnn(path: str | os.PathLike[str]) -> LoadedRCNN:
         ModelFileError: The files are missing or invalid, hold another model type, or lack
             the preprocessing config; the message names the file.
     """
-    header = read_model_header(path)
-    loaded = load_model(path)
+    header = read_model_header(Path(path))
+    loaded = load_model(Path(path))
     if not isinstance(loaded.model, RCNN):
         raise ModelFileError(
             f"{path}: holds a {header.get('model_type')!r} model, not an RCNN "

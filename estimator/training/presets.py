@@ -223,32 +223,36 @@ def _recurrent_table3(case: str) -> dict[str, Any]:
     return {"hidden": rec.hidden, "layers": rec.layers, "dropout": rec.dropout}
 
 
+def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
+    """A reduced VGG16: the paper's network at 96 px, a few hundred steps on few episodes."""
+    model = dataclasses.replace(RCNNConfig.paper(case, "vgg16"), input_size_px=96)
+    cnn = CNNStageConfig(
+        learning_rate=1e-5,
+        batch_frames=16,
+        clip_frames=8,
+        iterations=300,
+        eval_max_frames=200,
+        checkpoint_every=50,
+    )
+    lstm = LSTMStageConfig(
+        learning_rate=1e-3,
+        batch_windows=32,
+        loss_alpha=LOSSES[loss],
+        window_stride=8,
+        epochs=30,
+        grad_clip_norm=5.0,
+        checkpoint_every=100,
+    )
+    return TrainingPlan("cpu", case, loss, "vgg16", model, cnn, lstm, "reduced", 8, 4)
+
+
 def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     uses_video = CASES[case][0]
     if uses_video and backbone == "vgg16":
-        # A reduced VGG16: the paper's network at 96 px, a few hundred steps on few episodes.
-        model = dataclasses.replace(RCNNConfig.paper(case, "vgg16"), input_size_px=96)
-        cnn = CNNStageConfig(
-            learning_rate=1e-5,
-            batch_frames=16,
-            clip_frames=8,
-            iterations=300,
-            eval_max_frames=200,
-            checkpoint_every=50,
-        )
-        lstm = LSTMStageConfig(
-            learning_rate=1e-3,
-            batch_windows=32,
-            loss_alpha=LOSSES[loss],
-            window_stride=8,
-            epochs=30,
-            grad_clip_norm=5.0,
-            checkpoint_every=100,
-        )
-        return TrainingPlan("cpu", case, loss, backbone, model, cnn, lstm, "reduced", 8, 4)
+        return _cpu_vgg16(case, loss)
     rec = _recurrent_table3(case)
     model = RCNNConfig(backbone="compact", case=case, input_size_px=112, feature_dim=256, **rec)
-    cnn = None
+    cnn: CNNStageConfig | None = None
     if uses_video:
         cnn = CNNStageConfig(
             learning_rate=1e-3,
@@ -297,7 +301,7 @@ def _quick(case: str, loss: str, backbone: str) -> TrainingPlan:
         )
     lstm = LSTMStageConfig(
         learning_rate=3e-3,
-        batch_windows=16,
+        batch_windows=8,
         loss_alpha=LOSSES[loss],
         window_stride=8,
         epochs=2,

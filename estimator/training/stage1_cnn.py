@@ -9,7 +9,7 @@ clips are drawn in random order, and the GDL never crosses clips.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -81,7 +81,7 @@ class CNNStage:
         picks = np.unique(np.linspace(0, len(held) - 1, n_clips).round().astype(int))
         self._heldout = [held[int(i)] for i in picks] if len(held) else []
 
-    def collate(self, indices: Sequence[int]) -> CNNBatch:
+    def collate(self, indices: Iterable[int]) -> CNNBatch:
         """The batch of training clips `indices` (window indices of `windows`)."""
         items = [self.windows[int(i)] for i in indices]
         frames = np.stack([it["frames"] for it in items]).astype(np.float32)

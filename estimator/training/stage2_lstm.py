@@ -10,7 +10,7 @@ from the first step to the last, as the streaming estimator does.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -92,7 +92,7 @@ class LSTMStage:
         self.items_per_window = 1
         self._heldout = [_arrays(e) for e in heldout]
 
-    def collate(self, indices: Sequence[int]) -> LSTMBatch:
+    def collate(self, indices: Iterable[int]) -> LSTMBatch:
         """The batch of training windows `indices`."""
         items = [self.windows[int(i)] for i in indices]
         phi = np.stack([_phi(it) for it in items])  # (B, T, D)

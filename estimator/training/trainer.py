@@ -36,7 +36,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -65,12 +65,14 @@ from estimator.dataset import (
     read_episode,
     split_by_episode,
 )
+from estimator.estimators.armax import ArmaxModel, ArmaxOrders
 from estimator.estimators.rcnn import CASE_ESTIMATORS, SignalScaling
 from estimator.exceptions import ModelFileError
 from estimator.models.rcnn import RCNN
 from estimator.models.vgg16 import VGG16Regressor, load_torchvision_weights
 from estimator.normalization import Normalizer
 from estimator.preprocessing import PAPER_K, PreprocessConfig
+from estimator.signal_metrics import summary
 from estimator.training.features import MODES, Mode, cached_features, cached_frames, state_digest
 from estimator.training.presets import (
     CNNStageConfig,
@@ -161,7 +163,7 @@ class Stage(Protocol):
     windows_per_batch: int
     items_per_window: int
 
-    def collate(self, indices: Sequence[int]) -> Any: ...
+    def collate(self, indices: Iterable[int]) -> Any: ...
 
     def loss(self, model: nn.Module, batch: Any) -> Tensor: ...
 
@@ -340,7 +342,8 @@ def run_stage(
                 "train_s": train_s,
                 "finished": int(finished),
             }
-            save_model(files.model.config, module, extra_meta={"stage": stage.name, "iteration": step})
+            meta = {"stage": stage.name, "iteration": step}
+            save_model(files.model.config, module, extra_meta=meta)
             save_training_state(files.state.config, optimizer, counters, {"history": history})
         ctx.barrier()
 
@@ -533,7 +536,7 @@ class TrainResult(NamedTuple):
 
 def run_dir_of(out: str | os.PathLike[str]) -> Path:
     """``<out>.run`` next to the model files."""
-    stem = checkpoint_files(out).config.with_suffix("")
+    stem = checkpoint_files(Path(out)).config.with_suffix("")
     return stem.with_name(stem.name + ".run")
 
 
@@ -601,9 +604,11 @@ def _prepare_run_dir(run_dir: Path, record: dict[str, Any], opts: TrainOptions) 
         saved = json.loads(plan_file.read_text())
         diff = _diff_keys(saved, record)
         if diff:
+            top = sorted({k.split(".")[0] for k in diff})
             raise ValueError(
-                f"{plan_file}: this run differs from the one to resume in {', '.join(diff[:6])}"
-                f"{'...' if len(diff) > 6 else ''}; resume with the same options, or --overwrite"
+                f"{plan_file}: this run differs from the one to resume in {', '.join(top)} "
+                f"({', '.join(diff[:6])}{', ...' if len(diff) > 6 else ''}); resume with the "
+                "same options, or start afresh with --overwrite"
             )
         return
     if started and not opts.overwrite:
@@ -624,6 +629,68 @@ def _each_rank(
     for p in tqdm(mine, desc=desc, unit="episode", disable=not (show and ctx.is_main)):
         work(p)
     ctx.barrier()
+
+
+class PreparedData(NamedTuple):
+    """The split episodes and the normalization fitted on the training ones.
+
+    Attributes:
+        train: Training episode files.
+        heldout: Held-out episode files.
+        episodes: Their time series, by file.
+        fps: The common camera rate [Hz].
+        normalizer: Fitted on `train` only.
+        scaling: The same maps as offsets and scales.
+    """
+
+    train: list[Path]
+    heldout: list[Path]
+    episodes: dict[Path, Episode]
+    fps: float
+    normalizer: Normalizer
+    scaling: SignalScaling
+
+    def describe(self, opts: TrainOptions) -> dict[str, Any]:
+        """JSON-able record of the data a run used."""
+        return {
+            "dir": str(Path(opts.data_dir).resolve()),
+            "train": [self.episodes[p].meta.episode_id for p in self.train],
+            "heldout": [self.episodes[p].meta.episode_id for p in self.heldout],
+            "fps": self.fps,
+            "camera": opts.camera,
+        }
+
+
+def prepare_data(
+    opts: TrainOptions, max_train: int | None = None, max_heldout: int | None = None
+) -> PreparedData:
+    """Split the episodes of `opts.data_dir` by episode and fit the normalizer on training data.
+
+    Raises:
+        ValueError: Fewer than 2 episodes, an empty side of the split, mixed frame rates or a
+            camera the episodes lack.
+    """
+    paths = list_episodes(opts.data_dir)
+    if len(paths) < 2:
+        raise ValueError(
+            f"{opts.data_dir}: needs at least 2 episodes (one held out), has {len(paths)}"
+        )
+    split = split_by_episode(paths, opts.test_fraction, test=opts.test_episodes, seed=opts.seed)
+    if not split.train or not split.test:
+        raise ValueError(f"{opts.data_dir}: the split left no training or no held-out episode")
+    train_paths = _limit(split.train, max_train, opts.seed)
+    held_paths = _limit(split.test, max_heldout, opts.seed)
+    episodes: dict[Path, Episode] = {p: read_episode(p) for p in (*train_paths, *held_paths)}
+    fps = {e.meta.fps for e in episodes.values()}
+    if len(fps) != 1:
+        raise ValueError(f"{opts.data_dir}: episodes have different frame rates {sorted(fps)}")
+    for e in episodes.values():
+        if not 0 <= opts.camera < len(e.meta.camera_names):
+            raise ValueError(f"{e.path}: no camera {opts.camera} (cameras {e.meta.camera_names})")
+    train_eps = [episodes[p] for p in train_paths]
+    normalizer = Normalizer.fit([e.x_tool for e in train_eps], [e.wrench for e in train_eps])
+    scaling = SignalScaling.from_normalizer(normalizer)
+    return PreparedData(train_paths, held_paths, episodes, fps.pop(), normalizer, scaling)
 
 
 def train(opts: TrainOptions) -> TrainResult:
@@ -647,38 +714,15 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     plan = resolve_plan(opts.preset, opts.case, opts.loss, opts.backbone).with_budget(
         opts.cnn_epochs, opts.cnn_iterations, opts.lstm_epochs, opts.lstm_iterations
     )
-    paths = list_episodes(opts.data_dir)
-    if len(paths) < 2:
-        raise ValueError(
-            f"{opts.data_dir}: needs at least 2 episodes (one held out), has {len(paths)}"
-        )
-    split = split_by_episode(paths, opts.test_fraction, test=opts.test_episodes, seed=opts.seed)
-    if not split.train or not split.test:
-        raise ValueError(f"{opts.data_dir}: the split left no training or no held-out episode")
-    train_paths = _limit(split.train, plan.max_train_episodes, opts.seed)
-    held_paths = _limit(split.test, plan.max_heldout_episodes, opts.seed)
-    episodes: dict[Path, Episode] = {p: read_episode(p) for p in (*train_paths, *held_paths)}
-    fps = {e.meta.fps for e in episodes.values()}
-    if len(fps) != 1:
-        raise ValueError(f"{opts.data_dir}: episodes have different frame rates {sorted(fps)}")
-    for e in episodes.values():
-        if not 0 <= opts.camera < len(e.meta.camera_names):
-            raise ValueError(f"{e.path}: no camera {opts.camera} (cameras {e.meta.camera_names})")
-    train_eps = [episodes[p] for p in train_paths]
-    normalizer = Normalizer.fit([e.x_tool for e in train_eps], [e.wrench for e in train_eps])
-    scaling = SignalScaling.from_normalizer(normalizer)
-    preprocess = PreprocessConfig(k=_space_time_k(fps.pop()), out_size=plan.model.input_size_px)
+    prep = prepare_data(opts, plan.max_train_episodes, plan.max_heldout_episodes)
+    train_paths, held_paths, episodes = prep.train, prep.heldout, prep.episodes
+    normalizer, scaling = prep.normalizer, prep.scaling
+    preprocess = PreprocessConfig(k=_space_time_k(prep.fps), out_size=plan.model.input_size_px)
 
     out_files = checkpoint_files(opts.out)
     run_dir = run_dir_of(opts.out)
     cache_dir = Path(opts.cache_dir) if opts.cache_dir else run_dir / "cache"
-    data = {
-        "dir": str(Path(opts.data_dir).resolve()),
-        "train": [episodes[p].meta.episode_id for p in train_paths],
-        "heldout": [episodes[p].meta.episode_id for p in held_paths],
-        "fps": next(iter(episodes.values())).meta.fps,
-        "camera": opts.camera,
-    }
+    data = prep.describe(opts)
     record = {
         "plan": plan.to_dict(),
         "seed": opts.seed,
@@ -808,3 +852,37 @@ def _write_rank_file(
         "weights_sum": total,
     }
     path.write_text(json.dumps(info) + "\n")
+
+
+def train_armax(opts: TrainOptions, orders: ArmaxOrders | None = None) -> Path:
+    """Fit the ARMAX baseline (§4.4) on the training episodes; write ``<out>.json``.
+
+    The split and normalizer are made as for the RCNN (same seed, same held-out episodes), and
+    the model's held-out metrics (simulation mode, normalized scale) go into its meta.
+
+    Returns:
+        The JSON file written.
+    """
+    prep = prepare_data(opts)
+    o = orders or ArmaxOrders()
+    s = prep.scaling
+
+    def signals(p: Path) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        e = prep.episodes[p]
+        return s.normalize_tool(e.x_tool), s.normalize_wrench(e.wrench)
+
+    train_sig = [signals(p) for p in prep.train]
+    model = ArmaxModel.fit([u for u, _ in train_sig], [y for _, y in train_sig], s, o)
+    held_sig = [signals(p) for p in prep.heldout]
+    y = np.concatenate([y for _, y in held_sig])
+    y_hat = np.concatenate([model.simulate(u) for u, _ in held_sig])
+    label = f"ARMAX(na={o.na}, nb={o.nb}, nc={o.nc}, nk={o.nk}) on normalized tool data"
+    meta = {
+        "label": label,
+        "method": "Hannan-Rissanen least squares; simulation mode at run time",
+        "seed": opts.seed,
+        "data": prep.describe(opts),
+        "normalizer": prep.normalizer.to_dict(),
+        "heldout_metrics": summary(y, y_hat),
+    }
+    return model.save(checkpoint_files(opts.out).config, meta)

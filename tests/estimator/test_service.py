@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -26,6 +27,7 @@ from estimator.observation import Observation
 from estimator.protocol import (
     HEADER_SIZE,
     StatusKind,
+    StatusMessage,
     decode_status,
     encode_observation,
 )
@@ -166,7 +168,7 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
     struct.pack_into("<d", nan_tool, X_TOOL_OFFSET, float("nan"))
     bad = [b"not a message", bytes(wrong_version), bytes(nan_tool)]
 
-    notices = []
+    notices: list[StatusMessage] = []
     with zenoh.open(session_config(connect=client.endpoints)) as intruder:
         intruder.declare_subscriber(
             client.keys.status, lambda s: notices.append(decode_status(s.payload.to_bytes()))
@@ -181,9 +183,16 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
         for payload in bad:
             pub.put(payload)
         deadline = time.monotonic() + 5.0
-        while client.stats.service_rejections < 3 and time.monotonic() < deadline:
+
+        # Both listeners get the notices, each on its own zenoh callback thread.
+        def refusals() -> list[StatusMessage]:
+            return [n for n in list(notices) if n.kind == StatusKind.REJECTED]
+
+        while (client.stats.service_rejections < 3 or len(refusals()) < 3) and (
+            time.monotonic() < deadline
+        ):
             client.ping(timeout_s=0.1)  # blocks until the notices are in
-    rejected = [n for n in notices if n.kind == StatusKind.REJECTED]
+    rejected = refusals()
     assert client.stats.service_rejections == 3
     assert [n.rejected_total for n in rejected] == [1, 2, 3]
     assert "bad magic" in rejected[0].text
@@ -210,12 +219,17 @@ def test_nan_wrench_from_service_is_refused_by_client(
     assert client.poll() == []  # realtime path refuses it too
 
 
+class Router(NamedTuple):
+    session: zenoh.Session
+    endpoint: str
+
+
 @pytest.fixture
-def router() -> Iterator[str]:
+def router() -> Iterator[Router]:
     """A zenoh router on a free loopback port (in this process), standing in for `zenohd`."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     session = zenoh.open(session_config(listen=[endpoint], mode="router"))
-    yield endpoint
+    yield Router(session, endpoint)
     session.close()
 
 
@@ -236,16 +250,19 @@ def serve_via(endpoint: str, estimator: str, run_id: str) -> subprocess.Popen[st
 
 
 def test_two_runs_on_one_router_do_not_hear_each_other(
-    router: str, clients: list[EstimatorClient]
+    router: Router, clients: list[EstimatorClient]
 ) -> None:
     """Two services and two clients on one zenoh router: each run answers only its own run id."""
-    services = [serve_via(router, "zero", "run-a"), serve_via(router, "oracle", "run-b")]
+    services = [serve_via(router.endpoint, "zero", "a"), serve_via(router.endpoint, "oracle", "b")]
     try:
+        deadline = time.monotonic() + 5.0
+        while len(list(router.session.liveliness().get("haptic_rcnn_teleop/*/alive"))) < 2:
+            assert time.monotonic() < deadline, "the router never saw both tokens"
         with pytest.raises(ServiceUnavailableError, match="several estimator services"):
-            EstimatorClient.connect(router, timeout_s=5.0)  # no run id: ambiguous, refused
-        ca = EstimatorClient.connect(router, run_id="run-a", timeout_s=5.0)
+            EstimatorClient.connect(router.endpoint, timeout_s=5.0)  # no run id: ambiguous, refused
+        ca = EstimatorClient.connect(router.endpoint, run_id="a", timeout_s=5.0)
         clients.append(ca)
-        cb = EstimatorClient.connect(router, run_id="run-b", timeout_s=5.0)
+        cb = EstimatorClient.connect(router.endpoint, run_id="b", timeout_s=5.0)
         clients.append(cb)
         truth = np.arange(1.0, 7.0)
         for seq in range(5):  # same seqs on both runs at once
@@ -334,6 +351,20 @@ def test_child_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
     while _pid_running(child_pid) and time.monotonic() < deadline:
         time.sleep(0.05)  # waiting on another process, bounded
     assert not _pid_running(child_pid)
+
+
+def test_exit_without_close_stops_the_child(tmp_path: Path) -> None:
+    """A program that forgets close() still exits promptly, and its service is already gone."""
+    script = tmp_path / "forgetful.py"
+    script.write_text(
+        "from estimator.client import EstimatorClient\n"
+        "c = EstimatorClient.spawn('zero')\n"
+        "print(c.pid, flush=True)\n"
+    )
+    # Hangs (until the timeout) if zenoh's callback threads block exit before the cleanup runs.
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0, out.stderr
+    assert not _pid_running(int(out.stdout))
 
 
 def _pid_running(pid: int) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from robots.scene_config import SceneConfig, SensorConfig
+from robots.scene_config import ArmConfig, SceneConfig, SensorConfig
 from robots.simulation import SlaveSimulation
 
 from .conftest import Driver
@@ -38,11 +38,13 @@ def test_free_motion_reads_nothing(driver: Driver) -> None:
     assert worst < FREE_MOTION_TOL_N
 
 
-def test_reading_balances_tissue_and_joint_constraint_forces(driver: Driver) -> None:
+def test_reading_balances_tissue_and_joint_constraint_forces() -> None:
     """Newton's third law: the force on the tissue is minus the reading, and MuJoCo's own
     constraint torques on the arm equal J^T of the reading."""
+    # Without joint friction: its constraint rows would add to qfrc_constraint on the arm.
+    sim = SlaveSimulation(SceneConfig(arm=ArmConfig(joint_friction_Nm=0.0)), render=False)
+    driver = Driver(sim)
     st = driver.press_to_depth(0.008)
-    sim = driver.sim
     m, d = sim.model, sim.data
     # Force on the tissue: constraint forces on the unpinned vertices' slide joints
     # (world-aligned), which only the instrument touches at this depth.

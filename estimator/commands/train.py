@@ -1,0 +1,165 @@
+"""`estimator train`: the paper's two-stage RCNN training, or the ARMAX baseline (--case armax).
+
+Examples::
+
+    estimator train --data data/ --case III --loss A --preset cpu --out models/rcnn_IIIA
+    estimator train --data data/ --case III --backbone vgg16 --preset paper \\
+        --init-weights vgg16-397923af.pth --device cuda --out models/rcnn_vgg16_IIIA
+    torchrun --nproc_per_node=2 --standalone -m estimator.cli train --data data/ ... (DDP)
+    estimator train --data data/ --case armax --out models/armax
+
+Documented in docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.exceptions import EstimatorError
+
+#: Exit code when --stop-after interrupted training (resume with --resume).
+EXIT_INTERRUPTED = 4
+_CASES = ("I", "II", "III", "armax")
+
+
+def _add_args(p: argparse.ArgumentParser) -> None:
+    from estimator.training.presets import LOSSES, PRESETS
+
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="episode directory")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        metavar="MODEL",
+        help="model path stem: writes MODEL.safetensors + MODEL.json, run in MODEL.run/",
+    )
+    p.add_argument(
+        "--case",
+        default="III",
+        choices=_CASES,
+        help="I tool only, II video only, III video + tool, armax: the baseline",
+    )
+    p.add_argument(
+        "--loss",
+        default="A",
+        choices=sorted(LOSSES),
+        help="LSTM loss: A = 0.75 RMSE + 0.25 GDL, B = RMSE (default %(default)s)",
+    )
+    p.add_argument(
+        "--backbone",
+        default="compact",
+        choices=("compact", "vgg16"),
+        help="CNN (default %(default)s; vgg16 is the paper's)",
+    )
+    p.add_argument(
+        "--preset",
+        default="cpu",
+        choices=sorted(PRESETS),
+        help="hyper-parameters and budget (default %(default)s; see docs/training.md)",
+    )
+    p.add_argument(
+        "--init-weights",
+        type=Path,
+        metavar="PATH",
+        help="CNN start: torchvision vgg16 .pth (ImageNet) or a model checkpoint",
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="discard an earlier run's checkpoints in MODEL.run/ (caches are kept)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed (default %(default)s)")
+    p.add_argument("--camera", type=int, default=0, metavar="K", help="camera index (default 0)")
+    budget = p.add_argument_group("budget overrides (otherwise the preset's)")
+    budget.add_argument("--epochs", type=float, help="epochs of both stages")
+    budget.add_argument("--cnn-epochs", type=float, help="epochs of stage 1 (CNN)")
+    budget.add_argument("--lstm-epochs", type=float, help="epochs of stage 2 (LSTM)")
+    budget.add_argument("--cnn-iterations", type=int, help="optimizer steps of stage 1")
+    budget.add_argument("--lstm-iterations", type=int, help="optimizer steps of stage 2")
+    p.add_argument(
+        "--test-fraction",
+        type=float,
+        default=0.25,
+        help="share of episodes held out, per task (default %(default)s)",
+    )
+    p.add_argument(
+        "--test-episodes",
+        metavar="ID,ID,...",
+        help="hold out exactly these episodes (ids or file names)",
+    )
+    p.add_argument(
+        "--cache",
+        type=Path,
+        metavar="DIR",
+        help="frame and feature cache (default MODEL.run/cache)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda (default cpu)")
+    p.add_argument(
+        "--features-preprocessing",
+        default="offline",
+        choices=("offline", "realtime"),
+        help="frames phi_video is extracted from for stage 2 (paper: offline)",
+    )
+    p.add_argument(
+        "--armax-orders",
+        default="2,2,2,0",
+        metavar="NA,NB,NC[,NK]",
+        help="ARMAX orders for --case armax (default %(default)s)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--stop-after", type=int, help=argparse.SUPPRESS)  # tests: interrupt
+
+
+def _run(args: argparse.Namespace) -> int:
+    from estimator.estimators.armax import ArmaxOrders
+    from estimator.training.trainer import TrainOptions, train, train_armax
+
+    cnn_epochs = args.cnn_epochs if args.cnn_epochs is not None else args.epochs
+    lstm_epochs = args.lstm_epochs if args.lstm_epochs is not None else args.epochs
+    tests = tuple(t for t in args.test_episodes.split(",") if t) if args.test_episodes else None
+    try:
+        opts = TrainOptions(
+            data_dir=args.data,
+            out=args.out,
+            case=args.case,
+            loss=args.loss,
+            backbone=args.backbone,
+            preset=args.preset,
+            seed=args.seed,
+            camera=args.camera,
+            init_weights=args.init_weights,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            test_fraction=args.test_fraction,
+            test_episodes=tests,
+            cnn_epochs=cnn_epochs if args.cnn_iterations is None else None,
+            cnn_iterations=args.cnn_iterations,
+            lstm_epochs=lstm_epochs if args.lstm_iterations is None else None,
+            lstm_iterations=args.lstm_iterations,
+            cache_dir=args.cache,
+            device=args.device,
+            features_preprocessing=args.features_preprocessing,
+            progress=not args.no_progress,
+            stop_after=args.stop_after,
+        )
+        if args.case == "armax":
+            path = train_armax(opts, ArmaxOrders.parse(args.armax_orders))
+            print(f"estimator train: ARMAX model written to {path}")
+            return EXIT_OK
+        result = train(opts)
+    except (EstimatorError, ValueError, FileExistsError) as e:
+        print(f"estimator train: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if not result.completed:
+        print(f"estimator train: interrupted; continue with --resume ({result.run_dir})")
+        return EXIT_INTERRUPTED
+    print(f"estimator train: {result.plan.label}")
+    print(f"estimator train: model written to {result.model.config} (+ .safetensors)")
+    return EXIT_OK
+
+
+register_command("train", _add_args, _run, "train the paper's RCNN (two stages) or ARMAX")

@@ -1,0 +1,390 @@
+"""Evaluate a trained estimator on episode files: metrics.json and the paper's figures 10-11.
+
+Two modes (the paper's robustness experiment, §4.3):
+
+- ``realtime`` (default): every episode is streamed observation by observation through the
+  registered causal estimator (`rcnn`, `tool-lstm`, `video-lstm`, `armax`): running mean of
+  past frames, causal space-time frames, recurrent state carried from step to step.
+- ``offline``: the paper's training-time preprocessing (mean of the whole sequence, frames
+  t - k, t, t + k), then the RCNN over the whole sequence. Not causal; for comparison only.
+
+Metrics per group "push", "pull" and "all" are computed over all samples of the group's
+episodes concatenated: PCC (6), RMSE (6) in N and N m, RMSE on the paper's normalized +/-5
+scale (6) and MRE (normalized, delta = 1e-3), see `signal_metrics`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from estimator.base import Estimator
+from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
+from estimator.dataset import Episode, list_episodes, read_episode
+from estimator.estimators.armax import ARMAX_FORMAT, ArmaxEstimator, armax_file
+from estimator.estimators.rcnn import (
+    CASE_ESTIMATORS,
+    LoadedRCNN,
+    RCNNEstimator,
+    load_rcnn,
+)
+from estimator.exceptions import ModelFileError
+from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
+from estimator.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
+from estimator.preprocessing import preprocess_offline
+from estimator.registry import create
+from estimator.signal_metrics import PAPER_MRE_DELTA, json_floats, mre, pcc, rmse, summary
+from estimator.training.features import extract_features
+
+EvalMode = Literal["realtime", "offline"]
+EVAL_MODES: tuple[EvalMode, ...] = ("realtime", "offline")
+Selection = Literal["auto", "test", "all"]
+SELECTIONS: tuple[Selection, ...] = ("auto", "test", "all")
+GROUPS = ("push", "pull", "all")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What evaluation needs to know about a model file, read from its JSON.
+
+    Attributes:
+        path: The path given.
+        kind: "rcnn" (a checkpoint of `estimator train`) or "armax".
+        estimator: Registered estimator name that runs it.
+        uses_video: Whether it reads camera frames.
+        label: One line describing it (incl. "REDUCED" for reduced VGG16 runs).
+        fidelity: "paper", "reduced", "compact" or "" (ARMAX).
+        case: "I", "II", "III" or "armax".
+        loss: "A", "B" or "".
+        heldout: Episode ids held out in training ([] if unknown).
+    """
+
+    path: str
+    kind: str
+    estimator: str
+    uses_video: bool
+    label: str
+    fidelity: str
+    case: str
+    loss: str
+    heldout: tuple[str, ...]
+
+
+def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
+    """Read a model file's JSON and say how to run it.
+
+    Raises:
+        ModelFileError: Missing, unreadable, or neither an RCNN checkpoint nor an ARMAX model.
+    """
+    candidates = [checkpoint_files(Path(path)).config, armax_file(path)]
+    json_path = next((p for p in candidates if p.is_file()), None)
+    if json_path is None:
+        raise ModelFileError(f"{path}: no model file ({candidates[0]} or {candidates[1]})")
+    try:
+        data = json.loads(json_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{json_path}: not a readable JSON file ({exc})") from exc
+    fmt = data.get("format") if isinstance(data, dict) else None
+    meta = data.get("meta") or {} if isinstance(data, dict) else {}
+    heldout = tuple((meta.get("data") or {}).get("heldout", []))
+    if fmt == ARMAX_FORMAT:
+        label = str(meta.get("label", "ARMAX on tool data"))
+        return ModelInfo(str(path), "armax", "armax", False, label, "", "armax", "", heldout)
+    if fmt != MODEL_FORMAT or data.get("model_type") != "rcnn":
+        raise ModelFileError(
+            f"{json_path}: not an RCNN checkpoint nor an ARMAX model (format {fmt!r})"
+        )
+    config = data.get("config") or {}
+    case = str(config.get("case", "III"))
+    training = meta.get("training") or {}
+    return ModelInfo(
+        path=str(path),
+        kind="rcnn",
+        estimator=CASE_ESTIMATORS.get(case, "rcnn"),
+        uses_video=case in ("II", "III"),
+        label=str(training.get("label", "")),
+        fidelity=str(training.get("fidelity", "")),
+        case=case,
+        loss=str(training.get("loss", "")),
+        heldout=heldout,
+    )
+
+
+def select_episodes(
+    data_dir: str | os.PathLike[str], info: ModelInfo, selection: Selection = "auto"
+) -> tuple[list[Path], str]:
+    """The episodes to evaluate and why: "test" = the model's held-out ones, "all" = every one,
+    "auto" = the held-out ones when the directory has them, else every one.
+
+    Raises:
+        ValueError: No episodes, or "test" when the directory has none of the held-out ones.
+    """
+    paths = list_episodes(data_dir)
+    if not paths:
+        raise ValueError(f"{data_dir}: no episode files")
+    ids = {p: read_episode(p).meta.episode_id for p in paths}
+    held = [p for p in paths if ids[p] in set(info.heldout)]
+    if selection == "all" or (selection == "auto" and not held):
+        reason = "all episodes of the directory"
+        if selection == "auto":
+            reason += " (none of the model's held-out episodes is there)"
+        return paths, reason
+    if not held:
+        raise ValueError(f"{data_dir}: none of the model's held-out episodes {info.heldout}")
+    return held, "the model's held-out episodes (never seen in training)"
+
+
+class EpisodePrediction(NamedTuple):
+    """Target and estimate of one episode.
+
+    Attributes:
+        episode_id: Its id.
+        task: "push" or "pull".
+        time_s: Sample times [s], (N,).
+        target: True wrench [N, N m], (N, 6).
+        estimate: Estimated wrench [N, N m], (N, 6).
+        target_norm: True wrench on the +/-5 scale, (N, 6).
+        estimate_norm: Estimate on the +/-5 scale, (N, 6).
+    """
+
+    episode_id: str
+    task: str
+    time_s: FloatArray
+    target: FloatArray
+    estimate: FloatArray
+    target_norm: FloatArray
+    estimate_norm: FloatArray
+
+
+@contextlib.contextmanager
+def _frame_sources(ep: Episode, use_video: bool) -> Iterator[list[Any]]:
+    with contextlib.ExitStack() as stack:
+        if not use_video:
+            yield []
+            return
+        yield [stack.enter_context(ep.open_frames(i)) for i in range(len(ep.meta.camera_names))]
+
+
+def observations(ep: Episode, use_video: bool = True) -> Iterator[Observation]:
+    """The episode's samples as estimator observations, in order (frames only if `use_video`)."""
+    with _frame_sources(ep, use_video) as cams:
+        for t in range(ep.n_samples):
+            yield Observation(
+                seq=t,
+                sim_time_s=float(ep.sim_time_s[t]),
+                wall_time_s=float(ep.wall_time_s[t]),
+                frames=[np.asarray(c[t]) for c in cams],
+                x_tool=ep.x_tool[t],
+                q=ep.q[t],
+                dq=ep.dq[t],
+                tau=ep.tau[t],
+                true_wrench=ep.wrench[t],
+                task=ep.meta.task,
+            )
+
+
+def predict_streaming(estimator: Estimator, ep: Episode, use_video: bool = True) -> FloatArray:
+    """`reset()`, then `update` per observation: the estimated wrench [N, N m], (N, 6)."""
+    estimator.reset()
+    return np.stack([estimator.update(obs) for obs in observations(ep, use_video)])
+
+
+@torch.inference_mode()
+def predict_offline(loaded: LoadedRCNN, ep: Episode, device: str = "cpu") -> FloatArray:
+    """The RCNN on offline-preprocessed frames of the whole episode, [N, N m], (N, 6)."""
+    model = loaded.model.to(device).eval()
+    cfg = model.config
+    parts = []
+    if cfg.uses_video:
+        assert model.backbone is not None
+        with ep.open_frames(loaded.camera) as ds:
+            frames = preprocess_offline(ds, loaded.preprocess)  # (N, 3, S, S)
+        parts.append(extract_features(model.backbone, frames, device))
+    if cfg.uses_tool:
+        parts.append(loaded.scaling.normalize_tool(ep.x_tool).astype(np.float32))
+    phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(device)[None]  # (1, N, D)
+    y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
+    return loaded.scaling.denormalize_wrench(y)
+
+
+def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
+    """Metrics of the concatenated samples of `preds` (physical and normalized RMSE)."""
+    if not preds:
+        return {"n_episodes": 0, "n_samples": 0}
+    y = np.concatenate([p.target for p in preds])
+    yh = np.concatenate([p.estimate for p in preds])
+    yn = np.concatenate([p.target_norm for p in preds])
+    yhn = np.concatenate([p.estimate_norm for p in preds])
+    out: dict[str, Any] = {"n_episodes": len(preds), "n_samples": int(len(y))}
+    norm = summary(yn, yhn)
+    out["pcc"] = json_floats(pcc(y, yh))
+    out["pcc_mean"] = norm["pcc_mean"]
+    out["rmse"] = json_floats(rmse(y, yh))
+    out["rmse_normalized"] = norm["rmse_normalized"]
+    out["rmse_normalized_mean"] = norm["rmse_normalized_mean"]
+    out["mre"] = norm["mre"]
+    return out
+
+
+def paper_reference(tables: dict[str, Any], info: ModelInfo, mode: EvalMode) -> dict[str, Any]:
+    """The paper's numbers for the same case and loss, from paper/tables.json."""
+    ref: dict[str, Any] = {
+        "_note": "Marban et al. 2019 on their data (normalized +/-5 scale unless units given); "
+        "not our data: compare trends, not digits"
+    }
+    key = f"{info.case}-{info.loss}"
+    stats = tables.get("table4_metric_statistics", {})
+    if info.kind == "rcnn" and key in stats.get("pcc", {}).get("push", {}):
+        ref["table4_max_min_mean"] = {
+            metric: {task: stats[metric][task][key] for task in ("push", "pull")}
+            for metric in ("pcc", "rmse")
+        }
+    t7 = tables.get("table7_rcnn_vs_armax_pcc", {})
+    column = "ARMAX" if info.kind == "armax" else ("RCNN_IIIA" if key == "III-A" else None)
+    if column and t7:
+        ref["table7_pcc"] = {task: t7[task][column] for task in ("push", "pull")}
+    if key == "III-A":
+        ref["table5_rmse_physical"] = tables.get("table5_case_IIIA_rmse_physical_units")
+        t6 = tables.get("table6_offline_vs_realtime", {})
+        if t6:
+            ref["table6_" + mode] = {
+                task: {m: t6[task][m][mode] for m in ("pcc", "rmse")} for task in ("push", "pull")
+            }
+    return ref
+
+
+def default_paper_tables() -> Path | None:
+    """``paper/tables.json`` in the working directory or the repository, if there."""
+    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
+        p = root / "paper" / "tables.json"
+        if p.is_file():
+            return p
+    return None
+
+
+def evaluate(
+    model: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    mode: EvalMode = "realtime",
+    selection: Selection = "auto",
+    device: str = "cpu",
+    paper_tables: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate `model` on the episodes of `data_dir`; write metrics.json and PNGs to `out_dir`.
+
+    Returns:
+        The metrics document (also written to ``<out_dir>/metrics.json``).
+
+    Raises:
+        ModelFileError: The model file is missing or invalid.
+        ValueError: Bad mode or selection, or no episodes to evaluate.
+    """
+    if mode not in EVAL_MODES:
+        raise ValueError(f"mode must be one of {EVAL_MODES}, got {mode!r}")
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+    info = describe_model(model)
+    paths, reason = select_episodes(data_dir, info, selection)
+    estimator = create(info.estimator, model=str(model), device=device)
+    if not isinstance(estimator, RCNNEstimator | ArmaxEstimator):
+        raise ModelFileError(f"{model}: {info.estimator!r} is not an RCNN or ARMAX estimator")
+    scaling = estimator.scaling
+    offline = mode == "offline" and info.kind == "rcnn"
+    loaded = load_rcnn(model) if offline else None
+    preds: list[EpisodePrediction] = []
+    for path in tqdm(paths, desc=f"evaluate ({mode})", unit="episode", disable=not progress):
+        ep = read_episode(path)
+        if loaded is not None:
+            est = predict_offline(loaded, ep, device)
+        else:
+            est = predict_streaming(estimator, ep, info.uses_video)
+        preds.append(
+            EpisodePrediction(
+                ep.meta.episode_id,
+                ep.meta.task,
+                ep.sim_time_s - ep.sim_time_s[0],
+                ep.wrench,
+                est,
+                scaling.normalize_wrench(ep.wrench),
+                scaling.normalize_wrench(est),
+            )
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if info.kind == "armax":
+        preprocessing = "none: ARMAX reads tool data only (simulation from a zero state)"
+    elif offline:
+        preprocessing = "offline: mean of the whole sequence, space-time frames (t-k, t, t+k)"
+    else:
+        preprocessing = "realtime: causal, running mean of past frames, frames (t-2k, t-k, t)"
+    doc: dict[str, Any] = {
+        "model": str(model),
+        "estimator": info.estimator,
+        "case": info.case,
+        "loss": info.loss,
+        "label": info.label,
+        "fidelity": info.fidelity,
+        "mode": "offline" if offline else "realtime",
+        "preprocessing": preprocessing,
+        "episodes": {"selection": reason, "ids": [p.episode_id for p in preds]},
+        "components": list(WRENCH_COMPONENTS),
+        "units": {"rmse": list(WRENCH_UNITS), "rmse_normalized": "paper's +/-5 scale"},
+        "mre_delta": PAPER_MRE_DELTA,
+    }
+    for group in GROUPS:
+        doc[group] = group_metrics([p for p in preds if group == "all" or p.task == group])
+    doc["per_episode"] = [
+        {
+            "episode_id": p.episode_id,
+            "task": p.task,
+            "n_samples": int(len(p.target)),
+            "pcc": json_floats(pcc(p.target, p.estimate)),
+            "rmse": json_floats(rmse(p.target, p.estimate)),
+            "rmse_normalized": json_floats(rmse(p.target_norm, p.estimate_norm)),
+            "mre": mre(p.target_norm, p.estimate_norm),
+        }
+        for p in preds
+    ]
+    tables_path = Path(paper_tables) if paper_tables else default_paper_tables()
+    if tables_path is not None:
+        tables = json.loads(Path(tables_path).read_text())
+        doc["paper"] = paper_reference(tables, info, doc["mode"])
+    doc["plots"] = _plots(preds, out, info, doc["mode"])
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    return doc
+
+
+def _plots(preds: Sequence[EpisodePrediction], out: Path, info: ModelInfo, mode: str) -> list[str]:
+    name = f"{info.estimator} ({info.label})" if info.label else info.estimator
+    files = []
+    for group in GROUPS:
+        members = [p for p in preds if group == "all" or p.task == group]
+        if not members:
+            continue
+        y = np.concatenate([p.target for p in members])
+        yh = np.concatenate([p.estimate for p in members])
+        title = f"{name}\n{group}: {len(members)} episode(s), {mode} preprocessing"
+        files.append(plot_output_vs_target(y, yh, out / f"output_vs_target_{group}.png", title))
+    for task in ("push", "pull"):
+        first = next((p for p in preds if p.task == task), None)
+        if first is None:
+            continue
+        title = f"{name}\n{task} episode {first.episode_id}, {mode} preprocessing"
+        path = out / f"traces_{task}_{_safe(first.episode_id)}.png"
+        files.append(plot_traces(first.time_s, first.target, first.estimate, path, title))
+    return [str(f.relative_to(out)) for f in files]
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)

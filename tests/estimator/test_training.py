@@ -1,0 +1,306 @@
+"""Tests of the two-stage RCNN training: presets, batching, caches, checkpoints, resuming."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from estimator.checkpoint import load_model, read_model_header
+from estimator.cli import main
+from estimator.dataset import EpisodeMeta, EpisodeWriter
+from estimator.estimators.rcnn import load_rcnn
+from estimator.models import RCNN
+from estimator.preprocessing import PreprocessConfig
+from estimator.training.features import cached_features, cached_frames, extract_features
+from estimator.training.presets import PRESETS, resolve_plan
+from estimator.training.stage1_cnn import CNNStage, FrameEpisode
+from estimator.training.trainer import (
+    TrainOptions,
+    epoch_batches,
+    iterations_per_epoch,
+    run_dir_of,
+    train,
+)
+
+
+def write_synthetic_episodes(
+    directory: Path,
+    n_episodes: int = 4,
+    n_samples: int = 120,
+    size_px: int = 64,
+    fps: float = 50.0,
+    seed: int = 0,
+) -> list[Path]:
+    """Episodes of a bright tool disc pressing into a textured scene, alternating push/pull.
+
+    The press depth d(t) in [0, 1] moves the disc down the image and sets the wrench
+    (Fz = -2 d for push, +2 d for pull, ...), so frames and tool data both carry the force.
+    """
+    rng = np.random.default_rng(seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    yy, xx = np.mgrid[0:size_px, 0:size_px]
+    paths = []
+    for i in range(n_episodes):
+        task = "push" if i % 2 == 0 else "pull"
+        sign = -1.0 if task == "push" else 1.0
+        background = rng.integers(40, 90, size=(size_px, size_px, 3), dtype=np.uint8)
+        freq_hz, phase = rng.uniform(0.6, 1.2), rng.uniform(0.0, 2.0 * np.pi)
+        meta = EpisodeMeta(task, f"ep{i:02d}", i, fps, ("cam0",))
+        path = directory / f"ep{i:02d}.h5"
+        with EpisodeWriter(path, meta) as w:
+            for k in range(n_samples):
+                t = k / fps
+                d = max(0.0, float(np.sin(2.0 * np.pi * freq_hz * t + phase)))
+                frame = background.copy()
+                cy, cx = int(size_px * (0.2 + 0.4 * d)), size_px // 2 + int(4 * np.sin(t))
+                frame[(yy - cy) ** 2 + (xx - cx) ** 2 <= (size_px // 10) ** 2] = 220
+                grasp = 1.0 if task == "push" else 0.0
+                x_tool = [0.5 + 0.01 * np.sin(t), 0.0, 0.1 - 0.01 * d, 0.0, 0.0, -1.0, 0.0, grasp]
+                wrench = np.array(
+                    [
+                        0.3 * d * sign,
+                        0.1 * np.sin(t),
+                        2.0 * d * sign,
+                        0.05 * d,
+                        -0.02 * d,
+                        0.001 * np.cos(t),
+                    ]
+                )
+                wrench += rng.normal(0.0, 0.01, 6)
+                zeros = np.zeros(7)
+                w.append([frame], x_tool, zeros, zeros, zeros, wrench, t, t)
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("episodes")
+    write_synthetic_episodes(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A quick case III-A model trained through the CLI."""
+    out = tmp_path_factory.mktemp("model") / "rcnn"
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(dataset),
+            "--case",
+            "III",
+            "--preset",
+            "quick",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    return out
+
+
+def _options(dataset: Path, out: Path, **kw: object) -> TrainOptions:
+    base: dict[str, object] = {
+        "data_dir": dataset,
+        "out": out,
+        "case": "III",
+        "preset": "quick",
+        "progress": False,
+    }
+    base.update(kw)
+    return TrainOptions(**base)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------ presets
+
+
+def test_paper_preset_is_tables_2_and_3() -> None:
+    """The paper preset carries table 2 (VGG16) and table 3 (LSTM) values exactly."""
+    plan = resolve_plan("paper", "III", "A", "vgg16")
+    assert plan.fidelity == "paper"
+    c = plan.cnn
+    assert c is not None
+    assert (c.learning_rate, c.batch_frames, c.iterations) == (1e-5, 50, 100_000)
+    assert (c.loss_alpha, c.loss_eps, plan.model.cnn_dropout) == (0.8, 0.01, 0.5)
+    assert (plan.model.input_size_px, plan.model.feature_dim) == (224, 4096)
+    lstm = plan.lstm
+    assert (lstm.learning_rate, lstm.batch_windows, lstm.loss_alpha) == (0.0025, 512, 0.75)
+    assert (plan.model.layers, plan.model.hidden, plan.model.time_steps) == (2, 256, 64)
+    assert plan.model.dropout == 0.25 and lstm.iterations == 57_900
+    one = resolve_plan("paper", "I", "B", "vgg16")
+    assert one.cnn is None and one.model.hidden == 64 and one.model.dropout == 0.75
+    assert one.lstm.loss_alpha == 1.0 and one.lstm.iterations == 99_000
+
+
+def test_cpu_vgg16_is_labelled_reduced() -> None:
+    """A VGG16 trained with the cpu or quick preset says "reduced" in its plan and label."""
+    for preset in ("cpu", "quick"):
+        plan = resolve_plan(preset, "III", "A", "vgg16")
+        assert plan.fidelity == "reduced"
+        assert "REDUCED" in plan.label and plan.model.input_size_px < 224
+        assert plan.to_dict()["label"] == plan.label
+    assert resolve_plan("cpu", "III", "A", "compact").fidelity == "compact"
+
+
+def test_unknown_names_are_refused() -> None:
+    """Unknown preset, case, loss or backbone raise ValueError naming the field."""
+    assert set(PRESETS) == {"paper", "cpu", "quick"}
+    for args, word in (
+        (("gpu", "III"), "preset"),
+        (("cpu", "IV"), "case"),
+        (("cpu", "III", "C"), "loss"),
+        (("cpu", "III", "A", "resnet"), "backbone"),
+    ):
+        with pytest.raises(ValueError, match=word):
+            resolve_plan(*args)
+
+
+# ------------------------------------------------------------------------------ batching
+
+
+def test_epoch_batches_are_seeded_and_split_between_ranks(dataset: Path, tmp_path: Path) -> None:
+    """Batches repeat for a seed, change per epoch, and two ranks get disjoint equal shares."""
+    cfg = PreprocessConfig(out_size=32)
+    eps = [
+        FrameEpisode(cached_frames(tmp_path, p, cfg), np.zeros((120, 6), np.float32))
+        for p in sorted(dataset.glob("*.h5"))
+    ]
+    plan = resolve_plan("quick", "III")
+    assert plan.cnn is not None
+    stage = CNNStage(eps, eps[:1], plan.cnn, torch.device("cpu"))
+    a = np.stack(epoch_batches(stage, 0, seed=1))
+    assert np.array_equal(a, np.stack(epoch_batches(stage, 0, seed=1)))
+    assert not np.array_equal(a, np.stack(epoch_batches(stage, 1, seed=1)))
+    r0 = np.stack(epoch_batches(stage, 0, 1, rank=0, world_size=2))
+    r1 = np.stack(epoch_batches(stage, 0, 1, rank=1, world_size=2))
+    assert len(r0) == len(r1) == iterations_per_epoch(stage, 2)
+    assert not set(r0.ravel()) & set(r1.ravel())
+
+
+def test_cnn_batches_are_clips_of_consecutive_frames(dataset: Path, tmp_path: Path) -> None:
+    """Each clip of a stage-1 batch holds consecutive frames of one episode, in time order."""
+    cfg = PreprocessConfig(out_size=32)
+    paths = sorted(dataset.glob("*.h5"))
+    ramp = np.repeat(np.arange(120, dtype=np.float32)[:, None], 6, axis=1)  # wrench = time index
+    eps = [
+        FrameEpisode(cached_frames(tmp_path, p, cfg), ramp + 1000 * i) for i, p in enumerate(paths)
+    ]
+    plan = resolve_plan("quick", "III")
+    assert plan.cnn is not None
+    stage = CNNStage(eps, eps[:1], plan.cnn, torch.device("cpu"))
+    batch = stage.collate(epoch_batches(stage, 0, seed=0)[0])
+    assert batch.frames.shape == (4, 8, 3, 32, 32)
+    steps = batch.wrench[:, :, 0].diff(dim=1)
+    assert torch.all(steps == 1.0)
+
+
+# ------------------------------------------------------------------------------ end to end
+
+
+def test_train_writes_a_model_that_rebuilds_itself(trained: Path, dataset: Path) -> None:
+    """The saved RCNN carries its scales, preprocessing, split and per-epoch held-out metrics."""
+    loaded = load_rcnn(trained)
+    cfg = loaded.model.config
+    assert cfg.case == "III" and set(cfg.normalization) == {
+        "tool_offset",
+        "tool_scale",
+        "wrench_offset",
+        "wrench_scale",
+    }
+    assert loaded.preprocess.out_size == cfg.input_size_px == 32
+    meta = read_model_header(trained)["meta"]
+    assert set(meta["data"]["train"]).isdisjoint(meta["data"]["heldout"])
+    assert meta["training"]["fidelity"] == "compact" and meta["estimator"] == "rcnn"
+    for stage in ("cnn", "lstm"):
+        history = meta["training"]["history"][stage]
+        assert [r["epoch"] for r in history] == [0, 1]
+        assert len(history[-1]["heldout"]["pcc"]) == 6
+        assert history[-1]["throughput_per_s"] > 0
+    # The scales are the normalizer's: physical wrench -> +/-5 on the training episodes.
+    assert np.allclose(
+        np.asarray(cfg.normalization["wrench_scale"]),
+        5.0 / np.asarray(meta["normalizer"]["wrench_half_range"]),
+    )
+
+
+def test_features_are_extracted_once(trained: Path) -> None:
+    """phi_video is cached per episode and equals the trained CNN's features of the frames."""
+    run = run_dir_of(trained)
+    files = sorted((run / "cache" / "features").glob("*.npy"))
+    assert len(files) == 4
+    stamps = [f.stat().st_mtime_ns for f in files]
+    loaded = load_rcnn(trained)
+    backbone = loaded.model.backbone
+    assert backbone is not None
+    episode = Path(read_model_header(trained)["meta"]["data"]["dir"]) / "ep00.h5"
+    feats = cached_features(run / "cache", episode, backbone, loaded.preprocess)
+    assert [f.stat().st_mtime_ns for f in files] == stamps  # read back, not recomputed
+    frames = cached_frames(run / "cache", episode, loaded.preprocess)
+    assert np.allclose(feats, extract_features(backbone, frames), atol=1e-6)
+
+
+def test_resume_ends_with_the_same_weights(dataset: Path, tmp_path: Path) -> None:
+    """Interrupted mid-stage and resumed, training ends bit-identical to an uninterrupted run."""
+    whole = train(_options(dataset, tmp_path / "a" / "m"))
+    assert whole.completed
+    part = train(_options(dataset, tmp_path / "b" / "m", stop_after=5))
+    assert not part.completed
+    assert (part.run_dir / "cnn_state.json").is_file()
+    again = train(_options(dataset, tmp_path / "b" / "m", stop_after=10, resume=True))
+    assert not again.completed  # now interrupted in stage 2
+    done = train(_options(dataset, tmp_path / "b" / "m", resume=True))
+    assert done.completed
+    wa, wb = load_model(whole.model.tensors).model, load_model(done.model.tensors).model
+    for (name, ta), tb in zip(wa.state_dict().items(), wb.state_dict().values(), strict=True):
+        assert torch.equal(ta, tb), name
+    assert done.history == whole.history or all(
+        [r["heldout"] for r in done.history[s]] == [r["heldout"] for r in whole.history[s]]
+        for s in ("cnn", "lstm")
+    )
+
+
+def test_resume_refuses_other_options(trained: Path, dataset: Path) -> None:
+    """--resume with another seed, or a rerun without --resume, is refused with the reason."""
+    with pytest.raises(ValueError, match="seed"):
+        train(_options(dataset, trained, resume=True, seed=7))
+    with pytest.raises(ValueError, match="--resume"):
+        train(_options(dataset, trained))
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(dataset),
+            "--out",
+            str(trained),
+            "--preset",
+            "quick",
+            "--no-progress",
+        ]
+    )
+    assert rc == 2
+
+
+def test_case_I_has_no_cnn_and_learns_from_tool_data(dataset: Path, tmp_path: Path) -> None:
+    """Case I skips stage 1 and its held-out error falls as the LSTM trains on phi_tool."""
+    result = train(_options(dataset, tmp_path / "tool", case="I", lstm_iterations=40))
+    model = load_model(result.model.tensors).model
+    assert isinstance(model, RCNN) and model.backbone is None
+    assert "cnn" not in result.history and not (result.run_dir / "cache").exists()
+    history = result.history["lstm"]
+    first, last = history[0]["heldout"], history[-1]["heldout"]
+    assert last["rmse_normalized_mean"] < first["rmse_normalized_mean"]
+
+
+def test_rank_file_records_the_process(trained: Path) -> None:
+    """A single-process run leaves ranks/rank0.json with world size 1 and the step counts."""
+    info = json.loads((run_dir_of(trained) / "ranks" / "rank0.json").read_text())
+    assert info["world_size"] == 1 and info["pid"] == os.getpid()
+    assert info["steps"]["cnn"] > 0 and info["steps"]["lstm"] > 0
