@@ -34,13 +34,16 @@ def main() -> None:
     args = ap.parse_args()
     try:
         import torch  # noqa: F401  (one core, like the loop's)
+
         torch.set_num_threads(1)
     except ImportError:
         pass
-    cams = [CameraConfig(name="c128", width=128, height=128),
-            CameraConfig(name="c224", width=224, height=224),
-            CameraConfig(name="c480", width=640, height=480),
-            CameraConfig(name="cam0")]
+    cams = [
+        CameraConfig(name="c128", width=128, height=128),
+        CameraConfig(name="c224", width=224, height=224),
+        CameraConfig(name="c480", width=640, height=480),
+        CameraConfig(name="cam0"),
+    ]
     sim = SlaveSimulation(SceneConfig(cameras=cams))
     ctl = CartesianImpedanceController(sim.slave_model)
     n = int(args.seconds / sim.config.timestep_s)
@@ -88,7 +91,7 @@ def main() -> None:
         "render_480x640_ms": round(_pct(render["c480"], 50), 3),
         "render_240x320_ms": round(_pct(render["cam0"], 50), 3),
         "realtime_factor": round(rtf, 3),
-        "tissue_vertices": sim.config.tissue.resolution ** 2,
+        "tissue_vertices": sim.config.tissue.resolution**2,
         "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
     }
     print(f"{'measure':<34}{'value':>12}")

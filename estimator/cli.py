@@ -225,4 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run as `python -m estimator.cli`: use the importable module, where the command modules
+    # in estimator/commands register themselves (not this __main__ copy).
+    from estimator.cli import main as _main
+
+    sys.exit(_main())

@@ -280,6 +280,7 @@ def evaluate(
     device: str = "cpu",
     paper_tables: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    plots: bool = True,
 ) -> dict[str, Any]:
     """Evaluate `model` on the episodes of `data_dir`; write metrics.json and PNGs to `out_dir`.
 
@@ -360,7 +361,7 @@ def evaluate(
     if tables_path is not None:
         tables = json.loads(Path(tables_path).read_text())
         doc["paper"] = paper_reference(tables, info, doc["mode"])
-    doc["plots"] = _plots(preds, out, info, doc["mode"])
+    doc["plots"] = _plots(preds, out, info, doc["mode"]) if plots else []
     (out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
     return doc
 

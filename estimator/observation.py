@@ -23,7 +23,7 @@ class Observation:
         sim_time_s: Simulated time of the sample [s].
         wall_time_s: Wall-clock time when it was published [s] (time.time()).
         frames: Per-camera uint8 RGB images, each (H, W, 3).
-        x_tool: The paper's tool vector [P (m), Lambda (unit), theta (rad), s (1 open, 0 closed)], (8,).
+        x_tool: The paper's tool vector [P (m), Lambda (unit), theta (rad), s (1 open)], (8,).
         q: Joint positions [rad], (nq,).
         dq: Joint velocities [rad/s], (nv,).
         tau: Applied joint torques [N m], (nv,).

@@ -61,7 +61,8 @@ def plot_output_vs_target(
     r = pcc(y, y_hat)
     step = max(1, len(y) // _MAX_POINTS)
     ys, yhs = y[::step], y_hat[::step]
-    fig = Figure(figsize=(13, 8), layout="constrained")
+    fig = Figure(figsize=(13, 8))
+    fig.subplots_adjust(left=0.06, right=0.95, bottom=0.07, top=0.88, wspace=0.45, hspace=0.35)
     axes = fig.subplots(2, 3)
     for j, ax in enumerate(axes.flat):
         err = np.abs(yhs[:, j] - ys[:, j])
@@ -128,7 +129,8 @@ def plot_traces(
     t = np.asarray(time_s, np.float64)
     y = np.asarray(target, np.float64)
     y_hat = np.asarray(estimate, np.float64)
-    fig = Figure(figsize=(12, 11), layout="constrained")
+    fig = Figure(figsize=(12, 11))
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.05, top=0.93, hspace=0.15)
     axes = fig.subplots(6, 1, sharex=True)
     for j, ax in enumerate(axes):
         ax.plot(t, y[:, j], color="black", lw=1.2, label="true (sensor)")

@@ -84,6 +84,12 @@ def clean_urdf(name: str) -> str:
         if child is not None and child.get("link") in removed:
             root.remove(joint)
     mj = ET.SubElement(root, "mujoco")
-    ET.SubElement(mj, "compiler", fusestatic="false", discardvisual="false",
-                  balanceinertia="false", strippath="false")
+    ET.SubElement(
+        mj,
+        "compiler",
+        fusestatic="false",
+        discardvisual="false",
+        balanceinertia="false",
+        strippath="false",
+    )
     return ET.tostring(root, encoding="unicode")

@@ -29,8 +29,9 @@ class CameraRig:
             for cam in self.cameras:
                 key = (cam.height, cam.width)
                 if key not in self._renderers:
-                    self._renderers[key] = mujoco.Renderer(model, height=cam.height,
-                                                           width=cam.width)
+                    self._renderers[key] = mujoco.Renderer(
+                        model, height=cam.height, width=cam.width
+                    )
         except Exception as e:  # the GL backends raise assorted types
             self.close()
             raise RenderingError(

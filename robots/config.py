@@ -72,8 +72,10 @@ def _convert(source: str, key: str, tp: Any, value: Any) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
                 raise ConfigError(source, key, f"must have {len(args)} values, got {len(value)}")
-            return tuple(_convert(source, f"{key}[{i}]", a, v) for i, (a, v) in
-                         enumerate(zip(args, value, strict=True)))
+            return tuple(
+                _convert(source, f"{key}[{i}]", a, v)
+                for i, (a, v) in enumerate(zip(args, value, strict=True))
+            )
         inner = args[0] if args else Any
         items = [_convert(source, f"{key}[{i}]", inner, v) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
@@ -118,7 +120,8 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     for k in data:
         if k not in fields:
             raise ConfigError(
-                source, f"{prefix}.{k}" if prefix else k,
+                source,
+                f"{prefix}.{k}" if prefix else k,
                 f"unknown key (known: {', '.join(sorted(fields))})",
             )
     kwargs: dict[str, Any] = {}
@@ -151,8 +154,11 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
 def to_dict(obj: Any) -> Any:
     """Plain TOML-able dict of a config dataclass (tuples become lists, None dropped)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if getattr(obj, f.name) is not None}
+        return {
+            f.name: to_dict(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if getattr(obj, f.name) is not None
+        }
     if isinstance(obj, list | tuple):
         return [to_dict(v) for v in obj]
     if isinstance(obj, dict):
@@ -160,8 +166,9 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
-def field(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
-          **bounds: Any) -> Any:
+def field(
+    default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **bounds: Any
+) -> Any:
     """A dataclass field with validation bounds (min, max, gt, choices, length)."""
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=bounds)
@@ -186,8 +193,12 @@ def dumps_toml(data: dict[str, Any]) -> str:
         raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
     def table(prefix: str, d: dict[str, Any]) -> None:
-        simple = {k: v for k, v in d.items() if not isinstance(v, dict)
-                  and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))}
+        simple = {
+            k: v
+            for k, v in d.items()
+            if not isinstance(v, dict)
+            and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v))
+        }
         if prefix and simple:
             lines.append(f"[{prefix}]")
         for k, v in simple.items():

@@ -33,8 +33,9 @@ class GraspController:
         pos = data.xpos[verts]
         dist = np.linalg.norm(pos - jaw_centre_m, axis=1)
         order = np.argsort(dist)
-        chosen = [int(verts[i]) for i in order[: len(self.scene.grasp_eq_ids)]
-                  if dist[i] <= self.reach_m]
+        chosen = [
+            int(verts[i]) for i in order[: len(self.scene.grasp_eq_ids)] if dist[i] <= self.reach_m
+        ]
         b1 = m.body("instrument").id
         r1 = data.xmat[b1].reshape(3, 3)
         for eq, body in zip(self.scene.grasp_eq_ids, chosen, strict=False):

@@ -39,8 +39,9 @@ class PoseReference:
 
     @staticmethod
     def still(position_m: np.ndarray, rotation: np.ndarray) -> PoseReference:
-        return PoseReference(np.asarray(position_m, float), np.asarray(rotation, float),
-                             np.zeros(3), np.zeros(3))
+        return PoseReference(
+            np.asarray(position_m, float), np.asarray(rotation, float), np.zeros(3), np.zeros(3)
+        )
 
 
 class CartesianImpedanceController:
@@ -52,8 +53,12 @@ class CartesianImpedanceController:
         q_posture: Joint posture of the nullspace task [rad]; default the model's home.
     """
 
-    def __init__(self, model: SlaveModel, gains: ImpedanceGains | None = None,
-                 q_posture: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        model: SlaveModel,
+        gains: ImpedanceGains | None = None,
+        q_posture: np.ndarray | None = None,
+    ) -> None:
         self.model = model
         self.gains = gains or ImpedanceGains()
         self.q_posture = model.q_home.copy() if q_posture is None else np.asarray(q_posture)
@@ -83,7 +88,9 @@ class CartesianImpedanceController:
             J_bar = Minv_JT @ lam  # dynamically consistent pseudo-inverse (nv, 6)
             N_T = np.eye(m.nv) - J.T @ J_bar.T
             g = self.gains
-            tau0 = g.nullspace_stiffness_Nm_per_rad * (self.q_posture - q) \
+            tau0 = (
+                g.nullspace_stiffness_Nm_per_rad * (self.q_posture - q)
                 - g.nullspace_damping_Nms_per_rad * dq
+            )
             tau += N_T @ tau0
         return tau

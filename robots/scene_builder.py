@@ -93,8 +93,13 @@ def build_scene_xml(cfg: SceneConfig) -> str:
 
     for old in root.findall("option") + root.findall("visual"):
         root.remove(old)
-    opt = ET.Element("option", timestep=f"{cfg.timestep_s:.9g}", integrator="discrete",
-                     cone="elliptic", impratio="2")
+    opt = ET.Element(
+        "option",
+        timestep=f"{cfg.timestep_s:.9g}",
+        integrator="discrete",
+        cone="elliptic",
+        impratio="2",
+    )
     root.insert(0, opt)
     max_w = max([c.width for c in cfg.cameras] + [64])
     max_h = max([c.height for c in cfg.cameras] + [64])
@@ -102,28 +107,64 @@ def build_scene_xml(cfg: SceneConfig) -> str:
     ET.SubElement(vis, "global", offwidth=str(max_w), offheight=str(max_h))
     # Shadows and multisampling dominate CPU rendering cost (DESIGN.md): off.
     ET.SubElement(vis, "quality", shadowsize="0", offsamples="0")
-    ET.SubElement(vis, "headlight", ambient="0.25 0.25 0.25", diffuse="0.3 0.3 0.3",
-                  specular="0.1 0.1 0.1")
+    ET.SubElement(
+        vis, "headlight", ambient="0.25 0.25 0.25", diffuse="0.3 0.3 0.3", specular="0.1 0.1 0.1"
+    )
     root.insert(1, vis)
 
     asset = root.find("asset")
     if asset is None:
         asset = ET.SubElement(root, "asset")
     r, g, b = tc.color_rgb
-    ET.SubElement(asset, "texture", name="organ_tex", type="2d", builtin="gradient",
-                  rgb1=_fmt([r, g, b]), rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]), mark="random",
-                  random="0.08", markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
-                  width="256", height="256")
-    ET.SubElement(asset, "material", name="organ", texture="organ_tex", texrepeat="3 3",
-                  specular="0.9", shininess="0.8", reflectance="0.05", rgba="1 1 1 1")
-    ET.SubElement(asset, "texture", name="bed_tex", type="2d", builtin="checker",
-                  rgb1="0.30 0.32 0.36", rgb2="0.26 0.28 0.31", width="256", height="256")
-    ET.SubElement(asset, "material", name="bed", texture="bed_tex", texrepeat="8 8",
-                  specular="0.1")
-    ET.SubElement(asset, "material", name="steel", rgba="0.72 0.74 0.78 1", specular="1",
-                  shininess="0.9", reflectance="0.2")
-    ET.SubElement(asset, "material", name="jaw_steel", rgba="0.55 0.57 0.6 1", specular="1",
-                  shininess="0.9")
+    ET.SubElement(
+        asset,
+        "texture",
+        name="organ_tex",
+        type="2d",
+        builtin="gradient",
+        rgb1=_fmt([r, g, b]),
+        rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]),
+        mark="random",
+        random="0.08",
+        markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
+        width="256",
+        height="256",
+    )
+    ET.SubElement(
+        asset,
+        "material",
+        name="organ",
+        texture="organ_tex",
+        texrepeat="3 3",
+        specular="0.9",
+        shininess="0.8",
+        reflectance="0.05",
+        rgba="1 1 1 1",
+    )
+    ET.SubElement(
+        asset,
+        "texture",
+        name="bed_tex",
+        type="2d",
+        builtin="checker",
+        rgb1="0.30 0.32 0.36",
+        rgb2="0.26 0.28 0.31",
+        width="256",
+        height="256",
+    )
+    ET.SubElement(asset, "material", name="bed", texture="bed_tex", texrepeat="8 8", specular="0.1")
+    ET.SubElement(
+        asset,
+        "material",
+        name="steel",
+        rgba="0.72 0.74 0.78 1",
+        specular="1",
+        shininess="0.9",
+        reflectance="0.2",
+    )
+    ET.SubElement(
+        asset, "material", name="jaw_steel", rgba="0.55 0.57 0.6 1", specular="1", shininess="0.9"
+    )
     ET.SubElement(asset, "material", name="housing", rgba="0.15 0.15 0.17 1", specular="0.3")
 
     # Arm links are visual only (no collisions); the instrument is mounted at the flange.
@@ -139,32 +180,78 @@ def build_scene_xml(cfg: SceneConfig) -> str:
 
     inst_in = geo.body_inertia()
     inst = ET.SubElement(flange, "body", name=INSTRUMENT_BODY)
-    ET.SubElement(inst, "inertial", pos=_fmt(inst_in.com_m), mass=f"{inst_in.mass_kg:.9g}",
-                  fullinertia=_fmt(inst_in.inertia_kgm2[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]))
+    ET.SubElement(
+        inst,
+        "inertial",
+        pos=_fmt(inst_in.com_m),
+        mass=f"{inst_in.mass_kg:.9g}",
+        fullinertia=_fmt(inst_in.inertia_kgm2[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]),
+    )
     ET.SubElement(inst, "site", name=SENSOR_SITE, pos="0 0 0", size="0.005")
-    ET.SubElement(inst, "geom", name="housing", type="cylinder", mass="0",
-                  fromto=_fmt([0, 0, 0, 0, 0, HOUSING_LENGTH_M]), size=f"{HOUSING_RADIUS_M}",
-                  material="housing", contype="0", conaffinity="0")
-    ET.SubElement(inst, "geom", name="shaft", type="capsule", mass="0",
-                  fromto=_fmt([0, 0, HOUSING_LENGTH_M, 0, 0, geo.jaw_base_m - ic.shaft_radius_m]),
-                  size=f"{ic.shaft_radius_m}", material="steel",
-                  contype=str(TOOL_GROUP), conaffinity=str(TISSUE_GROUP), friction=f"{tc.friction} 0.005 0.0001")
+    ET.SubElement(
+        inst,
+        "geom",
+        name="housing",
+        type="cylinder",
+        mass="0",
+        fromto=_fmt([0, 0, 0, 0, 0, HOUSING_LENGTH_M]),
+        size=f"{HOUSING_RADIUS_M}",
+        material="housing",
+        contype="0",
+        conaffinity="0",
+    )
+    ET.SubElement(
+        inst,
+        "geom",
+        name="shaft",
+        type="capsule",
+        mass="0",
+        fromto=_fmt([0, 0, HOUSING_LENGTH_M, 0, 0, geo.jaw_base_m - ic.shaft_radius_m]),
+        size=f"{ic.shaft_radius_m}",
+        material="steel",
+        contype=str(TOOL_GROUP),
+        conaffinity=str(TISSUE_GROUP),
+        friction=f"{tc.friction} 0.005 0.0001",
+    )
     ET.SubElement(inst, "site", name=TIP_SITE, pos=_fmt([0, 0, geo.tip_m]), size="0.002")
     jaw = geo.jaw_inertia_local()
     half = geo.jaw_half_size_m
-    for side, (name, jname, off) in enumerate(zip(JAW_BODIES, JAW_JOINTS, geo.jaw_offsets_m(),
-                                                   strict=True)):
+    for side, (name, jname, off) in enumerate(
+        zip(JAW_BODIES, JAW_JOINTS, geo.jaw_offsets_m(), strict=True)
+    ):
         jb = ET.SubElement(inst, "body", name=name, pos=_fmt(off))
-        ET.SubElement(jb, "inertial", pos=_fmt(jaw.com_m), mass=f"{jaw.mass_kg:.9g}",
-                      diaginertia=_fmt(np.diag(jaw.inertia_kgm2)))
+        ET.SubElement(
+            jb,
+            "inertial",
+            pos=_fmt(jaw.com_m),
+            mass=f"{jaw.mass_kg:.9g}",
+            diaginertia=_fmt(np.diag(jaw.inertia_kgm2)),
+        )
         sign = 1.0 if side == 0 else -1.0
         # Positive angle opens both jaws (away from the shaft axis, along +-y).
-        ET.SubElement(jb, "joint", name=jname, type="hinge", axis=_fmt([-sign, 0, 0]),
-                      range=f"0 {ic.jaw_open_rad:.6g}", damping="0.002", armature="1e-5")
-        ET.SubElement(jb, "geom", name=f"{name}_geom", type="box", mass="0",
-                      pos=_fmt([0, 0, half[2]]), size=_fmt(half), material="jaw_steel",
-                      contype=str(TOOL_GROUP), conaffinity=str(TISSUE_GROUP),
-                      friction=f"{tc.friction} 0.005 0.0001")
+        ET.SubElement(
+            jb,
+            "joint",
+            name=jname,
+            type="hinge",
+            axis=_fmt([-sign, 0, 0]),
+            range=f"0 {ic.jaw_open_rad:.6g}",
+            damping="0.002",
+            armature="1e-5",
+        )
+        ET.SubElement(
+            jb,
+            "geom",
+            name=f"{name}_geom",
+            type="box",
+            mass="0",
+            pos=_fmt([0, 0, half[2]]),
+            size=_fmt(half),
+            material="jaw_steel",
+            contype=str(TOOL_GROUP),
+            conaffinity=str(TISSUE_GROUP),
+            friction=f"{tc.friction} 0.005 0.0001",
+        )
 
     # Table, rigid base of the tissue, and the tissue shell.
     yaw = tc.yaw_rad
@@ -172,52 +259,127 @@ def build_scene_xml(cfg: SceneConfig) -> str:
     surf = np.asarray(tc.pos_m, dtype=float)
     sx, sy = tc.size_m
     base_top = surf[2] - tc.thickness_m
-    ET.SubElement(worldbody, "geom", name="table", type="plane", size="1.5 1.5 0.05",
-                  pos=_fmt([surf[0], surf[1], min(0.0, base_top - 0.02)]), material="bed",
-                  contype="0", conaffinity="0")
-    ET.SubElement(worldbody, "geom", name=TISSUE_BASE, type="box", quat=quat,
-                  size=_fmt([0.5 * sx + 0.01, 0.5 * sy + 0.01, 0.01]),
-                  pos=_fmt([surf[0], surf[1], base_top - 0.01]), material="organ", rgba="0.6 0.5 0.5 1",
-                  contype=str(TISSUE_GROUP), conaffinity=str(TOOL_GROUP))
+    ET.SubElement(
+        worldbody,
+        "geom",
+        name="table",
+        type="plane",
+        size="1.5 1.5 0.05",
+        pos=_fmt([surf[0], surf[1], min(0.0, base_top - 0.02)]),
+        material="bed",
+        contype="0",
+        conaffinity="0",
+    )
+    ET.SubElement(
+        worldbody,
+        "geom",
+        name=TISSUE_BASE,
+        type="box",
+        quat=quat,
+        size=_fmt([0.5 * sx + 0.01, 0.5 * sy + 0.01, 0.01]),
+        pos=_fmt([surf[0], surf[1], base_top - 0.01]),
+        material="organ",
+        rgba="0.6 0.5 0.5 1",
+        contype=str(TISSUE_GROUP),
+        conaffinity=str(TOOL_GROUP),
+    )
     n = tc.resolution
     spacing = [sx / (n - 1), sy / (n - 1), 0.01]
-    flex = ET.SubElement(worldbody, "flexcomp", name=TISSUE, type="grid", count=f"{n} {n} 1",
-                         spacing=_fmt(spacing), pos=_fmt(surf - [0, 0, FLEX_RADIUS_M]),
-                         quat=quat, dim="2", radius=f"{FLEX_RADIUS_M}", mass=f"{tc.mass_kg:.9g}", material="organ")
+    flex = ET.SubElement(
+        worldbody,
+        "flexcomp",
+        name=TISSUE,
+        type="grid",
+        count=f"{n} {n} 1",
+        spacing=_fmt(spacing),
+        pos=_fmt(surf - [0, 0, FLEX_RADIUS_M]),
+        quat=quat,
+        dim="2",
+        radius=f"{FLEX_RADIUS_M}",
+        mass=f"{tc.mass_kg:.9g}",
+        material="organ",
+    )
     ET.SubElement(flex, "edge", equality="false")
-    ET.SubElement(flex, "elasticity", young=f"{tc.youngs_modulus_Pa:.9g}",
-                  poisson=f"{tc.poisson_ratio:.9g}", damping="0.002",
-                  thickness=f"{tc.shell_thickness_m:.9g}", elastic2d="both")
-    ET.SubElement(flex, "contact", condim="3", solref="0.002 1", solimp="0.95 0.99 0.001",
-                  selfcollide="none", contype=str(TISSUE_GROUP), conaffinity=str(TOOL_GROUP),
-                  friction=f"{tc.friction} 0.005 0.0001")
+    ET.SubElement(
+        flex,
+        "elasticity",
+        young=f"{tc.youngs_modulus_Pa:.9g}",
+        poisson=f"{tc.poisson_ratio:.9g}",
+        damping="0.002",
+        thickness=f"{tc.shell_thickness_m:.9g}",
+        elastic2d="both",
+    )
+    ET.SubElement(
+        flex,
+        "contact",
+        condim="3",
+        solref="0.002 1",
+        solimp="0.95 0.99 0.001",
+        selfcollide="none",
+        contype=str(TISSUE_GROUP),
+        conaffinity=str(TOOL_GROUP),
+        friction=f"{tc.friction} 0.005 0.0001",
+    )
     last = n - 1
-    for rng in (f"0 0 {last} 0", f"0 {last} {last} {last}", f"0 0 0 {last}",
-                f"{last} 0 {last} {last}"):
+    for rng in (
+        f"0 0 {last} 0",
+        f"0 {last} {last} {last}",
+        f"0 0 0 {last}",
+        f"{last} 0 {last} {last}",
+    ):
         ET.SubElement(flex, "pin", gridrange=rng)
 
     for light in cfg.lights:
-        ET.SubElement(worldbody, "light", pos=_fmt(light.pos_m), dir=_fmt(light.dir),
-                      diffuse=_fmt([light.diffuse] * 3), specular=_fmt([light.specular] * 3),
-                      directional="false", castshadow="false")
+        ET.SubElement(
+            worldbody,
+            "light",
+            pos=_fmt(light.pos_m),
+            dir=_fmt(light.dir),
+            diffuse=_fmt([light.diffuse] * 3),
+            specular=_fmt([light.specular] * 3),
+            directional="false",
+            castshadow="false",
+        )
     for cam in cfg.cameras:
-        ET.SubElement(worldbody, "camera", name=cam.name, pos=_fmt(cam.pos_m),
-                      xyaxes=_fmt(camera_xyaxes(cam)), fovy=f"{cam.fovy_deg:.6g}")
+        ET.SubElement(
+            worldbody,
+            "camera",
+            name=cam.name,
+            pos=_fmt(cam.pos_m),
+            xyaxes=_fmt(camera_xyaxes(cam)),
+            fovy=f"{cam.fovy_deg:.6g}",
+        )
 
     actuator = root.find("actuator")
     if actuator is None:
         actuator = ET.SubElement(root, "actuator")
     for jname in JAW_JOINTS:
-        ET.SubElement(actuator, "position", name=f"{jname}_act", joint=jname, kp="0.5",
-                      kv="0.01", ctrlrange=f"0 {ic.jaw_open_rad:.6g}", forcerange="-0.3 0.3")
+        ET.SubElement(
+            actuator,
+            "position",
+            name=f"{jname}_act",
+            joint=jname,
+            kp="0.5",
+            kv="0.01",
+            ctrlrange=f"0 {ic.jaw_open_rad:.6g}",
+            forcerange="-0.3 0.3",
+        )
     equality = root.find("equality")
     if equality is None:
         equality = ET.SubElement(root, "equality")
     for k in range(GRASP_SLOTS):
         # Retargeted at run time to the tissue vertices under the closing jaws.
-        ET.SubElement(equality, "connect", name=f"grasp{k}", body1=INSTRUMENT_BODY,
-                      body2="world", anchor="0 0 0", active="false",
-                      solref="0.002 1", solimp="0.95 0.99 0.001")
+        ET.SubElement(
+            equality,
+            "connect",
+            name=f"grasp{k}",
+            body1=INSTRUMENT_BODY,
+            body2="world",
+            anchor="0 0 0",
+            active="false",
+            solref="0.002 1",
+            solimp="0.95 0.99 0.001",
+        )
     return ET.tostring(root, encoding="unicode")
 
 

@@ -101,8 +101,10 @@ class SlaveSimulation:
         self.data.ctrl[self.scene.arm_actuator_ids] = self._tau
         for _ in range(n):
             mujoco.mj_step(self.model, self.data)
-            if self._pending_grasp and self.jaw_opening() * self.config.instrument.jaw_open_rad \
-                    < JAW_CLOSED_RAD:
+            if (
+                self._pending_grasp
+                and self.jaw_opening() * self.config.instrument.jaw_open_rad < JAW_CLOSED_RAD
+            ):
                 self._pending_grasp = False
                 self.grasp.grasp(self.data, self.jaw_centre_m())
 
@@ -134,22 +136,29 @@ class SlaveSimulation:
     def interaction_wrench(self) -> tuple[np.ndarray, np.ndarray]:
         """(wrench in sensor frame (6,), force on the instrument in world (3,))."""
         origin = self.data.site_xpos[self._sensor_site]
-        w = external_wrench_on_bodies(self.model, self.data, self.scene.instrument_body_ids,
-                                      self.scene.grasp_eq_ids, origin)
+        w = external_wrench_on_bodies(
+            self.model, self.data, self.scene.instrument_body_ids, self.scene.grasp_eq_ids, origin
+        )
         return to_sensor_frame(w, self.sensor_rotation()), w.force_N
 
     def state(self) -> SlaveState:
         """Everything a tick needs, read once."""
         wrench, f_world = self.interaction_wrench()
         sc = self.config.sensor
-        noise = np.concatenate([
-            self.rng.normal(0.0, sc.force_noise_std_N, 3) if sc.force_noise_std_N else np.zeros(3),
-            self.rng.normal(0.0, sc.torque_noise_std_Nm, 3) if sc.torque_noise_std_Nm
-            else np.zeros(3),
-        ])
+        noise = np.concatenate(
+            [
+                self.rng.normal(0.0, sc.force_noise_std_N, 3)
+                if sc.force_noise_std_N
+                else np.zeros(3),
+                self.rng.normal(0.0, sc.torque_noise_std_Nm, 3)
+                if sc.torque_noise_std_Nm
+                else np.zeros(3),
+            ]
+        )
         vel = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE,
-                                 self._tip_site, vel, 0)
+        mujoco.mj_objectVelocity(
+            self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tip_site, vel, 0
+        )
         rot = self.sensor_rotation()
         tip = self.tip_position_m()
         opening = self.jaw_opening()

@@ -20,8 +20,9 @@ def shaft_roll_rad(rotation_world_sensor: np.ndarray) -> float:
     return float(np.arctan2(np.cross(ref, x) @ axis, ref @ x))
 
 
-def tool_vector(tip_position_m: np.ndarray, rotation_world_sensor: np.ndarray,
-                grasper_opening: float) -> np.ndarray:
+def tool_vector(
+    tip_position_m: np.ndarray, rotation_world_sensor: np.ndarray, grasper_opening: float
+) -> np.ndarray:
     """X_tool (8,) = [P (m, world), Lambda (unit shaft axis, world), theta (rad), s].
 
     Args:
@@ -30,9 +31,11 @@ def tool_vector(tip_position_m: np.ndarray, rotation_world_sensor: np.ndarray,
         grasper_opening: 1 fully open, 0 closed (clipped to [0, 1]).
     """
     axis = rotation_world_sensor[:, 2]
-    return np.concatenate([
-        np.asarray(tip_position_m, dtype=float),
-        axis / np.linalg.norm(axis),
-        [shaft_roll_rad(rotation_world_sensor)],
-        [float(np.clip(grasper_opening, 0.0, 1.0))],
-    ])
+    return np.concatenate(
+        [
+            np.asarray(tip_position_m, dtype=float),
+            axis / np.linalg.norm(axis),
+            [shaft_roll_rad(rotation_world_sensor)],
+            [float(np.clip(grasper_opening, 0.0, 1.0))],
+        ]
+    )

@@ -17,23 +17,41 @@ class UsageError(Exception):
 
 
 def _add_common_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--estimator", metavar="NAME",
-                   help="estimator giving the feedback (default: the scenario's); "
-                        "`estimator list` shows them all")
+    p.add_argument(
+        "--estimator",
+        metavar="NAME",
+        help="estimator giving the feedback (default: the scenario's); "
+        "`estimator list` shows them all",
+    )
     p.add_argument("--model", metavar="PATH", help="model file for learned estimators")
-    p.add_argument("--clock", choices=("lockstep", "realtime"),
-                   help="lockstep: deterministic, waits for each estimate; realtime: paced to "
-                        "the wall clock (default: the scenario's)")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        help="lockstep: deterministic, waits for each estimate; realtime: paced to "
+        "the wall clock (default: the scenario's)",
+    )
     p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set tissue.youngs_modulus_Pa=8000 "
-                        "(repeatable; values are TOML)")
-    p.add_argument("--estimator-endpoint", metavar="ENDPOINT",
-                   help="use an estimator service that already runs (e.g. tcp/10.0.0.5:7447) "
-                        "instead of spawning one")
-    p.add_argument("--in-process", action="store_true",
-                   help="run the estimator inside this process (debugging only; the product "
-                        "runs it in its own zenoh process)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set tissue.youngs_modulus_Pa=8000 "
+        "(repeatable; values are TOML)",
+    )
+    p.add_argument(
+        "--estimator-endpoint",
+        metavar="ENDPOINT",
+        help="use an estimator service that already runs (e.g. tcp/10.0.0.5:7447) "
+        "instead of spawning one",
+    )
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the estimator inside this process (debugging only; the product "
+        "runs it in its own zenoh process)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -41,17 +59,27 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     _add_common_run_args(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--video", action="store_true",
-                   help="also write video.mp4: the estimator camera with the forces drawn over")
+    p.add_argument(
+        "--video",
+        action="store_true",
+        help="also write video.mp4: the estimator camera with the forces drawn over",
+    )
 
 
 def _run_run(args: argparse.Namespace) -> int:
     from teleop.session import RunRequest, run_scenario
 
     req = RunRequest(
-        scenario=args.scenario, out=Path(args.out), estimator=args.estimator, model=args.model,
-        clock=args.clock, seed=args.seed, overrides=list(args.overrides),
-        endpoint=args.estimator_endpoint, in_process=args.in_process, video=args.video,
+        scenario=args.scenario,
+        out=Path(args.out),
+        estimator=args.estimator,
+        model=args.model,
+        clock=args.clock,
+        seed=args.seed,
+        overrides=list(args.overrides),
+        endpoint=args.estimator_endpoint,
+        in_process=args.in_process,
+        video=args.video,
         progress=not args.quiet,
     )
     report = run_scenario(req)
@@ -64,6 +92,9 @@ def summary_text(report: dict[str, Any]) -> str:
     """A short human summary of transparency and stability."""
     tr, st, tm, sf = (report[k] for k in ("transparency", "stability", "timing", "safety"))
 
+    pos = tr["position_rmse_m"]
+    pos_mm = None if pos is None else pos * 1e3
+
     def f(v: Any, fmt: str) -> str:
         return "n/a" if v is None else format(v, fmt)
 
@@ -73,7 +104,7 @@ def summary_text(report: dict[str, Any]) -> str:
         f"seed {report['seed']}  {report['duration_s']:.2f} s",
         f"  transparency: force RMSE {f(tr['force_rmse_N'], '.3f')} N, NRMSE "
         f"{f(tr['force_nrmse'], '.3f')}, PCC {f(tr['force_pcc'], '.3f')}, lag "
-        f"{f(tr['lag_ms'], '.0f')} ms, position RMSE {f(tr['position_rmse_m'] and tr['position_rmse_m'] * 1e3, '.2f')} mm",
+        f"{f(tr['lag_ms'], '.0f')} ms, position RMSE {f(pos_mm, '.2f')} mm",
         f"  stability:    passive {st['passive']} (min E {f(st['min_energy_J'], '.4f')} J), "
         f"oscillation {f(st['oscillation_index'], '.3f')}, PC active "
         f"{100 * (st['pc_active_fraction'] or 0):.1f} %",
@@ -85,19 +116,26 @@ def summary_text(report: dict[str, Any]) -> str:
     ]
     fa = report.get("faults", {})
     if fa.get("estimator_outages") or fa.get("rejected_messages"):
-        lines.append(f"  faults:       outages {fa['estimator_outages']}, restarts "
-                     f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}")
+        lines.append(
+            f"  faults:       outages {fa['estimator_outages']}, restarts "
+            f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}"
+        )
     return "\n".join(lines)
 
 
-COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
-                          Callable[[argparse.Namespace], int], str]] = {
+COMMANDS: dict[
+    str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]
+] = {
     "run": (_add_run_args, _run_run, "run one scenario and write report.json and plots"),
 }
 
 
-def register_command(name: str, add_args: Callable[[argparse.ArgumentParser], None],
-                     run: Callable[[argparse.Namespace], int], help: str) -> None:
+def register_command(
+    name: str,
+    add_args: Callable[[argparse.ArgumentParser], None],
+    run: Callable[[argparse.Namespace], int],
+    help: str,
+) -> None:
     """Add a `teleop NAME` subcommand (used by teleop.record and teleop.study)."""
     COMMANDS[name] = (add_args, run, help)
 

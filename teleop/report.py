@@ -21,8 +21,8 @@ from teleop.metrics import (  # noqa: E402
     oscillation_index,
     passivity_summary,
     peak_norm,
-    port_throughput_J,
     percentile_ms,
+    port_throughput_J,
     safety_metrics,
     transparency_metrics,
 )
@@ -49,13 +49,15 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def build_report(scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str,
-                 seed: int) -> dict[str, Any]:
+def build_report(
+    scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str, seed: int
+) -> dict[str, Any]:
     """The report dict of a run."""
     dt = log.dt_s
     k_f = scn.scaling.force_scale
     k_p = scn.scaling.position_scale
     ok = np.all(np.isfinite(log.obs_wrench_est), axis=1)
+    est_d: dict[str, Any]
     if ok.any():
         est = estimation_metrics(log.obs_wrench_true[ok], log.obs_wrench_est[ok])
         est_d = {"rmse": list(est.rmse), "pcc": list(est.pcc)}
@@ -69,11 +71,13 @@ def build_report(scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], 
     if palp:
         ratios = {}
         for f in sorted({f for p in palp for f in p.frequencies_hz}):
-            ratios[f"{f:g}"] = impedance_ratio(log.f_hand_N, log.v_master_m_s, log.f_env_N,
-                                               log.v_tool_m_s, dt, f, k_f, k_p)
+            ratios[f"{f:g}"] = impedance_ratio(
+                log.f_hand_N, log.v_master_m_s, log.f_env_N, log.v_tool_m_s, dt, f, k_f, k_p
+            )
         tr_d["impedance_ratio"] = ratios
-    throughput = port_throughput_J(log.f_hand_N, log.v_master_m_s, log.f_env_N,
-                                   log.v_tool_m_s, k_f, k_p, dt)
+    throughput = port_throughput_J(
+        log.f_hand_N, log.v_master_m_s, log.f_env_N, log.v_tool_m_s, k_f, k_p, dt
+    )
     ps = passivity_summary(log.energy_J, PASSIVITY_EPSILON_J, throughput)
     stab = {
         "passive": ps.passive,
@@ -189,17 +193,23 @@ def _phase_bands(ax: Any, log: RunLog) -> None:
     if not names:
         return
     start = 0
-    colors = {}
+    colors: dict[str, Any] = {}
     palette = plt.get_cmap("Pastel1")
     for k in range(1, len(names) + 1):
         if k == len(names) or names[k] != names[start]:
             nm = names[start]
             colors.setdefault(nm, palette(len(colors) % 9))
-            ax.axvspan(log.t_s[start], log.t_s[k - 1] + log.dt_s, color=colors[nm], alpha=0.5,
-                       lw=0)
+            ax.axvspan(log.t_s[start], log.t_s[k - 1] + log.dt_s, color=colors[nm], alpha=0.5, lw=0)
             mid = 0.5 * (log.t_s[start] + log.t_s[k - 1])
-            ax.text(mid, 1.0, nm, transform=ax.get_xaxis_transform(), ha="center", va="bottom",
-                    fontsize=7)
+            ax.text(
+                mid,
+                1.0,
+                nm,
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                va="bottom",
+                fontsize=7,
+            )
             start = k
 
 
@@ -228,11 +238,17 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
     """Passivity observer energy E(n) and passivity controller activity."""
     t = log.t_s
-    fig, (a0, a1) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True,
-                                 gridspec_kw={"height_ratios": [3, 1]})
+    fig, (a0, a1) = plt.subplots(
+        2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+    )
     a0.plot(t, log.energy_J * 1e3, color="k", lw=1.2, label="E(n), two-port observer")
-    a0.axhline(-epsilon_J * 1e3, color="tab:red", ls="--", lw=0.8,
-               label=f"-epsilon = {-epsilon_J * 1e3:.3g} mJ")
+    a0.axhline(
+        -epsilon_J * 1e3,
+        color="tab:red",
+        ls="--",
+        lw=0.8,
+        label=f"-epsilon = {-epsilon_J * 1e3:.3g} mJ",
+    )
     a0.set_ylabel("energy into teleoperator [mJ]")
     a0.grid(alpha=0.3)
     a0.legend(loc="upper left", fontsize=8)
@@ -247,8 +263,13 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     plt.close(fig)
 
 
-def write_plots(out: Path, log: RunLog, scn: Scenario, estimator_name: str,
-                epsilon_J: float = PASSIVITY_EPSILON_J) -> list[Path]:
+def write_plots(
+    out: Path,
+    log: RunLog,
+    scn: Scenario,
+    estimator_name: str,
+    epsilon_J: float = PASSIVITY_EPSILON_J,
+) -> list[Path]:
     paths = [out / "forces.png", out / "positions.png", out / "energy.png"]
     plot_forces(log, scn, paths[0], estimator_name)
     plot_positions(log, scn, paths[1])

@@ -91,9 +91,15 @@ class TeleopLoop:
         clock: Override the scenario's clock (tests inject fake time).
     """
 
-    def __init__(self, scenario: Scenario, link: EstimatorLink, seed: int = 0,
-                 record_video: bool = False, progress: bool = True,
-                 clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        link: EstimatorLink,
+        seed: int = 0,
+        record_video: bool = False,
+        progress: bool = True,
+        clock: Clock | None = None,
+    ) -> None:
         self.scn = scenario
         self.seed = seed
         self.record_video = record_video
@@ -104,22 +110,27 @@ class TeleopLoop:
         self.master = MasterDevice(scenario.master)
         self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
         self.scaling = MotionScaling(scenario.scaling)
-        self.smoother = RuckigSmoother(scenario.smoothing, self.dt,
-                                       initial_position=self.sim.tip_position_m())
+        self.smoother = RuckigSmoother(
+            scenario.smoothing, self.dt, initial_position=self.sim.tip_position_m()
+        )
         # Start the master where it maps onto the slave's tool tip (clipped into its
         # workspace), so the run begins without a jump; ruckig absorbs any remainder.
-        x_m0 = self.scaling.R_master_slave @ (self.sim.tip_position_m()
-                                              - np.asarray(scenario.scaling.offset_m)) \
+        x_m0 = (
+            self.scaling.R_master_slave
+            @ (self.sim.tip_position_m() - np.asarray(scenario.scaling.offset_m))
             / self.scaling.k_p
+        )
         x_m0 = np.clip(x_m0, scenario.master.workspace_min_m, scenario.master.workspace_max_m)
         self.master.reset(x_m0)
-        self.feedback = ForceFeedback(scenario.feedback, self.scaling.k_f, self.scaling.k_p,
-                                      self.dt)
+        self.feedback = ForceFeedback(
+            scenario.feedback, self.scaling.k_f, self.scaling.k_p, self.dt
+        )
         self.observer = PassivityObserver(self.scaling.k_f, self.scaling.k_p, self.dt)
         self.clock = clock or make_clock(scenario.clock, self.dt)
         self.supervisor = Supervisor(link, timeout_s=scenario.clock.estimate_timeout_s)
         self.delay: DelayLine[tuple[WrenchEstimate, float, float]] = DelayLine(
-            scenario.clock.latency_ms * 1e-3)
+            scenario.clock.latency_ms * 1e-3
+        )
         cam = scenario.cameras[scenario.estimator.camera]
         self.camera = cam.name
         self.obs_every = max(1, int(round(1.0 / (cam.fps * self.dt))))
@@ -134,14 +145,30 @@ class TeleopLoop:
         m_obs = (n + self.obs_every - 1) // self.obs_every
         z3 = lambda: np.zeros((n, 3))  # noqa: E731
         log = RunLog(
-            dt_s=dt, t_s=np.arange(n) * dt, x_master_m=z3(), v_master_m_s=z3(), f_hand_N=z3(),
-            f_display_N=z3(), f_ideal_N=z3(), f_env_N=z3(), x_target_m=z3(), x_ref_m=z3(),
-            x_tool_m=z3(), v_tool_m_s=z3(), wrench_true=np.zeros((n, 6)),
-            wrench_held=np.full((n, 6), np.nan), energy_J=np.zeros(n),
-            pc_active=np.zeros(n, bool), pc_damping=np.zeros(n), phase=[""] * n,
-            tick_wall_s=np.zeros(n), obs_t_s=np.zeros(m_obs),
-            obs_wrench_true=np.zeros((m_obs, 6)), obs_wrench_est=np.full((m_obs, 6), np.nan),
-            obs_latency_wall_s=np.full(m_obs, np.nan), obs_delay_sim_s=np.full(m_obs, np.nan),
+            dt_s=dt,
+            t_s=np.arange(n) * dt,
+            x_master_m=z3(),
+            v_master_m_s=z3(),
+            f_hand_N=z3(),
+            f_display_N=z3(),
+            f_ideal_N=z3(),
+            f_env_N=z3(),
+            x_target_m=z3(),
+            x_ref_m=z3(),
+            x_tool_m=z3(),
+            v_tool_m_s=z3(),
+            wrench_true=np.zeros((n, 6)),
+            wrench_held=np.full((n, 6), np.nan),
+            energy_J=np.zeros(n),
+            pc_active=np.zeros(n, bool),
+            pc_damping=np.zeros(n),
+            phase=[""] * n,
+            tick_wall_s=np.zeros(n),
+            obs_t_s=np.zeros(m_obs),
+            obs_wrench_true=np.zeros((m_obs, 6)),
+            obs_wrench_est=np.full((m_obs, 6), np.nan),
+            obs_latency_wall_s=np.full(m_obs, np.nan),
+            obs_delay_sim_s=np.full(m_obs, np.nan),
         )
         R_ms = self.scaling.R_master_slave
         realtime = scn.clock.kind == "realtime"
@@ -155,8 +182,15 @@ class TeleopLoop:
         last_obs_tip = st.tip_pos_m.copy()
         self.supervisor.link.reset()
         clock = self.clock
-        bar = tqdm(total=n, desc=f"{scn.name} [{scn.estimator.name}]", unit="tick",
-                   disable=not self.progress, file=sys.stderr, mininterval=0.5, leave=False)
+        bar = tqdm(
+            total=n,
+            desc=f"{scn.name} [{scn.estimator.name}]",
+            unit="tick",
+            disable=not self.progress,
+            file=sys.stderr,
+            mininterval=0.5,
+            leave=False,
+        )
         wall0 = time.perf_counter()
         clock.start()
         for k in range(n):
@@ -164,14 +198,23 @@ class TeleopLoop:
             tick0 = time.perf_counter()
             with clock.section("master"):
                 R_master_sensor = R_ms @ st.rotation_world_sensor
-                f_hand = self.operator.step(self.master.position_m, self.master.velocity_m_per_s,
-                                            self.master.applied_force_N, t, dt)
+                f_hand = self.operator.step(
+                    self.master.position_m,
+                    self.master.velocity_m_per_s,
+                    self.master.applied_force_N,
+                    t,
+                    dt,
+                )
                 fb = self.feedback.step(t, R_master_sensor, self.master.velocity_m_per_s, f_hand)
                 self.master.set_grasp(self.operator.grasp_closed)
                 self.master.step(f_hand, fb.force_N, dt)
-                self.feedback.record_applied(self.master.applied_force_N,
-                                             self.master.port_velocity_m_per_s, f_hand,
-                                             st.force_world_N, st.tip_vel_m_s)
+                self.feedback.record_applied(
+                    self.master.applied_force_N,
+                    self.master.port_velocity_m_per_s,
+                    f_hand,
+                    st.force_world_N,
+                    st.tip_vel_m_s,
+                )
                 if self.master.grasp_closed == jaw_open:  # button state changed
                     jaw_open = not self.master.grasp_closed
                     sim.set_jaw(open_=jaw_open)
@@ -180,14 +223,17 @@ class TeleopLoop:
                 ref = self.smoother.update(x_target)
             with clock.section("control"):
                 tau = self.controller.torque(
-                    st.q, st.dq,
-                    PoseReference(ref.position[:3], DOWN, ref.velocity[:3], np.zeros(3)))
+                    st.q,
+                    st.dq,
+                    PoseReference(ref.position[:3], DOWN, ref.velocity[:3], np.zeros(3)),
+                )
             with clock.section("physics"):
                 sim.step(tau)
                 st = sim.state()
             f_env = st.force_world_N
-            energy = self.observer.update(f_hand, self.master.port_velocity_m_per_s, f_env,
-                                          st.tip_vel_m_s)
+            energy = self.observer.update(
+                f_hand, self.master.port_velocity_m_per_s, f_env, st.tip_vel_m_s
+            )
             if k % self.obs_every == 0:
                 j = k // self.obs_every
                 with clock.section("render"):
@@ -195,9 +241,18 @@ class TeleopLoop:
                 if self.record_video:
                     log.video_frames.append(frames[0])
                     log.video_t_s.append(t)
-                obs = Observation(seq=j, sim_time_s=t, wall_time_s=time.time(), frames=frames,
-                                  x_tool=st.x_tool, q=st.q, dq=st.dq, tau=st.tau,
-                                  true_wrench=st.wrench_measured, task=scn.name)
+                obs = Observation(
+                    seq=j,
+                    sim_time_s=t,
+                    wall_time_s=time.time(),
+                    frames=frames,
+                    x_tool=st.x_tool,
+                    q=st.q,
+                    dq=st.dq,
+                    tau=st.tau,
+                    true_wrench=st.wrench_measured,
+                    task=scn.name,
+                )
                 log.obs_t_s[j] = t
                 obs_pose[j] = (st.rotation_world_sensor, st.tip_pos_m - last_obs_tip)
                 last_obs_tip = st.tip_pos_m.copy()
@@ -213,8 +268,7 @@ class TeleopLoop:
                 if realtime:
                     for est in self.supervisor.collect_realtime(t):
                         if est.seq in obs_seq_time:
-                            self.delay.push((est, obs_seq_time[est.seq][0], time.perf_counter()),
-                                            t)
+                            self.delay.push((est, obs_seq_time[est.seq][0], time.perf_counter()), t)
                 for est, t_obs, _ in self.delay.pop_due(t):
                     if 0 <= est.seq < m_obs:
                         log.obs_wrench_est[est.seq] = est.wrench

@@ -72,9 +72,12 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         client = EstimatorClient.connect(sel.endpoint)
     else:
         client = EstimatorClient.spawn(sel.name, model_path=model, options=opts)
-    info.update(process="zenoh", pid=client.pid,
-                endpoint=client.endpoints[0] if client.endpoints else sel.endpoint,
-                run_id=client.run_id)
+    info.update(
+        process="zenoh",
+        pid=client.pid,
+        endpoint=client.endpoints[0] if client.endpoints else sel.endpoint,
+        run_id=client.run_id,
+    )
     return client, info
 
 
@@ -92,8 +95,9 @@ def run_scenario(req: RunRequest) -> dict[str, Any]:
     return finish(scn, log, info, req.out, video=req.video)
 
 
-def finish(scn: Scenario, log: RunLog, info: dict[str, Any], out: Path,
-           video: bool = False) -> dict[str, Any]:
+def finish(
+    scn: Scenario, log: RunLog, info: dict[str, Any], out: Path, video: bool = False
+) -> dict[str, Any]:
     report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     write_report(out, report)
     write_plots(out, log, scn, scn.estimator.name, report["stability"]["epsilon_J"])

@@ -16,14 +16,23 @@ def _bar(img: np.ndarray, y: int, label: str, value: float, color: tuple[int, in
     h, w = img.shape[:2]
     x0, x1 = 70, w - 10
     mid = (x0 + x1) // 2
-    cv2.putText(img, label, (4, y + 9), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
-                cv2.LINE_AA)
+    cv2.putText(
+        img, label, (4, y + 9), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA
+    )
     cv2.rectangle(img, (x0, y), (x1, y + 10), (40, 40, 40), -1)
     if np.isfinite(value):
         end = int(mid + np.clip(value / BAR_MAX_N, -1, 1) * (x1 - mid))
         cv2.rectangle(img, (min(mid, end), y + 1), (max(mid, end), y + 9), color, -1)
-        cv2.putText(img, f"{value:+.2f} N", (x1 - 60, y + 9), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{value:+.2f} N",
+            (x1 - 60, y + 9),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.33,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
     cv2.line(img, (mid, y - 1), (mid, y + 11), (200, 200, 200), 1)
 
 
@@ -37,8 +46,9 @@ def write_video(path: Path, log: RunLog, fps: float, force_scale: float) -> Path
 
     if not log.video_frames:
         raise ValueError("the run kept no frames (run with record_video=True)")
-    writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7,
-                                macro_block_size=1, ffmpeg_log_level="error")
+    writer = imageio.get_writer(
+        str(path), fps=fps, codec="libx264", quality=7, macro_block_size=1, ffmpeg_log_level="error"
+    )
     try:
         for frame, t in zip(log.video_frames, log.video_t_s, strict=True):
             k = min(int(round(t / log.dt_s)), len(log.t_s) - 1)
@@ -49,10 +59,17 @@ def write_video(path: Path, log: RunLog, fps: float, force_scale: float) -> Path
             y = frame.shape[0] * scale + 4
             _bar(img, y, "true Fz", float(log.f_env_N[k, 2]), (90, 200, 90))
             _bar(img, y + 16, "estimate", float(-log.wrench_held[k, 2]), (240, 160, 60))
-            _bar(img, y + 32, "display", float(log.f_display_N[k, 2] / force_scale),
-                 (60, 140, 250))
-            cv2.putText(img, f"t = {t:5.2f} s  {log.phase[k]}", (4, 12),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            _bar(img, y + 32, "display", float(log.f_display_N[k, 2] / force_scale), (60, 140, 250))
+            cv2.putText(
+                img,
+                f"t = {t:5.2f} s  {log.phase[k]}",
+                (4, 12),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
             writer.append_data(img)
     finally:
         writer.close()

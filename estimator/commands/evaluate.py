@@ -52,6 +52,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="paper/tables.json for the paper's column (default: found if present)",
     )
+    p.add_argument("--no-plots", action="store_true", help="metrics.json only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -82,6 +83,7 @@ def _run(args: argparse.Namespace) -> int:
             device=args.device,
             paper_tables=args.paper_tables,
             progress=not args.no_progress,
+            plots=not args.no_plots,
         )
     except (EstimatorError, ValueError) as e:
         print(f"estimator evaluate: {e}", file=sys.stderr)

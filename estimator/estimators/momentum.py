@@ -30,9 +30,15 @@ class MomentumObserver(Estimator):
         instrument: Instrument configuration table (defaults: the standard instrument).
     """
 
-    def __init__(self, robot: str = "panda", gain_per_s: float = 25.0, damping: float = 1e-3,
-                 base_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 instrument: dict[str, Any] | None = None, **_: Any) -> None:
+    def __init__(
+        self,
+        robot: str = "panda",
+        gain_per_s: float = 25.0,
+        damping: float = 1e-3,
+        base_pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        instrument: dict[str, Any] | None = None,
+        **_: Any,
+    ) -> None:
         from robots.config import from_dict
         from robots.scene_config import ArmConfig, InstrumentConfig
         from robots.slave_model import SlaveModel
@@ -51,8 +57,9 @@ class MomentumObserver(Estimator):
 
     def update(self, observation: Observation) -> FloatArray:
         m = self.model
-        q, dq, tau = (np.asarray(v, dtype=float) for v in (observation.q, observation.dq,
-                                                             observation.tau))
+        q, dq, tau = (
+            np.asarray(v, dtype=float) for v in (observation.q, observation.dq, observation.tau)
+        )
         p = m.mass_matrix(q) @ dq
         beta = m.gravity(q) - m.coriolis(q, dq).T @ dq  # g - C^T dq
         t = observation.sim_time_s

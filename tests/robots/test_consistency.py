@@ -20,8 +20,9 @@ GRAVITY_TOL_NM = 1e-9  # gravity torques [N m]
 @pytest.fixture(params=["panda", "ur5"])
 def sim(request: pytest.FixtureRequest) -> SlaveSimulation:
     # The nominal arm: no friction, no mass mismatch (the defaults make the true arm differ).
-    exact = ArmConfig(name=request.param, joint_friction_Nm=0.0, joint_damping_Nms=0.0,
-                      mass_mismatch=0.0)
+    exact = ArmConfig(
+        name=request.param, joint_friction_Nm=0.0, joint_damping_Nms=0.0, mass_mismatch=0.0
+    )
     s = SlaveSimulation(SceneConfig(arm=exact), render=False)
     yield s
     s.close()

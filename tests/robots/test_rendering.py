@@ -27,8 +27,10 @@ def _project(cam: CameraConfig, point: np.ndarray) -> tuple[int, int]:
 
 def test_frames_of_every_camera_including_480x640() -> None:
     """Every camera gives uint8 (H, W, 3), the paper's 480x640 included, and not blank."""
-    cams = [CameraConfig(name="small", width=128, height=96),
-            CameraConfig(name="paper", width=640, height=480, pos_m=(0.5, 0.3, 0.35))]
+    cams = [
+        CameraConfig(name="small", width=128, height=96),
+        CameraConfig(name="paper", width=640, height=480, pos_m=(0.5, 0.3, 0.35)),
+    ]
     with SlaveSimulation(SceneConfig(cameras=cams)) as sim:
         frames = sim.render()
     assert [f.shape for f in frames] == [(96, 128, 3), (480, 640, 3)]
@@ -38,8 +40,9 @@ def test_frames_of_every_camera_including_480x640() -> None:
 
 def test_frame_changes_where_the_tissue_deforms() -> None:
     """Pressing the tissue changes the pixels around the contact, not the far corners."""
-    cam = CameraConfig(name="top", width=160, height=120, pos_m=(0.62, 0.0, 0.3),
-                       look_at_m=(0.5, 0.0, 0.1))
+    cam = CameraConfig(
+        name="top", width=160, height=120, pos_m=(0.62, 0.0, 0.3), look_at_m=(0.5, 0.0, 0.1)
+    )
     sim = SlaveSimulation(SceneConfig(cameras=[cam]))
     drv = Driver(sim)
     drv.go(drv.at(0.002, drv.centre + [0.025, 0.0]), 0.4)  # tip just above, off-centre

@@ -17,7 +17,7 @@ def _rot_z(a: float) -> np.ndarray:
 def test_tool_vector_of_a_hand_made_pose() -> None:
     """Shaft pointing down, rolled 30 deg: P as given, Lambda = -z, theta = -30 deg."""
     down = np.diag([1.0, -1.0, -1.0])
-    # Rolling about the shaft (sensor z, world -z) by +30 deg turns sensor x by -30 deg about world z.
+    # Rolling +30 deg about the shaft (sensor z = world -z) turns sensor x -30 deg about world z.
     rot = _rot_z(np.deg2rad(-30.0)) @ down
     x = tool_vector(np.array([0.5, 0.1, 0.2]), rot, 1.0)
     assert x.shape == (8,)

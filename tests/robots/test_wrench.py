@@ -61,14 +61,16 @@ def test_reading_balances_tissue_and_joint_constraint_forces() -> None:
     rot = st.rotation_world_sensor
     wf, wt = rot @ st.wrench_sensor[:3], rot @ st.wrench_sensor[3:]
     tau_expected = jp[:, dofs].T @ wf + jr[:, dofs].T @ wt
-    assert np.allclose(d.qfrc_constraint[dofs], tau_expected, atol=1e-6 + 1e-6 * np.abs(
-        tau_expected).max())
+    assert np.allclose(
+        d.qfrc_constraint[dofs], tau_expected, atol=1e-6 + 1e-6 * np.abs(tau_expected).max()
+    )
 
 
 def test_sensor_noise_is_added_only_to_the_measured_reading() -> None:
     """With noise configured, measured = true + noise of the configured spread."""
-    sim = SlaveSimulation(SceneConfig(sensor=SensorConfig(force_noise_std_N=0.05)), render=False,
-                          seed=3)
+    sim = SlaveSimulation(
+        SceneConfig(sensor=SensorConfig(force_noise_std_N=0.05)), render=False, seed=3
+    )
     samples = np.array([sim.state().wrench_measured for _ in range(400)])
     sim.close()
     assert 0.04 < samples[:, :3].std() < 0.06

@@ -1,0 +1,153 @@
+"""Tests of the paper's metrics (PCC, RMSE, MRE) and of `estimator evaluate`."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimator.cli import main
+from estimator.estimators.rcnn import load_rcnn
+from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
+from estimator.training.trainer import TrainOptions, train
+from tests.estimator.test_training import write_synthetic_episodes
+
+# ------------------------------------------------------------------------------ metrics
+
+
+def test_pcc_of_perfect_inverted_and_constant_signals() -> None:
+    """PCC is 1 for a scaled copy, -1 for an inverted one, NaN for a constant estimate."""
+    y = np.sin(np.linspace(0, 6, 50))[:, None] * np.array([1.0, 2.0, 3.0])
+    y_hat = np.column_stack([3 * y[:, 0] + 1, -y[:, 1], np.zeros(50)])
+    r = pcc(y, y_hat)
+    assert r[0] == pytest.approx(1.0) and r[1] == pytest.approx(-1.0) and math.isnan(r[2])
+
+
+def test_rmse_and_mre_by_hand() -> None:
+    """RMSE per component and the paper's MRE (eq. 11, delta = 1e-3) on worked numbers."""
+    y = np.array([[0.0, 0.0], [1.0, 2.0]])
+    y_hat = np.array([[3.0, -1.0], [1.0, 0.0]])
+    # errors (3, -1), (0, -2): RMSE = (sqrt(9/2), sqrt(5/2)); MRE = mean(4, 2) / 1e-3 = 3000
+    assert np.allclose(rmse(y, y_hat), [math.sqrt(4.5), math.sqrt(2.5)])
+    assert mre(y, y_hat) == pytest.approx(3000.0)
+    assert mre(y, y_hat, delta=1.0) == pytest.approx(3.0)
+    m = signal_metrics(y, y_hat)
+    assert m.n_samples == 2 and m.mre == pytest.approx(3000.0)
+
+
+def test_metrics_refuse_mismatched_shapes_and_write_json_nulls() -> None:
+    """Shapes must agree; NaN becomes null so metrics files are valid JSON."""
+    with pytest.raises(ValueError, match="shape"):
+        rmse(np.zeros((3, 6)), np.zeros((4, 6)))
+    assert json_floats([1.0, math.nan, math.inf]) == [1.0, None, None]
+    s = summary(np.zeros((5, 6)), np.zeros((5, 6)))
+    assert s["pcc"] == [None] * 6 and s["pcc_mean"] is None and s["rmse_normalized_mean"] == 0.0
+    json.dumps(s, allow_nan=False)
+
+
+# ------------------------------------------------------------------------------ evaluate
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("eval")
+    data = root / "data"
+    write_synthetic_episodes(data, n_episodes=4, n_samples=100)
+    out = root / "model" / "rcnn"
+    assert train(TrainOptions(data_dir=data, out=out, preset="quick", progress=False)).completed
+    return data, out
+
+
+def test_evaluate_writes_metrics_for_push_pull_and_all(
+    setup: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """metrics.json has PCC, RMSE [N, N m], RMSE (+/-5) and MRE per group, plus readable PNGs."""
+    data, model = setup
+    tables = tmp_path / "tables.json"
+    tables.write_text(
+        json.dumps(
+            {
+                "table7_rcnn_vs_armax_pcc": {
+                    "push": {"RCNN_IIIA": [0.5] * 6},
+                    "pull": {"RCNN_IIIA": [0.6] * 6},
+                }
+            }
+        )
+    )
+    out = tmp_path / "eval"
+    rc = main(
+        [
+            "evaluate",
+            "--model",
+            str(model),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--paper-tables",
+            str(tables),
+        ]
+    )
+    assert rc == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["mode"] == "realtime" and doc["preprocessing"].startswith("realtime")
+    scale = np.asarray(load_rcnn(model).scaling.wrench_scale)
+    for group in ("push", "pull", "all"):
+        m = doc[group]
+        assert all(len(m[k]) == 6 for k in ("pcc", "rmse", "rmse_normalized"))
+        # RMSE on the +/-5 scale is the physical RMSE times each component's scale.
+        assert np.allclose(m["rmse_normalized"], np.asarray(m["rmse"]) * scale)
+        assert m["mre"] > 0
+    assert doc["all"]["n_samples"] == doc["push"]["n_samples"] + doc["pull"]["n_samples"]
+    held = json.loads(model.with_suffix(".json").read_text())["meta"]["data"]["heldout"]
+    assert doc["episodes"]["ids"] == held  # auto: the held-out episodes only
+    assert doc["paper"]["table7_pcc"]["push"] == [0.5] * 6
+    assert len(doc["plots"]) == 5
+    for name in doc["plots"]:
+        assert (out / name).stat().st_size > 20_000  # a drawn figure, not an empty canvas
+
+
+def test_evaluate_offline_and_all_episodes(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """--offline uses the whole-sequence preprocessing and says so; --split all takes every file."""
+    data, model = setup
+    out = tmp_path / "offline"
+    rc = main(
+        [
+            "evaluate",
+            "--model",
+            str(model),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--offline",
+            "--split",
+            "all",
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["mode"] == "offline" and doc["preprocessing"].startswith("offline")
+    assert len(doc["episodes"]["ids"]) == 4 and doc["all"]["n_episodes"] == 4
+
+
+def test_evaluate_reports_a_bad_model(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """A missing model ends with exit code 2 and a message naming the file."""
+    data, _ = setup
+    rc = main(
+        [
+            "evaluate",
+            "--model",
+            str(tmp_path / "none"),
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
+    assert rc == 2
