@@ -839,8 +839,12 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
 def _write_rank_file(
     run_dir: Path, ctx: DistContext, model: nn.Module, history: dict[str, list[dict[str, Any]]]
 ) -> None:
-    """``ranks/rank<r>.json``: proof that each process ran, and a checksum of its weights."""
-    total = sum(float(t.double().sum()) for t in model.state_dict().values())
+    """``ranks/rank<r>.json``: proof that each process ran, and a checksum of its parameters.
+
+    Parameters only: batch-norm running statistics are each replica's own after the last
+    forward pass (DDP broadcasts rank 0's before every pass; the saved model has rank 0's).
+    """
+    total = sum(float(t.detach().double().sum()) for t in model.parameters())
     steps = {k: (v[-1]["iteration"] if v else 0) for k, v in history.items()}
     path = run_dir / "ranks" / f"rank{ctx.rank}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -849,7 +853,7 @@ def _write_rank_file(
         "world_size": ctx.world_size,
         "pid": os.getpid(),
         "steps": steps,
-        "weights_sum": total,
+        "parameters_sum": total,
     }
     path.write_text(json.dumps(info) + "\n")
 

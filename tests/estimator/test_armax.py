@@ -28,6 +28,14 @@ C_TRUE = np.array([0.4, 0.1])
 D_TRUE = 0.3
 
 
+def cli(words: str, **options: object) -> int:
+    """`estimator WORDS --key value ...` in process; option names take - for _."""
+    args = words.split()
+    for key, value in options.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    return main(args)
+
+
 def _armax_data(rng: np.random.Generator, b: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """One episode of y = ARMAX(A_TRUE, b, C_TRUE) driven by white inputs, copied to 6 outputs."""
     u = rng.normal(0.0, 1.0, (n, 8))
@@ -128,7 +136,7 @@ def test_train_and_evaluate_armax_from_the_cli(tmp_path: Path) -> None:
     data = tmp_path / "data"
     write_synthetic_episodes(data, n_episodes=4, n_samples=100, size_px=32)
     out = tmp_path / "armax"
-    assert main(["train", "--data", str(data), "--case", "armax", "--out", str(out)]) == 0
+    assert cli("train --case armax", data=data, out=out) == 0
     doc = json.loads((tmp_path / "armax.json").read_text())
     held = doc["meta"]["data"]["heldout"]
     assert held and set(held).isdisjoint(doc["meta"]["data"]["train"])
@@ -140,18 +148,7 @@ def test_train_and_evaluate_armax_from_the_cli(tmp_path: Path) -> None:
     w = np.stack([est.update(o) for o in observations(ep, use_video=False)])
     u = est.scaling.normalize_tool(ep.x_tool)
     assert np.allclose(est.scaling.normalize_wrench(w), est.model.simulate(u), atol=1e-9)
-    rc = main(
-        [
-            "evaluate",
-            "--model",
-            str(out),
-            "--data",
-            str(data),
-            "--out",
-            str(tmp_path / "eval"),
-            "--no-progress",
-        ]
-    )
+    rc = cli("evaluate --no-progress --no-plots", model=out, data=data, out=tmp_path / "eval")
     assert rc == 0
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["estimator"] == "armax" and metrics["preprocessing"].startswith("none")

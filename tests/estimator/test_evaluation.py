@@ -18,6 +18,14 @@ from tests.estimator.test_training import write_synthetic_episodes
 # ------------------------------------------------------------------------------ metrics
 
 
+def cli(words: str, **options: object) -> int:
+    """`estimator WORDS --key value ...` in process; option names take - for _."""
+    args = words.split()
+    for key, value in options.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    return main(args)
+
+
 def test_pcc_of_perfect_inverted_and_constant_signals() -> None:
     """PCC is 1 for a scaled copy, -1 for an inverted one, NaN for a constant estimate."""
     y = np.sin(np.linspace(0, 6, 50))[:, None] * np.array([1.0, 2.0, 3.0])
@@ -78,20 +86,7 @@ def test_evaluate_writes_metrics_for_push_pull_and_all(
         )
     )
     out = tmp_path / "eval"
-    rc = main(
-        [
-            "evaluate",
-            "--model",
-            str(model),
-            "--data",
-            str(data),
-            "--out",
-            str(out),
-            "--no-progress",
-            "--paper-tables",
-            str(tables),
-        ]
-    )
+    rc = cli("evaluate --no-progress", model=model, data=data, out=out, paper_tables=tables)
     assert rc == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["mode"] == "realtime" and doc["preprocessing"].startswith("realtime")
@@ -115,20 +110,8 @@ def test_evaluate_offline_and_all_episodes(setup: tuple[Path, Path], tmp_path: P
     """--offline uses the whole-sequence preprocessing and says so; --split all takes every file."""
     data, model = setup
     out = tmp_path / "offline"
-    rc = main(
-        [
-            "evaluate",
-            "--model",
-            str(model),
-            "--data",
-            str(data),
-            "--out",
-            str(out),
-            "--offline",
-            "--split",
-            "all",
-            "--no-progress",
-        ]
+    rc = cli(
+        "evaluate --offline --split all --no-progress --no-plots", model=model, data=data, out=out
     )
     assert rc == 0
     doc = json.loads((out / "metrics.json").read_text())
@@ -139,15 +122,5 @@ def test_evaluate_offline_and_all_episodes(setup: tuple[Path, Path], tmp_path: P
 def test_evaluate_reports_a_bad_model(setup: tuple[Path, Path], tmp_path: Path) -> None:
     """A missing model ends with exit code 2 and a message naming the file."""
     data, _ = setup
-    rc = main(
-        [
-            "evaluate",
-            "--model",
-            str(tmp_path / "none"),
-            "--data",
-            str(data),
-            "--out",
-            str(tmp_path / "o"),
-        ]
-    )
+    rc = cli("evaluate", model=tmp_path / "none", data=data, out=tmp_path / "o")
     assert rc == 2

@@ -28,6 +28,14 @@ from estimator.training.trainer import (
 )
 
 
+def cli(words: str, **options: object) -> int:
+    """`estimator WORDS --key value ...` in process; option names take - for _."""
+    args = words.split()
+    for key, value in options.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    return main(args)
+
+
 def write_synthetic_episodes(
     directory: Path,
     n_episodes: int = 4,
@@ -89,20 +97,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A quick case III-A model trained through the CLI."""
     out = tmp_path_factory.mktemp("model") / "rcnn"
-    rc = main(
-        [
-            "train",
-            "--data",
-            str(dataset),
-            "--case",
-            "III",
-            "--preset",
-            "quick",
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
+    rc = cli("train --case III --preset quick --no-progress", data=dataset, out=out)
     assert rc == 0
     return out
 
@@ -273,18 +268,7 @@ def test_resume_refuses_other_options(trained: Path, dataset: Path) -> None:
         train(_options(dataset, trained, resume=True, seed=7))
     with pytest.raises(ValueError, match="--resume"):
         train(_options(dataset, trained))
-    rc = main(
-        [
-            "train",
-            "--data",
-            str(dataset),
-            "--out",
-            str(trained),
-            "--preset",
-            "quick",
-            "--no-progress",
-        ]
-    )
+    rc = cli("train --preset quick --no-progress", data=dataset, out=trained)
     assert rc == 2
 
 

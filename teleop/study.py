@@ -1,0 +1,178 @@
+"""Closed-loop study: every estimator on every scenario over seeds, aggregated.
+
+Each run is a real `teleop run` (estimator in its own zenoh process) into
+OUT/runs/<scenario>/<estimator>/seed<k>/; OUT/study.json and OUT/study.md hold mean and
+spread over seeds, and OUT/study_*.png the plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from teleop.session import RunRequest, run_scenario  # noqa: E402
+
+#: (report section, key, label, unit) of the study's columns.
+COLUMNS: tuple[tuple[str, str, str, str], ...] = (
+    ("transparency", "force_nrmse", "force NRMSE", ""),
+    ("transparency", "force_pcc", "force PCC", ""),
+    ("transparency", "lag_ms", "lag", "ms"),
+    ("transparency", "position_rmse_m", "position RMSE", "m"),
+    ("stability", "passive", "passive", ""),
+    ("stability", "min_energy_J", "min energy", "J"),
+    ("stability", "oscillation_index", "oscillation", ""),
+    ("stability", "pc_active_fraction", "PC active", ""),
+    ("timing", "estimate_latency_p50_ms", "latency p50", "ms"),
+    ("ground_truth", "peak_force_N", "peak tissue force", "N"),
+)
+
+#: Model files looked up in --models-dir when --model-for does not name one.
+DEFAULT_MODEL_FILES = {
+    "rcnn": "rcnn_compact_IIIA.json",
+    "tool-lstm": "tool_lstm_IA.json",
+    "video-lstm": "video_lstm_IIA.json",
+    "armax": "armax.json",
+}
+
+
+@dataclass
+class StudyRequest:
+    scenarios: list[str]
+    estimators: list[str]
+    seeds: int
+    out: Path
+    models: dict[str, str]
+    overrides: list[str]
+    progress: bool = True
+
+
+def _stat(values: list[Any]) -> dict[str, Any]:
+    nums = [float(v) for v in values if isinstance(v, int | float) and v is not None
+            and math.isfinite(float(v))]
+    if not nums:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(np.mean(nums)), "std": float(np.std(nums)), "n": len(nums)}
+
+
+def run_study(req: StudyRequest) -> dict[str, Any]:
+    """Run the grid and write study.json, study.md and plots; returns the study dict."""
+    results: dict[str, dict[str, Any]] = {}
+    t0 = time.perf_counter()
+    n_total = len(req.scenarios) * len(req.estimators) * req.seeds
+    done = 0
+    for scenario in req.scenarios:
+        name = Path(scenario).stem
+        results[name] = {}
+        for est in req.estimators:
+            reports = []
+            for seed in range(req.seeds):
+                out = req.out / "runs" / name / est / f"seed{seed}"
+                done += 1
+                print(f"[{done}/{n_total}] {name} / {est} / seed {seed}", flush=True)
+                rr = RunRequest(scenario=scenario, out=out, estimator=est,
+                                model=req.models.get(est), seed=seed,
+                                overrides=list(req.overrides), progress=req.progress)
+                reports.append(run_scenario(rr))
+            cell: dict[str, Any] = {}
+            for sec, key, _, _ in COLUMNS:
+                vals = [r[sec][key] for r in reports]
+                if key == "passive":
+                    cell[key] = {"all": all(bool(v) for v in vals),
+                                 "fraction": float(np.mean([bool(v) for v in vals]))}
+                else:
+                    cell[key] = _stat(vals)
+            cell["runs"] = [str(req.out / "runs" / name / est / f"seed{s}") for s in
+                            range(req.seeds)]
+            results[name][est] = cell
+    study = {
+        "scenarios": [Path(s).stem for s in req.scenarios],
+        "estimators": req.estimators,
+        "seeds": req.seeds,
+        "models": req.models,
+        "overrides": req.overrides,
+        "wall_s": time.perf_counter() - t0,
+        "results": results,
+    }
+    req.out.mkdir(parents=True, exist_ok=True)
+    (req.out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
+    (req.out / "study.md").write_text(study_markdown(study))
+    plot_study(study, req.out)
+    return study
+
+
+def _fmt(cell: dict[str, Any], key: str, scale: float = 1.0, digits: int = 3) -> str:
+    if key == "passive":
+        c = cell[key]
+        return f"{c['fraction'] * 100:.0f} %"
+    c = cell[key]
+    if c["mean"] is None:
+        return "n/a"
+    m, s = c["mean"] * scale, c["std"] * scale
+    return f"{m:.{digits}f} ± {s:.{digits}f}" if c["n"] > 1 else f"{m:.{digits}f}"
+
+
+def study_markdown(study: dict[str, Any]) -> str:
+    """The study table (mean ± std over seeds) as Markdown."""
+    lines = [
+        "# Closed-loop study",
+        "",
+        f"Estimators on each scenario, {study['seeds']} seed(s) each, mean ± std over seeds; "
+        "`passive`: share of runs passive. Force NRMSE: displayed vs ideal k_f·R·F_e "
+        "(zero feedback = 1). Definitions: docs/metrics.md.",
+        "",
+    ]
+    if study["overrides"]:
+        lines += [f"Overrides: `{' '.join(study['overrides'])}`", ""]
+    head = ("| scenario | estimator | force NRMSE | force PCC | lag [ms] | position RMSE [mm] | "
+            "passive | min E [mJ] | oscillation | PC active | latency p50 [ms] | "
+            "peak F_e [N] |")
+    lines += [head, "|" + "---|" * 12]
+    for scen, by_est in study["results"].items():
+        for est, cell in by_est.items():
+            lines.append(
+                f"| {scen} | {est} | {_fmt(cell, 'force_nrmse')} | {_fmt(cell, 'force_pcc')} | "
+                f"{_fmt(cell, 'lag_ms', digits=0)} | "
+                f"{_fmt(cell, 'position_rmse_m', 1e3, 2)} | {_fmt(cell, 'passive')} | "
+                f"{_fmt(cell, 'min_energy_J', 1e3, 2)} | {_fmt(cell, 'oscillation_index')} | "
+                f"{_fmt(cell, 'pc_active_fraction', 100.0, 1)} % | "
+                f"{_fmt(cell, 'estimate_latency_p50_ms', digits=2)} | "
+                f"{_fmt(cell, 'peak_force_N', digits=2)} |")
+    lines += ["", f"Wall time of the study: {study['wall_s']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def plot_study(study: dict[str, Any], out: Path) -> None:
+    """Bar charts of force NRMSE and minimum energy per scenario and estimator."""
+    scen = list(study["results"])
+    ests = study["estimators"]
+    for key, label, scale, fname in (("force_nrmse", "force NRMSE (zero feedback = 1)", 1.0,
+                                      "study_nrmse.png"),
+                                     ("min_energy_J", "minimum energy E(n) [mJ]", 1e3,
+                                      "study_energy.png")):
+        fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(scen) * max(1, len(ests)) / 3), 4))
+        w = 0.8 / max(1, len(ests))
+        x = np.arange(len(scen))
+        for i, est in enumerate(ests):
+            m = [study["results"][s][est][key]["mean"] for s in scen]
+            sd = [study["results"][s][est][key]["std"] for s in scen]
+            mv = np.array([np.nan if v is None else v * scale for v in m])
+            sv = np.array([0.0 if v is None else v * scale for v in sd])
+            ax.bar(x + (i - (len(ests) - 1) / 2) * w, mv, w, yerr=sv, label=est, capsize=2)
+        ax.set_xticks(x, scen)
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8, ncol=min(len(ests), 4))
+        ax.set_title(f"closed-loop study: {label}")
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
