@@ -203,8 +203,13 @@ register_command("list", _add_list_args, _run_list, "list registered estimators 
 # --------------------------------------------------------------------------- main
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The parser with every registered subcommand."""
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every registered subcommand.
+
+    With `selected`, only that subcommand's arguments are added (the others are listed with
+    their help line): some verbs' arguments import torch, which `serve` must not pay for at
+    every (re)start of a service.
+    """
     _load_command_modules()
     parser = argparse.ArgumentParser(
         prog="estimator",
@@ -213,14 +218,25 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, cmd in COMMANDS.items():
         p = sub.add_parser(name, help=cmd.help, description=cmd.help)
-        cmd.add_args(p)
+        if selected is None or name == selected:
+            cmd.add_args(p)
         p.set_defaults(_run=cmd.run)
     return parser
 
 
+def _selected_command(argv: Sequence[str]) -> str | None:
+    """The subcommand `argv` names (its first word not starting with '-'), if registered."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `estimator` console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    _load_command_modules()
+    args = build_parser(_selected_command(words)).parse_args(words)
     return int(args._run(args))
 
 

@@ -175,7 +175,7 @@ class EstimatorClient:
         self._pending: OrderedDict[int, float] = OrderedDict()  # seq -> published perf time
         self._expired: OrderedDict[int, None] = OrderedDict()  # seqs wait_for gave up on
         self._ready: OrderedDict[int, WrenchEstimate] = OrderedDict()  # accepted, not handed out
-        self._failed: set[int] = set()  # seqs the service refused or failed on
+        self._failed: OrderedDict[int, None] = OrderedDict()  # seqs refused or failed on
         self._answers: dict[tuple[StatusKind, int], float] = {}  # (PONG|RESET_DONE, token)
         self._token_counter = 0
 
@@ -356,7 +356,7 @@ class EstimatorClient:
             raise ServiceUnavailableError("the client is closed")
         payload = encode_observation(obs, jpeg_quality=jpeg_quality)
         self._expired.pop(obs.seq, None)
-        self._failed.discard(obs.seq)
+        self._failed.pop(obs.seq, None)
         self._pending[obs.seq] = time.perf_counter()
         self._pending.move_to_end(obs.seq)
         while len(self._pending) > _MAX_PENDING:
@@ -390,7 +390,7 @@ class EstimatorClient:
             if seq in self._ready:
                 return self._ready.pop(seq)
             if seq in self._failed:
-                self._failed.discard(seq)
+                del self._failed[seq]
                 self.stats.lost += 1
                 return None
             if not self._alive:
@@ -542,7 +542,7 @@ class EstimatorClient:
             self._refuse(f"wrench refused: {e}")
             if seq in self._pending:  # its answer was unusable: stop waiting for it
                 self._pending.pop(seq)
-                self._failed.add(seq)
+                self._mark_failed(seq)
             return
         seq = msg.estimate.seq
         if seq in self._pending:
@@ -571,11 +571,16 @@ class EstimatorClient:
                 self.stats.estimator_errors += 1
             if msg.token != UNKNOWN_SEQ and msg.token in self._pending:
                 self._pending.pop(msg.token)
-                self._failed.add(msg.token)
+                self._mark_failed(msg.token)
 
     def _refuse(self, reason: str) -> None:
         self.stats.rejected += 1
         self.stats.last_rejection = reason
+
+    def _mark_failed(self, seq: int) -> None:
+        self._failed[seq] = None
+        while len(self._failed) > _MAX_PENDING:  # poll() users never collect them
+            self._failed.popitem(last=False)
 
     def _expire(self, seq: int) -> None:
         self._pending.pop(seq, None)

@@ -85,6 +85,7 @@ class Clock(ABC):
         self._time = time_fn
         self.tick_index = 0
         self._sections: dict[str, list[float]] = {}
+        self._this_tick: dict[str, float] = {}  # section times of the tick in progress [s]
         self._tick_work: list[float] = []
         self._started_at = time_fn()
         self._tick_started_at = self._started_at
@@ -99,6 +100,7 @@ class Clock(ABC):
         """Begin tick 0 now, clearing all measurements."""
         self.tick_index = 0
         self._sections = {}
+        self._this_tick = {}
         self._tick_work = []
         self._started_at = self._tick_started_at = self._last_tick_at = self._time()
         self._on_start()
@@ -108,17 +110,23 @@ class Clock(ABC):
 
     @contextmanager
     def section(self, name: str) -> Iterator[None]:
-        """Time the enclosed block under `name` (summed if entered twice in one tick)."""
+        """Time the enclosed block under `name` (summed if entered twice in one tick).
+
+        A section's statistics have one sample per tick that entered it.
+        """
         t0 = self._time()
         try:
             yield
         finally:
-            self._sections.setdefault(name, []).append(self._time() - t0)
+            self._this_tick[name] = self._this_tick.get(name, 0.0) + (self._time() - t0)
 
     def tick(self) -> None:
         """End the current tick: record its work time, wait as the clock requires."""
         now = self._time()
         self._tick_work.append(now - self._tick_started_at)
+        for name, spent in self._this_tick.items():
+            self._sections.setdefault(name, []).append(spent)
+        self._this_tick.clear()
         self._wait(now)
         self.tick_index += 1
         self._last_tick_at = self._tick_started_at = self._time()

@@ -1,6 +1,25 @@
 """The loop's side of the estimator boundary: a zenoh client (the product) or an in-process
 estimator (tests only), both supervised so that a dead or hung service is restarted while the
-haptic loop keeps running."""
+haptic loop keeps running.
+
+Faults and what the `Supervisor` does about them (docs/protocol.md, "Faults"):
+
+- dead service (child exited, liveliness token gone): an *outage*, detected at the next
+  wait or poll; the service is restarted in the background;
+- hung service (no answer of any kind within `timeout_s` wall seconds): an outage too;
+- refused answers (malformed, another protocol version, wrong shape, NaN/Inf) and estimator
+  errors: *not* an outage, the service is alive and answering. Each is counted (by the client,
+  and here in `refused`) and dropped, so the feedback sees silence and fades; after
+  `reset_after_refused` of them in a row the estimator is reset (its recurrent state may be
+  what went non-finite), and a failing reset is an outage.
+
+During an outage no observation is sent and the feedback path, which only ever sees accepted
+estimates, fades the displayed force to zero on silence (`teleop.feedback`). The restart
+(kill, respawn or reconnect, then reset: recurrent state included) runs on a thread. Lockstep
+joins it `restart_after_s` of simulated time after the outage, so the simulated timeline is
+the same whatever the restart costs in wall time; realtime never blocks on it and resumes at
+the first tick after `restart_after_s` at which the restart has finished.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +28,16 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import zenoh
+
 from estimator.base import Estimator
-from estimator.client import ClientStats, EstimatorClient, ServiceUnavailableError
+from estimator.client import ClientStats, ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
+
+#: Consecutive refused answers after which the estimator is reset (0: never).
+RESET_AFTER_REFUSED = 25
+#: Failed restarts after which the supervisor gives up (the feedback stays faded out).
+MAX_FAILED_RESTARTS = 3
 
 
 class EstimatorLink(Protocol):
@@ -89,37 +115,59 @@ class SupervisorStats:
     outages: int = 0  # times the estimator was found dead or hung
     restarts: int = 0  # successful restarts
     failed_restarts: int = 0
-    timeouts: int = 0  # lockstep waits that ran out
+    timeouts: int = 0  # waits that ran out (lockstep) / silences longer than timeout_s (realtime)
+    refused: int = 0  # answers that came but were refused (malformed, non-finite, errors)
+    resets: int = 0  # resets after `reset_after_refused` refused answers in a row
     outage_times_s: list[float] = field(default_factory=list)  # simulated time of each outage
     resume_times_s: list[float] = field(default_factory=list)  # simulated time feedback resumed
+    restart_wall_s: list[float] = field(default_factory=list)  # wall time each restart took
     last_error: str = ""
+
+
+def _answers(stats: ClientStats) -> int:
+    """Messages the service sent that answer an observation, whatever became of them."""
+    return (stats.received + stats.rejected + stats.late + stats.service_rejections
+            + stats.estimator_errors)
+
+
+def _refusals(stats: ClientStats) -> int:
+    return stats.rejected + stats.service_rejections + stats.estimator_errors
 
 
 class Supervisor:
     """Publishes observations and collects estimates; restarts the service on faults.
 
     Lockstep: after publishing observation k, `collect_lockstep` waits for estimate k (up to
-    `timeout_s` wall seconds). Silence from a dead service, or a timeout from a hung one, is an
-    outage: the loop goes on without estimates (the feedback fades), a restart runs in a
-    background thread, and at `restart_after_s` of simulated time after the outage the loop
-    joins it (so the simulated timeline is the same whatever the restart costs in wall time),
-    resets the estimator and resumes.
+    `timeout_s` wall seconds). Realtime: `collect_realtime` polls every tick; silence for
+    `timeout_s` while observations wait is a hang. The mode is taken from the collect method
+    the loop calls. See the module docstring for the fault policy.
 
-    Realtime: `collect_realtime` polls every tick; an outage is a dead service or no answer
-    for `timeout_s` while observations are outstanding.
+    Args:
+        link: The estimator connection.
+        timeout_s: Longest wait for an estimate (lockstep) / longest silence (realtime) [s].
+        restart_after_s: Simulated time from an outage to the resumption [s].
+        restart: Restart on outages (False: stay down, the feedback fades out).
+        reset_after_refused: Refused answers in a row that trigger a reset (0: never).
     """
 
     def __init__(self, link: EstimatorLink, timeout_s: float, restart_after_s: float = 0.2,
-                 restart: bool = True) -> None:
+                 restart: bool = True, reset_after_refused: int = RESET_AFTER_REFUSED) -> None:
         self.link = link
         self.timeout_s = timeout_s
         self.restart_after_s = restart_after_s
         self.restart_enabled = restart
+        self.reset_after_refused = reset_after_refused
         self.stats = SupervisorStats()
+        self._realtime = False
         self._down_since: float | None = None
         self._thread: threading.Thread | None = None
         self._restart_error: BaseException | None = None
+        self._restart_started = 0.0
         self._outstanding: dict[int, float] = {}  # seq -> wall time published (realtime)
+        self._refused_in_row = 0
+        self._seen_answers = 0  # _answers(link.stats) at the last check (realtime)
+        self._seen_refusals = 0
+        self._last_answer_at = time.perf_counter()
 
     @property
     def up(self) -> bool:
@@ -132,40 +180,82 @@ class Supervisor:
             return False
         try:
             self.link.publish(obs)
-        except ServiceUnavailableError as e:
-            self._outage(t_s, str(e))
+        except (ServiceUnavailableError, zenoh.ZError) as e:
+            self._outage(t_s, f"publish failed: {e}")
             return False
-        self._outstanding[obs.seq] = time.perf_counter()
+        now = time.perf_counter()
+        if not self._outstanding:
+            self._last_answer_at = now  # the silence clock starts with the first waiting obs
+        self._outstanding[obs.seq] = now
         return True
 
     def collect_lockstep(self, seq: int, t_s: float) -> WrenchEstimate | None:
+        """Wait for the estimate of `seq`; None (counted, classified) if none is usable."""
+        self._realtime = False
         if not self.up:
             return None
+        timeouts = self.link.stats.timeouts
+        t0 = time.perf_counter()
         est = self.link.wait_for(seq, self.timeout_s)
+        waited = time.perf_counter() - t0
         self._outstanding.pop(seq, None)
-        if est is None:
-            if self.link.alive:
-                self.stats.timeouts += 1
-                self._outage(t_s, f"no estimate for observation {seq} within {self.timeout_s} s")
-            else:
-                self._outage(t_s, "estimator service is gone")
-        return est
+        if est is not None:
+            self._refused_in_row = 0
+            return est
+        if not self.link.alive:
+            self._outage(t_s, "estimator service is gone")
+        elif self.link.stats.timeouts > timeouts or waited >= self.timeout_s:
+            self.stats.timeouts += 1
+            self._outage(t_s, f"no estimate for observation {seq} within {self.timeout_s:g} s")
+        else:  # answered at once, but unusably (the client counted why)
+            self._refused(t_s, 1)
+        return None
 
     def collect_realtime(self, t_s: float) -> list[WrenchEstimate]:
+        """Estimates that arrived (never blocks); detects death, silence and refusals."""
+        self._realtime = True
         self._maybe_resume(t_s)
         if not self.up:
             return []
         out = self.link.poll()
+        now = time.perf_counter()
         for e in out:
             self._outstanding.pop(e.seq, None)
-        now = time.perf_counter()
-        stale = [s for s, t0 in self._outstanding.items() if now - t0 > self.timeout_s]
+        st = self.link.stats
+        answers, refusals = _answers(st), _refusals(st)
+        if answers != self._seen_answers:
+            self._seen_answers = answers
+            self._last_answer_at = now
+            # The service answers in order: what waited longer than timeout_s before this
+            # answer was refused or lost, not pending in a hung estimator.
+            for s in [s for s, t0 in self._outstanding.items() if now - t0 > self.timeout_s]:
+                del self._outstanding[s]
+        new_refusals, self._seen_refusals = refusals - self._seen_refusals, refusals
+        if out:
+            self._refused_in_row = 0
         if not self.link.alive:
             self._outage(t_s, "estimator service is gone")
-        elif stale:
+        elif self._outstanding and now - self._last_answer_at > self.timeout_s:
             self.stats.timeouts += 1
-            self._outage(t_s, f"no estimate within {self.timeout_s} s")
+            self._outage(t_s, f"no answer within {self.timeout_s:g} s")
+        elif new_refusals > 0:
+            self._refused(t_s, new_refusals)
         return out
+
+    def _refused(self, t_s: float, n: int) -> None:
+        self.stats.refused += n
+        self._refused_in_row += n
+        if self.reset_after_refused <= 0 or self._refused_in_row < self.reset_after_refused:
+            return
+        self._refused_in_row = 0
+        try:
+            self.link.reset()
+        except (ServiceUnavailableError, zenoh.ZError) as e:
+            self._outage(t_s, f"reset after {self.reset_after_refused} refused answers "
+                              f"failed: {e}")
+            return
+        self.stats.resets += 1
+        self._outstanding.clear()
 
     def _outage(self, t_s: float, why: str) -> None:
         if not self.up:
@@ -175,10 +265,16 @@ class Supervisor:
         self.stats.last_error = why
         self._down_since = t_s
         self._outstanding.clear()
+        self._refused_in_row = 0
         if self.restart_enabled:
-            self._restart_error = None
-            self._thread = threading.Thread(target=self._restart, daemon=True)
-            self._thread.start()
+            self._start_restart()
+
+    def _start_restart(self) -> None:
+        self._restart_error = None
+        self._restart_started = time.perf_counter()
+        self._thread = threading.Thread(target=self._restart, name="estimator-restart",
+                                        daemon=True)
+        self._thread.start()
 
     def _restart(self) -> None:
         try:
@@ -191,29 +287,49 @@ class Supervisor:
             return
         if t_s - self._down_since < self.restart_after_s:
             return
-        self._thread.join()
+        if self._realtime and self._thread.is_alive():
+            return  # realtime never blocks on a restart: try again next tick
+        if not self._finish_restart():
+            if self.stats.failed_restarts < MAX_FAILED_RESTARTS:  # again after an interval
+                self._down_since = t_s
+                self._start_restart()
+            return
+        self.stats.resume_times_s.append(t_s)
+        self._down_since = None
+        st = self.link.stats
+        self._seen_answers, self._seen_refusals = _answers(st), _refusals(st)
+        self._last_answer_at = time.perf_counter()
+
+    def _finish_restart(self, timeout_s: float | None = None) -> bool:
+        """Join the restart thread and book its result; True if it succeeded."""
+        assert self._thread is not None
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            return False
         self._thread = None
+        self.stats.restart_wall_s.append(time.perf_counter() - self._restart_started)
         if self._restart_error is not None:
             self.stats.failed_restarts += 1
             self.stats.last_error = f"restart failed: {self._restart_error}"
-            if self.stats.failed_restarts < 3:  # try again after another interval
-                self._down_since = t_s
-                self._restart_error = None
-                self._thread = threading.Thread(target=self._restart, daemon=True)
-                self._thread.start()
-            return
+            return False
         self.stats.restarts += 1
-        self.stats.resume_times_s.append(t_s)
-        self._down_since = None
+        return True
+
+    def settle(self, timeout_s: float = 30.0) -> None:
+        """Wait for a restart still running at the end of a run and book it (no resumption)."""
+        if self._thread is not None:
+            self._finish_restart(timeout_s)
 
     def close(self) -> None:
-        if self._thread is not None:
-            self._thread.join(timeout=30.0)
+        self.settle()
         self.link.close()
 
     def describe(self) -> dict[str, Any]:
+        """The counters for report.json (waits for a restart in flight first)."""
+        self.settle()
         s = self.stats
         return {"outages": s.outages, "restarts": s.restarts,
                 "failed_restarts": s.failed_restarts, "timeouts": s.timeouts,
+                "refused": s.refused, "resets": s.resets,
                 "outage_times_s": s.outage_times_s, "resume_times_s": s.resume_times_s,
-                "last_error": s.last_error}
+                "restart_wall_s": s.restart_wall_s, "last_error": s.last_error}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -89,6 +90,10 @@ class TeleopLoop:
         record_video: Keep the estimator camera's frames for an mp4.
         progress: Show a progress bar on stderr.
         clock: Override the scenario's clock (tests inject fake time).
+        on_observation: Called with every observation before it is published (the
+            recorder writes them to an episode file).
+        all_cameras: Put every camera's frame into the observations (scenario order), not
+            only the estimator camera's; for recording several views.
     """
 
     def __init__(
@@ -99,6 +104,8 @@ class TeleopLoop:
         record_video: bool = False,
         progress: bool = True,
         clock: Clock | None = None,
+        on_observation: Callable[[Observation], None] | None = None,
+        all_cameras: bool = False,
     ) -> None:
         self.scn = scenario
         self.seed = seed
@@ -134,6 +141,8 @@ class TeleopLoop:
         cam = scenario.cameras[scenario.estimator.camera]
         self.camera = cam.name
         self.obs_every = max(1, int(round(1.0 / (cam.fps * self.dt))))
+        self.on_observation = on_observation
+        self.all_cameras = all_cameras
 
     def close(self) -> None:
         self.sim.close()
@@ -237,7 +246,7 @@ class TeleopLoop:
             if k % self.obs_every == 0:
                 j = k // self.obs_every
                 with clock.section("render"):
-                    frames = sim.render(self.camera)
+                    frames = sim.render(None if self.all_cameras else self.camera)
                 if self.record_video:
                     log.video_frames.append(frames[0])
                     log.video_t_s.append(t)
@@ -253,6 +262,8 @@ class TeleopLoop:
                     true_wrench=st.wrench_measured,
                     task=scn.name,
                 )
+                if self.on_observation is not None:
+                    self.on_observation(obs)
                 log.obs_t_s[j] = t
                 obs_pose[j] = (st.rotation_world_sensor, st.tip_pos_m - last_obs_tip)
                 last_obs_tip = st.tip_pos_m.copy()

@@ -101,7 +101,7 @@ class Scenario:
 
     def validate(self) -> None:
         if not self.cameras:
-            raise ValueError("at least one camera is needed")
+            raise ConfigError(self.source, "cameras", "at least one camera is needed")
         if self.estimator.camera >= len(self.cameras):
             raise ConfigError(
                 self.source,
@@ -155,38 +155,60 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return [p.strip() for p in key.strip().split(".")], value
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply `--set dotted.key=value` overrides to a raw scenario table (list index: a number)."""
+def _defaults() -> dict[str, Any]:
+    """The default scenario as a raw table: what an override of an absent key starts from."""
+    data = to_dict(Scenario())
+    data.pop("source", None)
+    return data
+
+
+def _list_index(node: list[Any], part: str, where: str, key: str) -> int:
+    if not part.isdigit():
+        raise ConfigError(where, key, f"{part!r} is not a list index")
+    if int(part) >= len(node):
+        raise ConfigError(where, key, f"no such list element (the list has {len(node)})")
+    return int(part)
+
+
+def apply_overrides(
+    data: dict[str, Any], overrides: list[str], source: str = "<scenario>"
+) -> dict[str, Any]:
+    """Apply `--set dotted.key=value` overrides to a raw scenario table.
+
+    A number in the path indexes a list (`cameras.0.width`, `tissue.size_m.1`). A key the file
+    leaves out starts from its default, so any field can be overridden, list elements of
+    defaults included; a key that is not a field is left for validation to refuse.
+    """
     data = copy.deepcopy(data)
+    defaults = _defaults()
+    where = f"{source} (--set)"
     for text in overrides:
         path, value = parse_override(text)
         node: Any = data
-        for i, part in enumerate(path[:-1]):
-            nxt_is_index = path[i + 1].isdigit()
+        default: Any = defaults
+        for i, part in enumerate(path):
+            key = ".".join(path[: i + 1])
+            last = i == len(path) - 1
             if isinstance(node, list):
-                if not part.isdigit() or int(part) >= len(node):
-                    raise ConfigError("--set", ".".join(path[: i + 1]), "no such list element")
-                node = node[int(part)]
+                idx = _list_index(node, part, where, key)
+                if last:
+                    node[idx] = value
+                    break
+                default = default[min(idx, len(default) - 1)] if default else None
+                node = node[idx]
                 continue
+            if not isinstance(node, dict):
+                raise ConfigError(where, ".".join(path[:i]), "is not a table")
+            if last:
+                node[part] = value
+                break
+            sub_default = default.get(part) if isinstance(default, dict) else None
             if part not in node:
-                if part in ("cameras", "lights") and nxt_is_index:
-                    node[part] = [{}]  # the default list has one element
-                elif part == "passivity" and isinstance(node.get(part), bool):
-                    node[part] = {"enabled": node[part]}
-                else:
-                    node[part] = {}
-            elif part == "passivity" and isinstance(node[part], bool):
+                node[part] = (copy.deepcopy(sub_default)
+                              if isinstance(sub_default, dict | list) else {})
+            if part == "passivity" and isinstance(node[part], bool):
                 node[part] = {"enabled": node[part]}
-            node = node[part]
-        last = path[-1]
-        if isinstance(node, list):
-            if not last.isdigit() or int(last) >= len(node):
-                raise ConfigError("--set", ".".join(path), "no such list element")
-            node[int(last)] = value
-        elif isinstance(node, dict):
-            node[last] = value
-        else:
-            raise ConfigError("--set", ".".join(path), "is not a table")
+            node, default = node[part], sub_default
     return data
 
 
@@ -213,8 +235,14 @@ def scenario_from_dict(
     """Validate a raw scenario table (see load_scenario)."""
     if "source" in data:
         raise ConfigError(source, "source", "unknown key")
-    data = _normalize(apply_overrides(_normalize(copy.deepcopy(data)), overrides or []))
+    data = _normalize(apply_overrides(_normalize(copy.deepcopy(data)), overrides or [], source))
     data["source"] = source
     if "name" not in data:
         data["name"] = Path(source).stem
-    return from_dict(Scenario, data, source)
+    try:
+        return from_dict(Scenario, data, source)
+    except ConfigError as e:
+        if "." not in e.key and e.reason.startswith("unknown key"):
+            # `source` is the loader's bookkeeping, not a key a file may set
+            raise ConfigError(e.source, e.key, e.reason.replace("source, ", "")) from None
+        raise

@@ -84,11 +84,18 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
 def run_scenario(req: RunRequest) -> dict[str, Any]:
     """Run and write report.json, scenario.toml, plots (and video.mp4); return the report."""
     scn = resolve(req)
-    req.out.mkdir(parents=True, exist_ok=True)
-    (req.out / "scenario.toml").write_text(scn.to_toml())
+    # Nothing is written until the scenario, the estimator and the scene have all been
+    # accepted, so a usage error (exit code 2) leaves no partial results behind.
     link, info = open_link(scn, req.in_process)
-    loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video, progress=req.progress)
     try:
+        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video,
+                          progress=req.progress)
+    except BaseException:
+        link.close()
+        raise
+    try:
+        req.out.mkdir(parents=True, exist_ok=True)
+        (req.out / "scenario.toml").write_text(scn.to_toml())
         log = loop.run()
     finally:
         loop.close()

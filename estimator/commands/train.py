@@ -99,6 +99,12 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda (default cpu)")
     p.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="torch CPU threads (default: torch's; 1 is faster on busy shared cores)",
+    )
+    p.add_argument(
         "--features-preprocessing",
         default="offline",
         choices=("offline", "realtime"),
@@ -144,6 +150,7 @@ def _run(args: argparse.Namespace) -> int:
             device=args.device,
             features_preprocessing=args.features_preprocessing,
             progress=not args.no_progress,
+            threads=args.threads,
             stop_after=args.stop_after,
         )
         if args.case == "armax":

@@ -410,7 +410,7 @@ def run_stage(
 
 def _mean_across(total: float, count: int, ctx: DistContext) -> float:
     if ctx.distributed:
-        t = torch.tensor([total, float(count)], dtype=torch.float64)
+        t = torch.tensor([total, float(count)], dtype=torch.float64, device=ctx.device)
         dist.all_reduce(t)
         total, count = float(t[0]), int(t[1])
     return total / count if count else math.nan
@@ -489,6 +489,8 @@ class TrainOptions:
         device: Torch device ("cpu", "cuda").
         features_preprocessing: "offline" (the paper) or "realtime" frames for phi_video.
         progress: Show progress bars.
+        threads: torch threads of this process (None: torch's default; under torchrun,
+            the cores divided by the processes per host).
         stop_after: Stop after this many optimizer steps (simulates an interruption).
     """
 
@@ -513,6 +515,7 @@ class TrainOptions:
     device: str = "cpu"
     features_preprocessing: Mode = "offline"
     progress: bool = True
+    threads: int | None = None
     stop_after: int | None = None
 
 
@@ -702,6 +705,8 @@ def train(opts: TrainOptions) -> TrainResult:
         ModelFileError: Unusable initial weights or checkpoints.
     """
     ctx = init_distributed(opts.device)
+    if opts.threads is not None:
+        torch.set_num_threads(max(1, opts.threads))
     try:
         return _train(opts, ctx)
     finally:

@@ -1,3 +1,3 @@
 """teleop subcommands beyond `run`; importing this package registers them."""
 
-from teleop.commands import study  # noqa: E402,F401
+from teleop.commands import record, study  # noqa: E402,F401

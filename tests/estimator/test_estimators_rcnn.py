@@ -16,7 +16,10 @@ from estimator.observation import Observation
 from estimator.preprocessing import RealtimePreprocessor
 from estimator.registry import create
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import write_synthetic_episodes
+from tests.estimator.test_training import (  # one_torch_thread: an autouse fixture
+    one_torch_thread,  # noqa: F401
+    write_synthetic_episodes,
+)
 
 #: Streaming and batch forward agree to this, on the normalized (+/-5) scale.
 STREAM_TOLERANCE = 1e-4
@@ -25,7 +28,7 @@ STREAM_TOLERANCE = 1e-4
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("episodes")
-    write_synthetic_episodes(d, n_episodes=4, n_samples=100)
+    write_synthetic_episodes(d, n_episodes=4, n_samples=80)
     return d
 
 

@@ -11,9 +11,13 @@ import pytest
 
 from estimator.cli import main
 from estimator.estimators.rcnn import load_rcnn
+from estimator.evaluation import describe_model, select_episodes
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import write_synthetic_episodes
+from tests.estimator.test_training import (  # one_torch_thread: an autouse fixture
+    one_torch_thread,  # noqa: F401
+    write_synthetic_episodes,
+)
 
 # ------------------------------------------------------------------------------ metrics
 
@@ -106,17 +110,27 @@ def test_evaluate_writes_metrics_for_push_pull_and_all(
         assert (out / name).stat().st_size > 20_000  # a drawn figure, not an empty canvas
 
 
-def test_evaluate_offline_and_all_episodes(setup: tuple[Path, Path], tmp_path: Path) -> None:
-    """--offline uses the whole-sequence preprocessing and says so; --split all takes every file."""
+def test_evaluate_offline(setup: tuple[Path, Path], tmp_path: Path) -> None:
+    """--offline uses the whole-sequence preprocessing and says so in metrics.json."""
     data, model = setup
     out = tmp_path / "offline"
-    rc = cli(
-        "evaluate --offline --split all --no-progress --no-plots", model=model, data=data, out=out
-    )
+    rc = cli("evaluate --offline --no-progress --no-plots", model=model, data=data, out=out)
     assert rc == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["mode"] == "offline" and doc["preprocessing"].startswith("offline")
-    assert len(doc["episodes"]["ids"]) == 4 and doc["all"]["n_episodes"] == 4
+    assert doc["all"]["n_episodes"] == 2 and len(doc["all"]["pcc"]) == 6
+
+
+def test_episode_selection(setup: tuple[Path, Path]) -> None:
+    """auto and test pick the model's held-out episodes, all every file of the directory."""
+    data, model = setup
+    info = describe_model(model)
+    assert info.estimator == "rcnn" and len(info.heldout) == 2
+    for selection in ("auto", "test"):
+        paths, _ = select_episodes(data, info, selection)
+        assert sorted(p.stem for p in paths) == sorted(info.heldout)
+    paths, reason = select_episodes(data, info, "all")
+    assert len(paths) == 4 and "all" in reason
 
 
 def test_evaluate_reports_a_bad_model(setup: tuple[Path, Path], tmp_path: Path) -> None:

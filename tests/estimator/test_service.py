@@ -32,6 +32,7 @@ from estimator.protocol import (
     encode_observation,
 )
 from estimator.zenoh_session import free_loopback_port, session_config
+from tests.plugin_env import listening_sockets
 
 X_TOOL_OFFSET = HEADER_SIZE + 32  # docs/protocol.md
 
@@ -290,38 +291,17 @@ def test_spawned_runs_get_distinct_run_ids(clients: list[EstimatorClient]) -> No
     lockstep(b, range(2))
 
 
-def _listening_sockets(pid: int) -> list[tuple[str, str]]:
-    """(protocol, local address) of every listening TCP / bound UDP socket of `pid`."""
-    inodes = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    found = []
-    for proto in ("tcp", "tcp6", "udp", "udp6"):
-        lines = Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]
-        for line in lines:
-            fields = line.split()
-            local, state, inode = fields[1], fields[3], fields[9]
-            if inode in inodes and (proto.startswith("udp") or state == "0A"):  # 0A = LISTEN
-                found.append((proto, local))
-    return found
-
-
 @pytest.mark.skipif(not Path("/proc/self/net/tcp").exists(), reason="needs Linux /proc")
 def test_spawned_service_listens_on_loopback_only(clients: list[EstimatorClient]) -> None:
     """The child listens on one TCP socket, 127.0.0.1, and opens no UDP (no multicast scouting);
     the client side listens on nothing at all."""
-    ours_before = _listening_sockets(os.getpid())
+    ours_before = listening_sockets(os.getpid())
     client = spawn(clients, "zero")
     assert client.pid is not None
-    sockets = _listening_sockets(client.pid)
+    sockets = listening_sockets(client.pid)
     port = int(client.endpoints[0].rsplit(":", 1)[1])
     assert sockets == [("tcp", f"0100007F:{port:04X}")], sockets  # 127.0.0.1, little-endian hex
-    assert _listening_sockets(os.getpid()) == ours_before
+    assert listening_sockets(os.getpid()) == ours_before
 
 
 def test_unknown_estimator_fails_fast_with_the_childs_message() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,16 @@ def cli(words: str, **options: object) -> int:
     for key, value in options.items():
         args += [f"--{key.replace('_', '-')}", str(value)]
     return main(args)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread per test module: the tiny models gain nothing from more, and on shared
+    cores two spinning threads made these tests several times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def write_synthetic_episodes(
@@ -242,10 +253,9 @@ def test_features_are_extracted_once(trained: Path) -> None:
     assert np.allclose(feats, extract_features(backbone, frames), atol=1e-6)
 
 
-def test_resume_ends_with_the_same_weights(dataset: Path, tmp_path: Path) -> None:
-    """Interrupted mid-stage and resumed, training ends bit-identical to an uninterrupted run."""
-    whole = train(_options(dataset, tmp_path / "a" / "m"))
-    assert whole.completed
+def test_resume_ends_with_the_same_weights(trained: Path, dataset: Path, tmp_path: Path) -> None:
+    """Interrupted in each stage and resumed, training ends bit-identical to an uninterrupted
+    run (the `trained` fixture: the same options through the CLI)."""
     part = train(_options(dataset, tmp_path / "b" / "m", stop_after=5))
     assert not part.completed
     assert (part.run_dir / "cnn_state.json").is_file()
@@ -253,13 +263,12 @@ def test_resume_ends_with_the_same_weights(dataset: Path, tmp_path: Path) -> Non
     assert not again.completed  # now interrupted in stage 2
     done = train(_options(dataset, tmp_path / "b" / "m", resume=True))
     assert done.completed
-    wa, wb = load_model(whole.model.tensors).model, load_model(done.model.tensors).model
+    wa, wb = load_model(trained).model, load_model(done.model.tensors).model
     for (name, ta), tb in zip(wa.state_dict().items(), wb.state_dict().values(), strict=True):
         assert torch.equal(ta, tb), name
-    assert done.history == whole.history or all(
-        [r["heldout"] for r in done.history[s]] == [r["heldout"] for r in whole.history[s]]
-        for s in ("cnn", "lstm")
-    )
+    whole = read_model_header(trained)["meta"]["training"]["history"]
+    for stage in ("cnn", "lstm"):
+        assert [r["heldout"] for r in done.history[stage]] == [r["heldout"] for r in whole[stage]]
 
 
 def test_resume_refuses_other_options(trained: Path, dataset: Path) -> None:

@@ -102,6 +102,26 @@ def test_sections_are_timed():
     assert stats.to_dict()["sections"]["physics"]["p50_ms"] == pytest.approx(0.2)
 
 
+def test_section_entered_twice_in_a_tick_is_summed():
+    """Two entries of one section in a tick give one sample, their sum; absent ticks give none."""
+    fake = FakeTime()
+    clock = realtime(fake)
+    clock.start()
+    for k in range(10):
+        with clock.section("estimator"):
+            fake.work(0.0001)
+        if k % 5 == 0:
+            with clock.section("estimator"):
+                fake.work(0.0003)
+            with clock.section("render"):
+                fake.work(0.002)
+        clock.tick()
+    stats = clock.stats()
+    assert stats.sections["estimator"].count == 10
+    assert stats.sections["estimator"].max_ms == pytest.approx(0.4)
+    assert stats.sections["render"].count == 2
+
+
 def test_lockstep_never_sleeps_and_counts_simulated_time():
     """Lockstep advances simulated time by dt per tick, whatever the work took, and never waits."""
     fake = FakeTime()

@@ -24,10 +24,11 @@ class NanEstimator(Estimator):
 
 
 class HangEstimator(Estimator):
-    """Answers `hang_after` observations with zeros, then blocks forever in `update`."""
+    """Answers `hang_after` observations with [fx, 0, 0, 0, 0, 0], then blocks in `update`."""
 
-    def __init__(self, hang_after: int = 0, **_: object) -> None:
+    def __init__(self, hang_after: int = 0, fx: float = 0.0, **_: object) -> None:
         self.hang_after = int(hang_after)
+        self.fx = float(fx)
         self.count = 0
 
     def reset(self) -> None:
@@ -37,7 +38,7 @@ class HangEstimator(Estimator):
         self.count += 1
         if self.count > self.hang_after:
             threading.Event().wait()  # never set: a hung model
-        return np.zeros(6)
+        return np.array([self.fx, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 class CounterEstimator(Estimator):

@@ -1,0 +1,182 @@
+"""`teleop run` end to end: the real command for a fraction of the push scenario into tmp_path."""
+
+import json
+import math
+import os
+import re
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from teleop.cli import main
+from teleop.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+PUSH = ROOT / "scenarios" / "push.toml"
+METRICS_DOC = ROOT / "docs" / "metrics.md"
+# 2.5 s of push: grasp, approach and most of the first press (contact from about 1.75 s)
+SHORT = ["--set", "duration_s=2.5"]
+FPS = 50
+
+
+def teleop_run(out: Path, *extra: str) -> dict:
+    """Run `teleop run` on push in-process (unless told otherwise); return report.json."""
+    code = main(["run", str(PUSH), "--quiet", "--out", str(out), *SHORT, *extra])
+    assert code == 0
+    return json.loads((out / "report.json").read_text())
+
+
+def get(report: dict, dotted: str):
+    node = report
+    for part in dotted.split("."):
+        assert isinstance(node, dict) and part in node, f"report.json has no {dotted}"
+        node = node[part]
+    return node
+
+
+def documented_keys() -> list[str]:
+    """Every key in a table row of docs/metrics.md (first column, back-quoted)."""
+    keys = []
+    for line in METRICS_DOC.read_text().splitlines():
+        if line.startswith("| `"):
+            keys += re.findall(r"`([A-Za-z_.0-9]+)`", line.split("|")[1])
+    return keys
+
+
+def numbers_except_timing(report: dict) -> dict:
+    """The report without what depends on the wall clock or the process."""
+    r = json.loads(json.dumps(report))
+    r.pop("timing")
+    r["link"] = {k: v for k, v in r["link"].items() if not k.endswith("_ms")}
+    for k in ("pid", "endpoint", "run_id"):
+        r["estimator"].pop(k, None)
+    return r
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("push") / "out"
+    teleop_run(out, "--in-process", "--video", "--seed", "3")
+    return out
+
+
+@pytest.fixture(scope="module")
+def report(run_dir) -> dict:
+    return json.loads((run_dir / "report.json").read_text())
+
+
+def test_docs_list_the_issue_keys():
+    """docs/metrics.md documents the keys the issue asks report.json to carry."""
+    keys = set(documented_keys())
+    for k in ("scenario", "estimator.name", "estimator.process", "estimator.pid",
+              "estimator.endpoint", "clock", "seed", "duration_s", "estimation.rmse",
+              "estimation.pcc", "ground_truth.peak_force_N", "timing.deadline_misses"):
+        assert k in keys
+    for prefix in ("transparency.", "stability.", "safety.", "timing.", "faults."):
+        assert any(k.startswith(prefix) for k in keys)
+
+
+def test_report_has_every_documented_key(report):
+    """Every key of docs/metrics.md is in report.json, with the documented shape."""
+    keys = documented_keys()
+    assert len(keys) > 30
+    for k in keys:
+        get(report, k)
+    assert report["scenario"] == "push" and report["clock"] == "lockstep"
+    assert report["seed"] == 3 and report["estimator"]["name"] == "oracle"
+    assert report["duration_s"] == pytest.approx(2.5)
+    for k in ("estimation.rmse", "estimation.pcc"):
+        values = get(report, k)
+        assert len(values) == 6 and all(isinstance(v, float) for v in values)
+    e = report["estimator"]
+    assert e["process"] == "in-process" and e["pid"] == os.getpid() and e["endpoint"] == ""
+
+
+def test_report_numbers_make_sense_for_oracle(report):
+    """Oracle: exact estimates, a faithful display, a passive run, no faults, real contact."""
+    assert max(report["estimation"]["rmse"]) < 1e-9
+    assert report["estimation"]["answered_fraction"] == 1.0
+    assert report["transparency"]["force_nrmse"] < 0.2
+    assert report["transparency"]["force_pcc"] > 0.95
+    assert report["stability"]["passive"] is True
+    assert report["ground_truth"]["peak_force_N"] > 0.5  # the press did reach the tissue
+    assert report["safety"]["max_display_force_N"] <= report["safety"]["force_limit_N"]
+    assert report["faults"]["estimator_outages"] == 0
+    assert report["faults"]["rejected_messages"] == 0
+    t = report["timing"]
+    assert t["tick_p50_ms"] > 0 and t["tick_p99_ms"] >= t["tick_p50_ms"]
+    assert t["realtime_factor"] > 0 and t["deadline_misses"] == 0  # lockstep never misses
+    for section in ("physics", "control", "ruckig", "master", "render", "estimator"):
+        assert t["sections"][section]["count"] > 0
+
+
+def test_outputs_exist_and_decode(run_dir):
+    """scenario.toml, forces/positions/energy PNGs are written and readable."""
+    for name in ("forces.png", "positions.png", "energy.png"):
+        img = imageio.imread(run_dir / name)
+        assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 600
+        assert img[..., :3].std() > 10  # not a blank canvas
+    assert (run_dir / "scenario.toml").is_file()
+
+
+def test_resolved_scenario_round_trips(run_dir):
+    """The written scenario.toml carries the command line and reloads to the same scenario."""
+    written = load_scenario(run_dir / "scenario.toml")
+    assert written.duration_s == 2.5 and written.seed == 3
+    assert written.estimator.name == "oracle"
+    again_text = written.to_toml()
+    assert again_text == (run_dir / "scenario.toml").read_text()
+    expected = load_scenario(PUSH, ["duration_s=2.5", "seed=3"])
+    assert written.to_toml() == expected.to_toml()
+
+
+def test_video_is_decodable_with_one_frame_per_observation(run_dir, report):
+    """--video writes an mp4 at the camera rate with one frame per camera observation."""
+    path = run_dir / "video.mp4"
+    reader = imageio.get_reader(path)
+    try:
+        frames = [f for f in reader]
+        meta = reader.get_meta_data()
+    finally:
+        reader.close()
+    assert len(frames) == math.ceil(report["duration_s"] * FPS) == 125
+    assert meta["fps"] == pytest.approx(FPS)
+    assert frames[0].ndim == 3 and frames[0].shape[2] == 3
+    assert frames[-1].std() > 5  # the scene, not a black frame
+
+
+def test_lockstep_same_seed_gives_identical_numbers(tmp_path, report):
+    """Lockstep is deterministic: the same seed reproduces every number but the timings."""
+    again = teleop_run(tmp_path / "again", "--in-process", "--seed", "3")
+    assert numbers_except_timing(again) == numbers_except_timing(report)
+
+
+def test_realtime_clock_paces_and_reports_deadlines(tmp_path):
+    """--clock realtime runs no faster than the wall clock and reports its deadline misses."""
+    out = tmp_path / "rt"
+    code = main(["run", str(PUSH), "--quiet", "--out", str(out), "--in-process",
+                 "--clock", "realtime", "--set", "duration_s=0.6"])
+    assert code == 0
+    r = json.loads((out / "report.json").read_text())
+    t = r["timing"]
+    assert r["clock"] == "realtime"
+    assert isinstance(t["deadline_misses"], int) and 0 <= t["deadline_misses"] <= 600
+    assert 0.0 < t["realtime_factor"] <= 1.02
+    assert np.isfinite(t["estimate_latency_p50_ms"])
+    assert r["estimation"]["answered_fraction"] > 0.9
+
+
+def test_default_runs_the_estimator_in_a_zenoh_child(tmp_path):
+    """Without --in-process the estimator runs in its own process over zenoh on loopback."""
+    r = teleop_run(tmp_path / "zenoh", "--set", "duration_s=1.2")
+    e = r["estimator"]
+    assert e["process"] == "zenoh"
+    assert isinstance(e["pid"], int) and e["pid"] != os.getpid()
+    assert e["endpoint"].startswith("tcp/127.0.0.1:")
+    assert r["estimation"]["answered_fraction"] == 1.0
+    assert max(r["estimation"]["rmse"]) < 1e-6  # oracle across the wire (float32 payloads)
+    assert r["faults"]["estimator_outages"] == 0
+    with pytest.raises(ProcessLookupError):  # the child is stopped and reaped
+        os.kill(e["pid"], 0)
