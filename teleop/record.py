@@ -18,6 +18,7 @@ import contextlib
 import json
 import math
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -280,7 +281,8 @@ class RecordRequest:
     test_set: bool = False  # tissue and camera parameters outside the training ranges
     all_views: bool = False  # record every camera of the scenario, not one random view
     overrides: list[str] = field(default_factory=list)  # --set applied to every scenario
-    compression: str = "lzf"  # frame compression of the episode files
+    compression: str = "gzip"  # frame compression: gzip level 1 is 30 % smaller than lzf
+    compression_level: int = 1  # gzip level; at 1 it costs about as much time as lzf
     progress: bool = True  # progress bar over episodes on stderr
 
 
@@ -296,6 +298,7 @@ class EpisodePlan:
     draw: EpisodeDraw
     all_views: bool
     compression: str
+    compression_level: int
     versions: dict[str, str]
 
 
@@ -359,6 +362,7 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
                 draw=draw,
                 all_views=req.all_views,
                 compression=req.compression,
+                compression_level=req.compression_level,
                 versions=versions,
             )
         )
@@ -400,7 +404,13 @@ def record_episode(plan: EpisodePlan) -> EpisodeResult:
     peak = 0.0
     # The writer opens first and closes last: an exception anywhere in between (or SIGTERM,
     # see _worker_init) deletes the .tmp and leaves no episode file.
-    with EpisodeWriter(plan.path, meta, compression=plan.compression, overwrite=True) as w:
+    with EpisodeWriter(
+        plan.path,
+        meta,
+        compression=plan.compression,
+        compression_level=plan.compression_level,
+        overwrite=True,
+    ) as w:
         loop = TeleopLoop(
             scn,
             InProcessLink(ZeroEstimator()),
@@ -434,6 +444,8 @@ def _worker_init() -> None:
     # which deletes its .tmp. Ctrl-C is the parent's to handle.
     signal.signal(signal.SIGTERM, _raise_exit)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # One llvmpipe raster thread per worker: the workers already fill the cores.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
 def existing_episode(plan: EpisodePlan) -> bool:

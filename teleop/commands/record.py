@@ -32,8 +32,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                         "view per episode, chosen at random)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field before randomizing (repeatable)")
-    p.add_argument("--compression", choices=("lzf", "gzip"), default="lzf",
-                   help="frame compression (default lzf: fast; gzip: smaller, slower)")
+    p.add_argument("--compression", choices=("gzip", "lzf"), default="gzip",
+                   help="frame compression (default gzip level 1; lzf: 30 %% larger files)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
