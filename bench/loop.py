@@ -59,7 +59,9 @@ def print_table(name: str, cs: dict) -> None:
         f"\n{name}: {cs['sim_time_s']:.2f} s simulated in {cs['wall_time_s']:.2f} s wall, "
         f"real-time factor {cs['realtime_factor']:.2f}"
     )
-    print(f"  {'section':<52}{'ticks':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean/tick ms':>14}{'share':>7}")
+    print(
+        f"  {'section':<52}{'ticks':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean/tick ms':>14}{'share':>7}"
+    )
     timed = 0.0
     for key, label in SECTIONS.items():
         s = cs["sections"].get(key)
@@ -72,8 +74,10 @@ def print_table(name: str, cs: dict) -> None:
             f"{per_tick:>14.3f}{100 * per_tick / tick_mean:>6.0f}%"
         )
     other = tick_mean - timed
-    print(f"  {'other (passivity observer, logging)':<52}{'':>25}{other:>14.3f}"
-          f"{100 * other / tick_mean:>6.0f}%")
+    print(
+        f"  {'other (passivity observer, logging)':<52}{'':>25}{other:>14.3f}"
+        f"{100 * other / tick_mean:>6.0f}%"
+    )
     print(
         f"  {'whole tick':<52}{tick['count']:>7d}{tick['p50_ms']:>9.3f}{tick['p99_ms']:>9.3f}"
         f"{tick_mean:>14.3f}{100:>6.0f}%"
@@ -82,10 +86,17 @@ def print_table(name: str, cs: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=None,
-                    help="simulated seconds per scenario (default: each scenario's own length)")
-    ap.add_argument("--scenarios", default=",".join(SCENARIOS),
-                    help="comma-separated scenario names from scenarios/")
+    ap.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="simulated seconds per scenario (default: each scenario's own length)",
+    )
+    ap.add_argument(
+        "--scenarios",
+        default=",".join(SCENARIOS),
+        help="comma-separated scenario names from scenarios/",
+    )
     args = ap.parse_args()
     try:
         import torch

@@ -1,4 +1,4 @@
-"""Signal-quality metrics of the paper: PCC, RMSE (§4.3) and MRE (eq. 11).
+"""Signal-quality metrics of the paper: PCC and RMSE (§4.2, §5) and MRE (eq. 11).
 
 All take targets ``y`` and estimates ``y_hat`` of shape (M, N): M time samples of N components
 (N = 6 for a wrench) and reduce over the samples.

@@ -36,6 +36,7 @@ from estimator.observation import Observation, WrenchEstimate
 
 #: Consecutive refused answers after which the estimator is reset (0: never).
 RESET_AFTER_REFUSED = 25
+_EPS_S = 1e-9  # float slack on simulated times (0.6 - 0.4 < 0.2)
 #: Failed restarts after which the supervisor gives up (the feedback stays faded out).
 MAX_FAILED_RESTARTS = 3
 
@@ -126,8 +127,13 @@ class SupervisorStats:
 
 def _answers(stats: ClientStats) -> int:
     """Messages the service sent that answer an observation, whatever became of them."""
-    return (stats.received + stats.rejected + stats.late + stats.service_rejections
-            + stats.estimator_errors)
+    return (
+        stats.received
+        + stats.rejected
+        + stats.late
+        + stats.service_rejections
+        + stats.estimator_errors
+    )
 
 
 def _refusals(stats: ClientStats) -> int:
@@ -150,8 +156,14 @@ class Supervisor:
         reset_after_refused: Refused answers in a row that trigger a reset (0: never).
     """
 
-    def __init__(self, link: EstimatorLink, timeout_s: float, restart_after_s: float = 0.2,
-                 restart: bool = True, reset_after_refused: int = RESET_AFTER_REFUSED) -> None:
+    def __init__(
+        self,
+        link: EstimatorLink,
+        timeout_s: float,
+        restart_after_s: float = 0.2,
+        restart: bool = True,
+        reset_after_refused: int = RESET_AFTER_REFUSED,
+    ) -> None:
         self.link = link
         self.timeout_s = timeout_s
         self.restart_after_s = restart_after_s
@@ -165,8 +177,8 @@ class Supervisor:
         self._restart_started = 0.0
         self._outstanding: dict[int, float] = {}  # seq -> wall time published (realtime)
         self._refused_in_row = 0
-        self._seen_answers = 0  # _answers(link.stats) at the last check (realtime)
-        self._seen_refusals = 0
+        self._seen_answers = _answers(link.stats)  # at the last check (realtime)
+        self._seen_refusals = _refusals(link.stats)
         self._last_answer_at = time.perf_counter()
 
     @property
@@ -251,8 +263,7 @@ class Supervisor:
         try:
             self.link.reset()
         except (ServiceUnavailableError, zenoh.ZError) as e:
-            self._outage(t_s, f"reset after {self.reset_after_refused} refused answers "
-                              f"failed: {e}")
+            self._outage(t_s, f"reset after {self.reset_after_refused} refused answers failed: {e}")
             return
         self.stats.resets += 1
         self._outstanding.clear()
@@ -272,8 +283,7 @@ class Supervisor:
     def _start_restart(self) -> None:
         self._restart_error = None
         self._restart_started = time.perf_counter()
-        self._thread = threading.Thread(target=self._restart, name="estimator-restart",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._restart, name="estimator-restart", daemon=True)
         self._thread.start()
 
     def _restart(self) -> None:
@@ -285,7 +295,7 @@ class Supervisor:
     def _maybe_resume(self, t_s: float) -> None:
         if self._down_since is None or self._thread is None:
             return
-        if t_s - self._down_since < self.restart_after_s:
+        if t_s - self._down_since < self.restart_after_s - _EPS_S:
             return
         if self._realtime and self._thread.is_alive():
             return  # realtime never blocks on a restart: try again next tick
@@ -328,8 +338,15 @@ class Supervisor:
         """The counters for report.json (waits for a restart in flight first)."""
         self.settle()
         s = self.stats
-        return {"outages": s.outages, "restarts": s.restarts,
-                "failed_restarts": s.failed_restarts, "timeouts": s.timeouts,
-                "refused": s.refused, "resets": s.resets,
-                "outage_times_s": s.outage_times_s, "resume_times_s": s.resume_times_s,
-                "restart_wall_s": s.restart_wall_s, "last_error": s.last_error}
+        return {
+            "outages": s.outages,
+            "restarts": s.restarts,
+            "failed_restarts": s.failed_restarts,
+            "timeouts": s.timeouts,
+            "refused": s.refused,
+            "resets": s.resets,
+            "outage_times_s": s.outage_times_s,
+            "resume_times_s": s.resume_times_s,
+            "restart_wall_s": s.restart_wall_s,
+            "last_error": s.last_error,
+        }

@@ -66,7 +66,7 @@ def draw_in(rng: np.random.Generator, r: Range) -> float:
     return float(rng.uniform(r.lo, r.hi))
 
 
-def test_bands(r: Range, floor: float | None = None) -> list[tuple[float, float]]:
+def outside_bands(r: Range, floor: float | None = None) -> list[tuple[float, float]]:
     """The intervals test values are drawn from: beyond both ends of [lo, hi].
 
     With w = hi - lo: [lo - 0.5 w, lo - 0.1 w] and [hi + 0.1 w, hi + 0.5 w]; a band that
@@ -84,8 +84,8 @@ def test_bands(r: Range, floor: float | None = None) -> list[tuple[float, float]
 
 
 def draw_out(rng: np.random.Generator, r: Range, floor: float | None = None) -> float:
-    """A value outside the training range (see `test_bands`), each band equally likely."""
-    bands = test_bands(r, floor)
+    """A value outside the training range (see `outside_bands`), each band equally likely."""
+    bands = outside_bands(r, floor)
     lo, hi = bands[int(rng.integers(len(bands)))] if len(bands) > 1 else bands[0]
     return float(rng.uniform(lo, hi))
 
@@ -110,7 +110,7 @@ class EpisodeDraw:
     """The randomized parameters of one episode (what `draw_episode` picked).
 
     Tissue and camera parameters come from the training ranges, or for the test set from
-    outside them (`test_bands`); lights and the tool path always from the training ranges.
+    outside them (`outside_bands`); lights and the tool path always from the training ranges.
     """
 
     split: str  # "train" or "test"
@@ -201,8 +201,9 @@ def _scaled_task(
             if p.get(key) is not None:
                 p[key] = p[key] / draw.speed_scale
         if kind == "approach":
-            p["target_m"] = [float(a + b) for a, b in zip(p["target_m"], path_shift_master_m,
-                                                          strict=True)]
+            p["target_m"] = [
+                float(a + b) for a, b in zip(p["target_m"], path_shift_master_m, strict=True)
+            ]
         elif kind == "press" and nxt != "grasp":
             for key in ("depth_m", "force_N"):
                 if p.get(key) is not None:
@@ -322,7 +323,7 @@ def _header(req: RecordRequest, index: int, draw: EpisodeDraw, source: str) -> s
     lines = [
         f"# teleop record: episode {index} of --seed {req.seed} "
         f"({'test set: tissue and cameras outside' if req.test_set else 'training'} ranges), "
-        f"from {source}",
+        f"from {Path(source).name}",
         "# draw: " + json.dumps(asdict(draw), separators=(",", ":")),
     ]
     return "\n".join(lines) + "\n"
@@ -348,8 +349,7 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     for i in range(req.episodes):
         k = i % len(scns)
         scn = scns[k]
-        draw = draw_episode(scn.record, len(scn.cameras), req.seed, i, req.test_set,
-                            req.all_views)
+        draw = draw_episode(scn.record, len(scn.cameras), req.seed, i, req.test_set, req.all_views)
         rscn = randomized_scenario(scn, draw, req.camera_size)
         eid = episode_id(labels[k], req.seed, i, req.test_set)
         plans.append(
@@ -439,11 +439,15 @@ def _raise_exit(signum: int, frame: FrameType | None) -> None:
     raise SystemExit(128 + signum)
 
 
-def _worker_init() -> None:
-    # Pool.terminate() sends SIGTERM: turning it into SystemExit unwinds the EpisodeWriter,
-    # which deletes its .tmp. Ctrl-C is the parent's to handle.
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit, so an episode being written is unwound and its .tmp
+    deleted (the default action kills the process on the spot)."""
     signal.signal(signal.SIGTERM, _raise_exit)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _worker_init() -> None:
+    exit_on_sigterm()  # Pool.terminate() sends SIGTERM
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     # One llvmpipe raster thread per worker: the workers already fill the cores.
     os.environ.setdefault("LP_NUM_THREADS", "1")
 
@@ -591,11 +595,12 @@ __all__ = [
     "draw_out",
     "episode_id",
     "existing_episode",
+    "exit_on_sigterm",
     "parse_size",
     "plan_episodes",
     "randomized_scenario",
     "record_dataset",
     "record_episode",
     "task_label",
-    "test_bands",
+    "outside_bands",
 ]

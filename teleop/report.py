@@ -151,44 +151,69 @@ def write_report(out: Path, report: dict[str, Any]) -> Path:
 
 
 def plot_forces(log: RunLog, scn: Scenario, path: Path, estimator_name: str) -> None:
-    """True vs estimated vs displayed force per axis (master-side scaling undone)."""
+    """True vs estimated vs displayed force per world axis, and Fz in the sensor frame."""
     t = log.t_s
     k_f = scn.scaling.force_scale
     R = np.asarray(scn.scaling.rotation_slave_master, dtype=float)  # slave <- master
-    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9.5), sharex=True)
     rot = _sensor_to_world(log)
-    est_world = np.einsum("nij,nj->ni", rot, np.nan_to_num(log.wrench_held[:, :3], nan=np.nan))
+    est_world = np.einsum("nij,nj->ni", rot, log.wrench_held[:, :3])  # nan before the first
     disp_slave = (log.f_display_N @ R.T) / k_f  # what the display corresponds to on the slave
     for i, name in enumerate("xyz"):
         ax = axes[i]
-        ax.plot(t, log.f_env_N[:, i], label="true F_e", color="k", lw=1.4)
-        ax.plot(t, est_world[:, i], label=f"estimated ({estimator_name})", color="tab:blue", lw=1)
-        ax.plot(t, disp_slave[:, i], label="displayed / k_f", color="tab:orange", lw=1, ls="--")
+        _phase_bands(ax, log, labels=i == 0)
+        ax.plot(t, log.f_env_N[:, i], label="true tissue force F_e", color="k", lw=1.4)
+        ax.plot(
+            t,
+            est_world[:, i],
+            label=f"estimate ({estimator_name}), as applied",
+            color="tab:blue",
+            lw=1,
+        )
+        ax.plot(
+            t,
+            disp_slave[:, i],
+            label="displayed on the master / k_f (PC damping incl.)",
+            color="tab:orange",
+            lw=1,
+            ls="--",
+        )
         ax.set_ylabel(f"F{name} world [N]")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
-    axes[0].set_title(f"{scn.name}: tissue force on the instrument (world frame), k_f = {k_f:g}")
-    _phase_bands(axes[3], log)
-    axes[3].plot(t, log.wrench_true[:, 2], color="k", lw=1.2, label="true Fz (sensor)")
-    axes[3].plot(t, log.wrench_held[:, 2], color="tab:blue", lw=1, label="estimated Fz (sensor)")
-    axes[3].set_ylabel("Fz sensor [N]\n(- = compressive)")
+    _phase_bands(axes[3], log, labels=False)
+    axes[3].plot(t, log.wrench_true[:, 2], color="k", lw=1.4)
+    axes[3].plot(t, log.wrench_held[:, 2], color="tab:blue", lw=1)
+    axes[3].set_ylabel("Fz sensor frame [N]\n(along the shaft;\n- = compressive)")
     axes[3].set_xlabel("time [s]")
-    axes[3].legend(loc="upper right", fontsize=8)
     axes[3].grid(alpha=0.3)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.suptitle(
+        f"{scn.name}: force on the instrument, true vs estimated vs displayed (k_f = {k_f:g})"
+    )
+    fig.legend(
+        handles,
+        labels,
+        loc="upper center",
+        ncol=3,
+        fontsize=8,
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.965),
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def _sensor_to_world(log: RunLog) -> np.ndarray:
-    # The instrument points down with small tilts; the runner logs the wrench in the sensor
-    # frame, the force in world: recover the rotation per tick from the pair where possible.
+    """(N, 3, 3) sensor orientation per tick (logged; the nominal downward tool if absent)."""
     n = len(log.t_s)
-    rot = np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1))
-    return rot
+    if log.R_world_sensor.shape == (n, 3, 3):
+        return log.R_world_sensor
+    return np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1))
 
 
-def _phase_bands(ax: Any, log: RunLog) -> None:
+def _phase_bands(ax: Any, log: RunLog, labels: bool = True) -> None:
+    """Shade each operator phase; name it above the axes if `labels`."""
     names = log.phase
     if not names:
         return
@@ -199,63 +224,94 @@ def _phase_bands(ax: Any, log: RunLog) -> None:
         if k == len(names) or names[k] != names[start]:
             nm = names[start]
             colors.setdefault(nm, palette(len(colors) % 9))
-            ax.axvspan(log.t_s[start], log.t_s[k - 1] + log.dt_s, color=colors[nm], alpha=0.5, lw=0)
-            mid = 0.5 * (log.t_s[start] + log.t_s[k - 1])
-            ax.text(
-                mid,
-                1.0,
-                nm,
-                transform=ax.get_xaxis_transform(),
-                ha="center",
-                va="bottom",
-                fontsize=7,
+            ax.axvspan(
+                log.t_s[start],
+                log.t_s[k - 1] + log.dt_s,
+                color=colors[nm],
+                alpha=0.35,
+                lw=0,
+                zorder=0,
             )
+            if labels:
+                mid = 0.5 * (log.t_s[start] + log.t_s[k - 1])
+                ax.text(
+                    mid,
+                    1.0,
+                    nm,
+                    transform=ax.get_xaxis_transform(),
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                )
             start = k
 
 
 def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
     """Scaled master target vs smoothed reference vs slave tool tip, per axis."""
     t = log.t_s
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
     for i, name in enumerate("xyz"):
         ax = axes[i]
-        ax.plot(t, log.x_target_m[:, i] * 1e3, label="scaled master k_p R x_m + offset", lw=1.2)
+        _phase_bands(ax, log, labels=i == 0)
+        ax.plot(t, log.x_target_m[:, i] * 1e3, label="scaled master k_p R x_m + offset", lw=1.6)
         ax.plot(t, log.x_ref_m[:, i] * 1e3, label="ruckig reference", lw=1, ls="--")
         ax.plot(t, log.x_tool_m[:, i] * 1e3, label="slave tool tip", lw=1, color="k")
-        ax.set_ylabel(f"{name} [mm]")
+        ax.set_ylabel(f"{name} slave frame [mm]")
         ax.grid(alpha=0.3)
     surf = scn.tissue.pos_m[2] * 1e3
-    axes[2].axhline(surf, color="tab:red", lw=0.8, ls=":", label="tissue surface at rest")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(f"{scn.name}: master vs slave position (slave frame)")
-    axes[2].legend(loc="upper right", fontsize=8)
+    axes[2].axhline(surf, color="tab:red", lw=0.9, ls=":", label="tissue surface at rest")
     axes[2].set_xlabel("time [s]")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    h2, l2 = axes[2].get_legend_handles_labels()
+    handles.append(h2[-1])
+    labels.append(l2[-1])
+    fig.suptitle(f"{scn.name}: master vs slave position")
+    fig.legend(
+        handles,
+        labels,
+        loc="upper center",
+        ncol=4,
+        fontsize=8,
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.955),
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
-    """Passivity observer energy E(n) and passivity controller activity."""
+    """Passivity observer energy E(n) and the passivity controller's damping force."""
     t = log.t_s
     fig, (a0, a1) = plt.subplots(
         2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
+    _phase_bands(a0, log)
+    _phase_bands(a1, log, labels=False)
     a0.plot(t, log.energy_J * 1e3, color="k", lw=1.2, label="E(n), two-port observer")
+    a0.axhline(0.0, color="0.5", lw=0.6)
     a0.axhline(
         -epsilon_J * 1e3,
         color="tab:red",
         ls="--",
-        lw=0.8,
-        label=f"-epsilon = {-epsilon_J * 1e3:.3g} mJ",
+        lw=0.9,
+        label=f"-epsilon = {-epsilon_J * 1e3:.3g} mJ (passive above)",
     )
-    a0.set_ylabel("energy into teleoperator [mJ]")
+    a0.set_ylabel("energy into the\nteleoperator [mJ]")
     a0.grid(alpha=0.3)
-    a0.legend(loc="upper left", fontsize=8)
+    a0.legend(loc="lower left", fontsize=8)
+    e_min = min(0.0, float(np.min(log.energy_J, initial=0.0)))
+    verdict = "passive" if e_min >= -epsilon_J else "NOT passive"
     on = "on" if scn.feedback.passivity.enabled else "off"
-    a0.set_title(f"{scn.name}: passivity (controller {on})")
-    a1.plot(t, log.pc_damping, color="tab:purple", lw=1)
-    a1.set_ylabel("PC damping\n[N s/m]")
+    a0.set_title(
+        f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ "
+        f"(passivity controller {on}, observer {scn.feedback.passivity.observer})",
+        pad=14,
+    )
+    # What the hand feels of the controller: the damping force |alpha v_m|.
+    f_pc = log.pc_damping * np.linalg.norm(log.v_master_m_s, axis=1)
+    a1.plot(t, f_pc, color="tab:purple", lw=1)
+    a1.set_ylabel("PC damping\nforce [N]")
     a1.set_xlabel("time [s]")
     a1.grid(alpha=0.3)
     fig.tight_layout()

@@ -67,6 +67,8 @@ class RunLog:
     link_stats: dict[str, Any] = field(default_factory=dict)
     video_frames: list[np.ndarray] = field(default_factory=list)
     video_t_s: list[float] = field(default_factory=list)
+    # (N, 3, 3) sensor orientation in the world per tick, to draw sensor-frame estimates in world
+    R_world_sensor: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     master_limited_steps: int = 0
     wall_s: float = 0.0
 
@@ -168,6 +170,7 @@ class TeleopLoop:
             v_tool_m_s=z3(),
             wrench_true=np.zeros((n, 6)),
             wrench_held=np.full((n, 6), np.nan),
+            R_world_sensor=np.zeros((n, 3, 3)),
             energy_J=np.zeros(n),
             pc_active=np.zeros(n, bool),
             pc_damping=np.zeros(n),
@@ -303,6 +306,7 @@ class TeleopLoop:
             log.v_tool_m_s[k] = st.tip_vel_m_s
             log.wrench_true[k] = st.wrench_sensor
             log.wrench_held[k] = held
+            log.R_world_sensor[k] = st.rotation_world_sensor
             log.energy_J[k] = energy
             log.pc_active[k] = fb.passivity.active
             log.pc_damping[k] = fb.passivity.damping_N_s_per_m

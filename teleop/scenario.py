@@ -204,8 +204,9 @@ def apply_overrides(
                 break
             sub_default = default.get(part) if isinstance(default, dict) else None
             if part not in node:
-                node[part] = (copy.deepcopy(sub_default)
-                              if isinstance(sub_default, dict | list) else {})
+                node[part] = (
+                    copy.deepcopy(sub_default) if isinstance(sub_default, dict | list) else {}
+                )
             if part == "passivity" and isinstance(node[part], bool):
                 node[part] = {"enabled": node[part]}
             node, default = node[part], sub_default

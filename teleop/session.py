@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from teleop.estimator_link import EstimatorLink, InProcessLink
 from teleop.report import build_report, write_plots, write_report
 from teleop.runner import RunLog, TeleopLoop, estimator_options
@@ -88,8 +90,7 @@ def run_scenario(req: RunRequest) -> dict[str, Any]:
     # accepted, so a usage error (exit code 2) leaves no partial results behind.
     link, info = open_link(scn, req.in_process)
     try:
-        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video,
-                          progress=req.progress)
+        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video, progress=req.progress)
     except BaseException:
         link.close()
         raise
@@ -112,5 +113,11 @@ def finish(
         from teleop.video import write_video
 
         cam = scn.cameras[scn.estimator.camera]
-        write_video(out / "video.mp4", log, cam.fps, scn.scaling.force_scale)
+        write_video(
+            out / "video.mp4",
+            log,
+            cam.fps,
+            scn.scaling.force_scale,
+            np.asarray(scn.scaling.rotation_slave_master, dtype=float),
+        )
     return report

@@ -46,6 +46,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="episodes: the model's held-out ones (test), all, or test if present (auto, default)",
     )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default torch's)")
     p.add_argument(
         "--paper-tables",
         type=Path,
@@ -71,8 +72,12 @@ def _row(group: str, m: dict[str, Any]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import torch
+
     from estimator.evaluation import evaluate
 
+    if args.threads is not None:
+        torch.set_num_threads(max(1, args.threads))
     try:
         doc = evaluate(
             args.model,

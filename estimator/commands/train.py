@@ -105,10 +105,11 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="torch CPU threads (default: torch's; 1 is faster on busy shared cores)",
     )
     p.add_argument(
-        "--features-preprocessing",
+        "--train-preprocessing",
         default="offline",
         choices=("offline", "realtime"),
-        help="frames phi_video is extracted from for stage 2 (paper: offline)",
+        help="space-time frames both stages learn from: offline (the paper, whole-sequence "
+        "mean) or realtime (causal, as the running estimator sees them)",
     )
     p.add_argument(
         "--armax-orders",
@@ -148,7 +149,7 @@ def _run(args: argparse.Namespace) -> int:
             lstm_iterations=args.lstm_iterations,
             cache_dir=args.cache,
             device=args.device,
-            features_preprocessing=args.features_preprocessing,
+            preprocessing=args.train_preprocessing,
             progress=not args.no_progress,
             threads=args.threads,
             stop_after=args.stop_after,

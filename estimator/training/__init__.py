@@ -8,7 +8,7 @@ from estimator.training.presets import (
     TrainingPlan,
     resolve_plan,
 )
-from estimator.training.trainer import TrainOptions, TrainResult, run_dir_of, train
+from estimator.training.trainer import TrainOptions, TrainResult, run_dir_of, train, train_armax
 
 __all__ = [
     "PRESETS",
@@ -23,4 +23,5 @@ __all__ = [
     "resolve_plan",
     "run_dir_of",
     "train",
+    "train_armax",
 ]

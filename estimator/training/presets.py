@@ -258,7 +258,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
             learning_rate=1e-3,
             batch_frames=32,
             clip_frames=8,
-            epochs=30,
+            epochs=20,
             eval_max_frames=2000,
             checkpoint_every=200,
         )
@@ -267,7 +267,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         batch_windows=64,
         loss_alpha=LOSSES[loss],
         window_stride=8,
-        epochs=60,
+        epochs=50,
         grad_clip_norm=5.0,
         checkpoint_every=200,
     )

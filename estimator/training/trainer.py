@@ -4,8 +4,9 @@
 
 1. Lists the episodes, splits them by episode (never by frame) into training and held-out
    sets, fits the `Normalizer` on the training episodes only.
-2. Stage 1 (cases II, III): caches the offline space-time frames of every episode, then trains
-   the CNN (`stage1_cnn.CNNStage`).
+2. Stage 1 (cases II, III): caches the space-time frames of every episode (offline as in the
+   paper, or causal with ``preprocessing="realtime"``), then trains the CNN
+   (`stage1_cnn.CNNStage`).
 3. Extracts phi_video once per episode (`features.cached_features`).
 4. Stage 2: trains the recurrent net on windows of T steps (`stage2_lstm.LSTMStage`).
 5. Saves the RCNN (safetensors + JSON: architecture, normalization, preprocessing, camera,
@@ -180,12 +181,16 @@ class StepBudget:
     def __init__(self, steps: int | None) -> None:
         self.left = steps
 
+    @property
+    def exhausted(self) -> bool:
+        """Whether no step is left."""
+        return self.left is not None and self.left <= 0
+
     def spend(self) -> bool:
         """Count one step; True when the budget is used up."""
-        if self.left is None:
-            return False
-        self.left -= 1
-        return self.left <= 0
+        if self.left is not None:
+            self.left -= 1
+        return self.exhausted
 
 
 def windows_per_episode(ds: SequenceDataset) -> list[int]:
@@ -326,6 +331,8 @@ def run_stage(
         )
         if finished:
             return StageResult(history, step)
+    if budget.exhausted:  # the previous stage used it up and saved its checkpoint
+        raise TrainingInterrupted(f"{stage.name}: not started, the step budget is used up")
     net: nn.Module = module
     if ctx.distributed:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
@@ -487,7 +494,9 @@ class TrainOptions:
         cnn_epochs, cnn_iterations, lstm_epochs, lstm_iterations: Budget overrides.
         cache_dir: Where frame and feature caches go (default ``<out>.run/cache``).
         device: Torch device ("cpu", "cuda").
-        features_preprocessing: "offline" (the paper) or "realtime" frames for phi_video.
+        preprocessing: Space-time frames stage 1 trains on and phi_video is extracted from:
+            "offline" (the paper: whole-sequence mean, frames t - k, t, t + k) or "realtime"
+            (what the running estimator sees: running mean, frames t - 2k, t - k, t).
         progress: Show progress bars.
         threads: torch threads of this process (None: torch's default; under torchrun,
             the cores divided by the processes per host).
@@ -513,7 +522,7 @@ class TrainOptions:
     lstm_iterations: int | None = None
     cache_dir: Path | None = None
     device: str = "cpu"
-    features_preprocessing: Mode = "offline"
+    preprocessing: Mode = "offline"
     progress: bool = True
     threads: int | None = None
     stop_after: int | None = None
@@ -714,8 +723,8 @@ def train(opts: TrainOptions) -> TrainResult:
 
 
 def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
-    if opts.features_preprocessing not in MODES:
-        raise ValueError(f"features_preprocessing must be one of {MODES}")
+    if opts.preprocessing not in MODES:
+        raise ValueError(f"preprocessing must be one of {MODES}, got {opts.preprocessing!r}")
     plan = resolve_plan(opts.preset, opts.case, opts.loss, opts.backbone).with_budget(
         opts.cnn_epochs, opts.cnn_iterations, opts.lstm_epochs, opts.lstm_iterations
     )
@@ -734,7 +743,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         "data": data,
         "preprocessing": preprocess.to_dict(),
         "normalizer": normalizer.to_dict(),
-        "features_preprocessing": opts.features_preprocessing,
+        "training_preprocessing": opts.preprocessing,
         "init_weights": str(opts.init_weights) if opts.init_weights else None,
         "world_size": ctx.world_size,
     }
@@ -756,7 +765,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
                 init_note = _init_backbone(rcnn.backbone, Path(opts.init_weights))
 
             def frames(p: Path) -> npt.NDArray[Any]:
-                return cached_frames(cache_dir, p, preprocess, opts.camera, "offline")
+                return cached_frames(cache_dir, p, preprocess, opts.camera, opts.preprocessing)
 
             _each_rank(ctx, list(episodes), frames, "space-time frames", opts.progress)
             stage1 = CNNStage(
@@ -780,7 +789,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
                     rcnn.backbone,
                     preprocess,
                     opts.camera,
-                    opts.features_preprocessing,
+                    opts.preprocessing,
                     ctx.device,
                     weights,
                 )
@@ -828,7 +837,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             "seed": opts.seed,
             "world_size": ctx.world_size,
             "init_weights": init_note if plan.cnn is not None else None,
-            "features_preprocessing": opts.features_preprocessing if plan.cnn else None,
+            "preprocessing": opts.preprocessing if plan.cnn else None,
             "plan": plan.to_dict(),
             "history": history,
         },

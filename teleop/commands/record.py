@@ -10,36 +10,83 @@ from teleop.cli import UsageError, register_command
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenarios", nargs="+", metavar="SCENARIO",
-                   help="scenario TOML files with [record] ranges (scenarios/record_push.toml, "
-                        "record_pull.toml); episode i uses the (i mod count)-th")
-    p.add_argument("--episodes", type=int, required=True, metavar="N",
-                   help="episodes in all, spread over the scenarios in turn")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the recording: episode i depends on (seed, i) only (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="directory of the episode files; complete episodes already there are "
-                        "skipped (resume)")
-    p.add_argument("--workers", type=int, default=1, metavar="K",
-                   help="parallel processes, each with its own simulation (default 1)")
-    p.add_argument("--camera-size", metavar="WxH",
-                   help="resolution of every camera, e.g. 320x240 (default: the scenario's)")
-    p.add_argument("--test-set", action="store_true",
-                   help="held-out test set: tissue stiffness, thickness, pose and camera jitter "
-                        "drawn from outside the [record] ranges (docs/dataset.md)")
-    p.add_argument("--all-views", action="store_true",
-                   help="record every camera of the scenario in each episode (default: one "
-                        "view per episode, chosen at random)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field before randomizing (repeatable)")
-    p.add_argument("--compression", choices=("gzip", "lzf"), default="gzip",
-                   help="frame compression (default gzip level 1; lzf: 30 %% larger files)")
+    p.add_argument(
+        "scenarios",
+        nargs="+",
+        metavar="SCENARIO",
+        help="scenario TOML files with [record] ranges (scenarios/record_push.toml, "
+        "record_pull.toml); episode i uses the (i mod count)-th",
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        required=True,
+        metavar="N",
+        help="episodes in all, spread over the scenarios in turn",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the recording: episode i depends on (seed, i) only (default 0)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="directory of the episode files; complete episodes already there are skipped (resume)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="K",
+        help="parallel processes, each with its own simulation (default 1)",
+    )
+    p.add_argument(
+        "--camera-size",
+        metavar="WxH",
+        help="resolution of every camera, e.g. 320x240 (default: the scenario's)",
+    )
+    p.add_argument(
+        "--test-set",
+        action="store_true",
+        help="held-out test set: tissue stiffness, thickness, pose and camera jitter "
+        "drawn from outside the [record] ranges (docs/dataset.md)",
+    )
+    p.add_argument(
+        "--all-views",
+        action="store_true",
+        help="record every camera of the scenario in each episode (default: one "
+        "view per episode, chosen at random)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field before randomizing (repeatable)",
+    )
+    p.add_argument(
+        "--compression",
+        choices=("gzip", "lzf"),
+        default="gzip",
+        help="frame compression (default gzip level 1; lzf: 30 %% larger files)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _run(args: argparse.Namespace) -> int:
-    from teleop.record import RecordError, RecordRequest, parse_size, record_dataset
+    from teleop.record import (
+        RecordError,
+        RecordRequest,
+        exit_on_sigterm,
+        parse_size,
+        record_dataset,
+    )
 
+    exit_on_sigterm()  # `kill` leaves only whole episodes, like Ctrl-C
     try:
         req = RecordRequest(
             scenarios=[Path(s) for s in args.scenarios],
@@ -59,17 +106,27 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     d = summary.to_dict()
     tasks = ", ".join(f"{n} {t}" for t, n in sorted(d["tasks"].items()))
-    print(f"{d['episodes']} episodes ({tasks}) in {d['out']}: {d['recorded']} recorded, "
-          f"{d['skipped']} already there")
-    print(f"  {d['wall_s']:.0f} s, {d['episodes_per_min']:.2f} episodes/min, "
-          f"{d['size_mb']:.1f} MB ({d['mb_per_episode']:.2f} MB/episode)")
+    print(
+        f"{d['episodes']} episodes ({tasks}) in {d['out']}: {d['recorded']} recorded, "
+        f"{d['skipped']} already there"
+    )
+    print(
+        f"  {d['wall_s']:.0f} s, {d['episodes_per_min']:.2f} episodes/min, "
+        f"{d['size_mb']:.1f} MB ({d['mb_per_episode']:.2f} MB/episode)"
+    )
     if summary.recorded:
         peaks = sorted(r.peak_force_N for r in summary.recorded)
-        print(f"  peak force per episode: min {peaks[0]:.2f} N, median "
-              f"{peaks[len(peaks) // 2]:.2f} N, max {peaks[-1]:.2f} N")
+        print(
+            f"  peak force per episode: min {peaks[0]:.2f} N, median "
+            f"{peaks[len(peaks) // 2]:.2f} N, max {peaks[-1]:.2f} N"
+        )
     print(json.dumps(d))
     return 0
 
 
-register_command("record", _add_args, _run,
-                 "record randomized push/pull episodes as HDF5 training data (docs/dataset.md)")
+register_command(
+    "record",
+    _add_args,
+    _run,
+    "record randomized push/pull episodes as HDF5 training data (docs/dataset.md)",
+)

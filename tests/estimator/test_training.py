@@ -17,6 +17,7 @@ from estimator.dataset import EpisodeMeta, EpisodeWriter
 from estimator.estimators.rcnn import load_rcnn
 from estimator.models import RCNN
 from estimator.preprocessing import PreprocessConfig
+from estimator.training import features
 from estimator.training.features import cached_features, cached_frames, extract_features
 from estimator.training.presets import PRESETS, resolve_plan
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode
@@ -251,6 +252,21 @@ def test_features_are_extracted_once(trained: Path) -> None:
     assert [f.stat().st_mtime_ns for f in files] == stamps  # read back, not recomputed
     frames = cached_frames(run / "cache", episode, loaded.preprocess)
     assert np.allclose(feats, extract_features(backbone, frames), atol=1e-6)
+
+
+def test_frame_cache_of_long_episodes_goes_through_disk(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Above the in-memory limit the offline frames go through a float32 memmap: same cache."""
+    cfg = PreprocessConfig(out_size=32)
+    episode = dataset / "ep01.h5"
+    small = np.array(cached_frames(tmp_path / "a", episode, cfg))
+    monkeypatch.setattr(features, "_IN_MEMORY_LIMIT_BYTES", 0)
+    big = cached_frames(tmp_path / "b", episode, cfg)
+    assert big.dtype == np.float16 and np.array_equal(small, big)
+    assert [p.name for p in (tmp_path / "b" / "frames").iterdir()] == [
+        features.frames_path(tmp_path / "b", episode, cfg, 0, "offline").name
+    ]  # no temporary file left behind
 
 
 def test_resume_ends_with_the_same_weights(trained: Path, dataset: Path, tmp_path: Path) -> None:

@@ -70,9 +70,20 @@ def report(run_dir) -> dict:
 def test_docs_list_the_issue_keys():
     """docs/metrics.md documents the keys the issue asks report.json to carry."""
     keys = set(documented_keys())
-    for k in ("scenario", "estimator.name", "estimator.process", "estimator.pid",
-              "estimator.endpoint", "clock", "seed", "duration_s", "estimation.rmse",
-              "estimation.pcc", "ground_truth.peak_force_N", "timing.deadline_misses"):
+    for k in (
+        "scenario",
+        "estimator.name",
+        "estimator.process",
+        "estimator.pid",
+        "estimator.endpoint",
+        "clock",
+        "seed",
+        "duration_s",
+        "estimation.rmse",
+        "estimation.pcc",
+        "ground_truth.peak_force_N",
+        "timing.deadline_misses",
+    ):
         assert k in keys
     for prefix in ("transparency.", "stability.", "safety.", "timing.", "faults."):
         assert any(k.startswith(prefix) for k in keys)
@@ -156,8 +167,20 @@ def test_lockstep_same_seed_gives_identical_numbers(tmp_path, report):
 def test_realtime_clock_paces_and_reports_deadlines(tmp_path):
     """--clock realtime runs no faster than the wall clock and reports its deadline misses."""
     out = tmp_path / "rt"
-    code = main(["run", str(PUSH), "--quiet", "--out", str(out), "--in-process",
-                 "--clock", "realtime", "--set", "duration_s=0.6"])
+    code = main(
+        [
+            "run",
+            str(PUSH),
+            "--quiet",
+            "--out",
+            str(out),
+            "--in-process",
+            "--clock",
+            "realtime",
+            "--set",
+            "duration_s=0.6",
+        ]
+    )
     assert code == 0
     r = json.loads((out / "report.json").read_text())
     t = r["timing"]

@@ -1,4 +1,4 @@
-"""Scenario files: loading, `--set` overrides, validation errors, the resolved-scenario round trip."""
+"""Scenario files: loading, `--set` overrides, validation errors, the resolved round trip."""
 
 import dataclasses
 from pathlib import Path
@@ -155,8 +155,12 @@ def test_missing_file_is_file_not_found(tmp_path):
         load_scenario(tmp_path / "nope.toml")
 
 
-@pytest.mark.parametrize("override,key,reason", BAD_OVERRIDES[:7], ids=[b[0] for b in BAD_OVERRIDES[:7]])
-def test_cli_exits_2_with_file_key_reason_and_writes_nothing(tmp_path, capsys, override, key, reason):
+@pytest.mark.parametrize(
+    "override,key,reason", BAD_OVERRIDES[:7], ids=[b[0] for b in BAD_OVERRIDES[:7]]
+)
+def test_cli_exits_2_with_file_key_reason_and_writes_nothing(
+    tmp_path, capsys, override, key, reason
+):
     """`teleop run --set <bad>` exits 2, prints file, key and reason, and creates no output."""
     out = tmp_path / "out"
     code = main(["run", str(PUSH), "--in-process", "--quiet", "--out", str(out), "--set", override])

@@ -1,0 +1,627 @@
+"""Faults across the estimator boundary, with real `estimator serve` processes in the loop.
+
+Each test runs the push scenario for about a second through `TeleopLoop` (with a test hook
+around the link) or through `teleop run` (`teleop.cli.main`, or as processes), against a
+spawned or separately started service on loopback. The misbehaving estimators come from the
+test plugin package (tests/estimator/plugin_fixture, registered through tests/plugin_env.py).
+Every wait is bounded; no test sleeps to let time pass.
+
+The fault tests switch the passivity controller off: its damping (-alpha v_m) is added to the
+displayed force after the fade and is not part of what the fade bounds, so with it on, the
+display during an outage is the damping of the master's motion, not the faded estimate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from estimator.cli import READY_MARKER
+from estimator.client import ClientStats, EstimatorClient
+from estimator.observation import Observation, WrenchEstimate
+from estimator.protocol import HEADER_SIZE, encode_observation, encode_wrench
+from estimator.zenoh_session import free_loopback_port, session_config
+from teleop.cli import main as teleop_main
+from teleop.estimator_link import Supervisor
+from teleop.report import build_report, write_report
+from teleop.runner import RunLog, TeleopLoop
+from teleop.scenario import Scenario, load_scenario
+from teleop.session import open_link
+from tests.plugin_env import listening_sockets
+
+ROOT = Path(__file__).resolve().parents[2]
+PUSH = ROOT / "scenarios" / "push.toml"
+NO_PC = "feedback.passivity.enabled=false"
+X_TOOL_OFFSET = HEADER_SIZE + 32  # docs/protocol.md: first float of the observation body
+
+
+@pytest.fixture
+def plugins(plugin_env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """This process and the children it spawns see the test plugin estimators, so the loop
+    starts them exactly as `teleop run` would (`teleop.session.open_link`)."""
+    from estimator import registry
+
+    registry.available()  # built-ins into the real registry; the plugins go into a copy
+    monkeypatch.setenv("PYTHONPATH", plugin_env["PYTHONPATH"])
+    for path in reversed(plugin_env["PYTHONPATH"].split(os.pathsep)[:2]):
+        monkeypatch.syspath_prepend(path)
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_entry_points_loaded", False)
+
+
+class HookedLink:
+    """The loop's link with test actions at given simulated times.
+
+    Each action runs once, on the loop's thread, just before the first observation at or
+    after its time is published (so a SIGKILL lands between two camera frames, at a known
+    simulated time). Everything else is the spawned `EstimatorClient`.
+    """
+
+    def __init__(self, client: Any, actions: list[tuple[float, Callable[[Any], None]]]) -> None:
+        self.client = client
+        self._actions = sorted(actions, key=lambda a: a[0])
+        self.fired_at_s: list[float] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.client, name)
+
+    def publish(self, obs: Observation) -> None:
+        while self._actions and obs.sim_time_s >= self._actions[0][0] - 1e-9:
+            _, action = self._actions.pop(0)
+            action(self.client)
+            self.fired_at_s.append(obs.sim_time_s)
+        self.client.publish(obs)
+
+
+def sigkill(client: EstimatorClient) -> None:
+    """SIGKILL the service and reap it (so the client sees it dead at its next look)."""
+    assert client.process is not None
+    os.kill(client.process.pid, signal.SIGKILL)
+    client.process.wait(timeout=10)
+
+
+def run_loop(
+    out: Path,
+    overrides: list[str],
+    actions: list[tuple[float, Callable[[Any], None]]] | None = None,
+) -> tuple[Scenario, RunLog, dict[str, Any], HookedLink]:
+    """Spawn the scenario's estimator, run the loop, write and read back report.json."""
+    scn = load_scenario(PUSH, overrides)
+    client, info = open_link(scn)
+    link = HookedLink(client, actions or [])
+    try:
+        loop = TeleopLoop(scn, link, seed=scn.seed, progress=False)
+    except BaseException:
+        client.close()
+        raise
+    try:
+        log = loop.run()
+    finally:
+        loop.close()
+    out.mkdir(parents=True, exist_ok=True)
+    write_report(
+        out, build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
+    )
+    return scn, log, json.loads((out / "report.json").read_text()), link
+
+
+def check_fade_and_resume(
+    scn: Scenario, log: RunLog, t_fault: float, t_resume: float
+) -> dict[str, float]:
+    """The display holds, fades to zero within fade_time_s at a bounded rate, stays at zero
+    and comes back after the resumption; returns the measured timeline [s]."""
+    fb, dt = scn.feedback, log.dt_s
+    f = np.linalg.norm(log.f_display_N, axis=1)
+    assert np.all(np.isfinite(log.f_display_N))
+    answered = np.all(np.isfinite(log.obs_wrench_est), axis=1)
+    t_last = float(log.obs_t_s[answered & (log.obs_t_s < t_fault)].max())
+    k_fault, k_resume = round(t_fault / dt), round(t_resume / dt)
+    k_zero = k_fault + int(np.argmax(f[k_fault:] <= 1e-12))
+    assert f[k_zero] <= 1e-12 and k_zero < k_resume, "the display never reached zero"
+    # start of the fade: the first tick the display fell below what it held at the fault
+    k_start = k_fault + int(np.argmax(f[k_fault:] < f[k_fault] * (1 - 1e-6)))
+    timeline = {
+        "last_estimate": t_last,
+        "fault": t_fault,
+        "fade_start": k_start * dt,
+        "zero": k_zero * dt,
+        "resume": t_resume,
+    }
+    # held until fade_after_s of silence, then to zero within fade_time_s
+    assert f[k_fault] > 0.5
+    assert k_start * dt >= t_last + fb.fade_after_s - 1e-9, timeline
+    assert (k_zero - k_start) * dt <= fb.fade_time_s + 1e-9, timeline
+    assert k_zero * dt <= t_last + fb.fade_after_s + fb.fade_time_s + dt + 1e-9, timeline
+    # bounded rate: the rate limit, and the raised cosine's slope pi / (2 fade_time_s)
+    step = np.linalg.norm(np.diff(log.f_display_N[k_fault : k_zero + 1], axis=0), axis=1)
+    assert step.max() <= fb.rate_limit_N_per_s * dt * (1 + 1e-9)
+    assert step.max() <= f[k_fault] * math.pi / 2 * dt / fb.fade_time_s * 1.01 + 1e-6
+    # nothing is displayed until the service is back, then feedback returns
+    assert np.all(f[k_zero : k_resume + 1] <= 1e-12)
+    k_back = round((t_resume + fb.fade_time_s) / dt) + 1
+    assert f[k_back] > 0.5, timeline
+    assert np.all(answered[log.obs_t_s >= t_resume][:5]), "no estimates after the restart"
+    return timeline
+
+
+# --------------------------------------------------------------------------- 1, 2: kill, hang
+
+
+def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None) -> None:
+    """SIGKILL of the estimator process at t = 0.4 s: the force fades to zero within
+    fade_time_s, the loop runs on, the service is respawned and reset (the counter starts
+    again at 1), feedback comes back, and report.json counts the outage and the restart."""
+    t_kill = 0.4
+    scn, log, report, link = run_loop(
+        tmp_path,
+        ['estimator.name="counter-estimator"', "duration_s=1.0", NO_PC],
+        [(t_kill, sigkill)],
+    )
+    assert link.fired_at_s == [t_kill]
+    assert len(log.t_s) == 1000  # the loop ran every tick
+    faults = report["faults"]
+    assert faults["estimator_outages"] >= 1 and faults["estimator_restarts"] >= 1
+    assert faults["outage_times_s"][0] == pytest.approx(t_kill)
+    t_resume = faults["resume_times_s"][0]
+    assert t_resume == pytest.approx(t_kill + 0.2)  # Supervisor.restart_after_s
+    timeline = check_fade_and_resume(scn, log, t_kill, t_resume)
+    print("kill timeline [s]:", timeline)
+    fx = log.obs_wrench_est[:, 0]
+    before = fx[log.obs_t_s < t_kill]
+    after = fx[log.obs_t_s >= t_resume]
+    np.testing.assert_array_equal(before, np.arange(1, len(before) + 1))
+    np.testing.assert_array_equal(after, np.arange(1, len(after) + 1))  # reset: from 1 again
+    assert report["estimator"]["pid"] != link.client.pid  # a new process
+    assert report["link"]["restarts"] >= 1
+
+
+def test_hung_estimator_times_out_fades_and_restarts(tmp_path: Path, plugins: None) -> None:
+    """hang-estimator answers 20 frames with Fx = 4 N, then blocks: the lockstep wait runs
+    out (estimate_timeout_s = 0.3 s wall), and the same fade, restart and resumption follow."""
+    scn, log, report, _ = run_loop(
+        tmp_path,
+        [
+            'estimator.name="hang-estimator"',
+            "estimator.options={hang_after = 20, fx = 4.0}",
+            "clock.estimate_timeout_s=0.3",
+            "duration_s=1.0",
+            NO_PC,
+        ],
+    )
+    faults = report["faults"]
+    t_hang = 20 * 0.02  # observation 20 is the first unanswered one
+    assert faults["outage_times_s"][0] == pytest.approx(t_hang)
+    assert faults["estimate_timeouts"] >= 1 and faults["estimator_restarts"] >= 1
+    assert "within 0.3 s" in faults["last_error"]
+    timeline = check_fade_and_resume(scn, log, t_hang, faults["resume_times_s"][0])
+    print("hang timeline [s]:", timeline)
+    est = log.obs_wrench_est[np.all(np.isfinite(log.obs_wrench_est), axis=1)]
+    np.testing.assert_array_equal(est, np.tile([4.0, 0, 0, 0, 0, 0], (len(est), 1)))
+
+
+# --------------------------------------------------------------------------- 3: refused messages
+
+
+def _obs(seq: int) -> Observation:
+    return Observation(
+        seq=seq,
+        sim_time_s=0.0,
+        wall_time_s=time.time(),
+        frames=[np.zeros((16, 16, 3), np.uint8)],
+        x_tool=np.array([0.5, 0, 0.1, 0, 0, -1.0, 0, 1.0]),
+        q=np.zeros(7),
+        dq=np.zeros(7),
+        tau=np.zeros(7),
+        true_wrench=np.zeros(6),
+    )
+
+
+def forged_observations(seq: int) -> list[bytes]:
+    """Observations the service must refuse: version, truncation, frame shape, NaN, Inf."""
+    good = encode_observation(_obs(seq))
+    version = bytearray(good)
+    struct.pack_into("<H", version, 4, 2)
+    shape = bytearray(good)  # frame header (12 bytes) just before the 16x16x3 pixels
+    struct.pack_into("<H", shape, len(good) - 16 * 16 * 3 - 12 + 2, 17)  # height 17
+    nan = bytearray(good)
+    struct.pack_into("<d", nan, X_TOOL_OFFSET, math.nan)
+    inf = bytearray(good)
+    struct.pack_into("<d", inf, X_TOOL_OFFSET + 8 * 8, math.inf)  # true_wrench[0]
+    return [bytes(version), good[:-5], bytes(shape), bytes(nan), bytes(inf), b"garbage"]
+
+
+def forged_wrenches(seq: int) -> list[bytes]:
+    """Wrench messages the client must refuse: version, shape (7 values), Inf, wrong type."""
+    good = encode_wrench(WrenchEstimate(seq, np.ones(6), time.time(), time.time()), 1e-4)
+    version = bytearray(good)
+    struct.pack_into("<H", version, 4, 9)
+    seven = bytearray(good + struct.pack("<d", 1.0))
+    struct.pack_into("<I", seven, 8, len(seven) - HEADER_SIZE)
+    inf = bytearray(good)
+    struct.pack_into("<d", inf, HEADER_SIZE + 8, math.inf)
+    return [bytes(version), bytes(seven), bytes(inf), encode_observation(_obs(seq))]
+
+
+def test_malformed_and_nonfinite_messages_never_reach_the_master(
+    tmp_path: Path, plugins: None
+) -> None:
+    """nan-estimator answers every frame with NaN, and at t = 0.3 s a third party on the run's
+    keys sends malformed observations and wrenches (wrong version, wrong shapes, NaN, Inf,
+    truncated, garbage). Each is refused and counted on the side that received it, nothing
+    reaches the feedback, the master never shows a force, and refusals are not outages."""
+    injector: list[zenoh.Session] = []
+    n_obs, n_wrench = len(forged_observations(0)), len(forged_wrenches(0))
+
+    def inject(client: EstimatorClient) -> None:
+        session = zenoh.open(session_config(connect=client.endpoints))
+        injector.append(session)
+        for payload in forged_observations(10**6):
+            session.put(client.keys.obs, payload)
+        for payload in forged_wrenches(10**6):
+            session.put(client.keys.wrench, payload)
+
+    try:
+        scn, log, report, link = run_loop(
+            tmp_path, ['estimator.name="nan-estimator"', "duration_s=0.8"], [(0.3, inject)]
+        )
+    finally:
+        for s in injector:
+            s.close()
+    assert link.fired_at_s == [0.3]
+    stats = report["link"]
+    published = stats["published"]
+    assert published == 40 and stats["received"] == 0, (stats, log.supervisor)
+    assert stats["rejected"] == published + n_wrench  # every NaN answer and forged wrench
+    assert stats["service_rejections"] == n_obs  # the service refused and reported each
+    faults = report["faults"]
+    assert faults["rejected_messages"] == published + n_wrench + n_obs
+    assert faults["estimator_outages"] == 0 and faults["estimator_restarts"] == 0
+    assert report["feedback"]["accepted"] == 0 and report["estimation"]["answered_fraction"] == 0
+    assert np.all(log.f_display_N == 0.0)
+    assert log.supervisor["refused"] == published
+    assert log.supervisor["resets"] == published // 25  # Supervisor.reset_after_refused
+
+
+# --------------------------------------------------------------------------- 4: two runs at once
+
+
+def test_two_runs_at_once_do_not_hear_each_other(
+    tmp_path: Path, plugin_env: dict[str, str]
+) -> None:
+    """Two `teleop run` processes on one host at the same time, counter-estimator and zero:
+    each report shows only its own estimator's values (zero never displays a force, the
+    counter's Fx is 1, 2, ..., 50) and no message of the other run reached either client."""
+    procs = {}
+    for name in ("counter-estimator", "zero"):
+        cmd = [
+            sys.executable,
+            "-m",
+            "teleop.cli",
+            "run",
+            str(PUSH),
+            "--estimator",
+            name,
+            "--set",
+            "duration_s=1.0",
+            "--out",
+            str(tmp_path / name),
+            "--quiet",
+        ]
+        procs[name] = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=plugin_env
+        )
+    reports = {}
+    for name, proc in procs.items():
+        try:
+            out, _ = proc.communicate(timeout=60)
+        finally:
+            proc.kill()
+        assert proc.returncode == 0, out
+        reports[name] = json.loads((tmp_path / name / "report.json").read_text())
+    a, b = reports["counter-estimator"], reports["zero"]
+    assert a["estimator"]["name"] == "counter-estimator" and b["estimator"]["name"] == "zero"
+    assert a["estimator"]["run_id"] != b["estimator"]["run_id"]
+    assert a["estimator"]["endpoint"] != b["estimator"]["endpoint"]
+    for r in (a, b):
+        link = r["link"]
+        assert link["received"] == link["published"] == 50
+        assert link["rejected"] == link["late"] == link["service_rejections"] == 0
+    assert b["safety"]["max_display_force_N"] == 0.0
+    assert a["safety"]["max_display_force_N"] >= 2.9  # the counter saturates the display
+    fx_true = a["ground_truth"]["peak_wrench_sensor"][0]
+    assert b["estimation"]["rmse"][0] <= fx_true + 1e-9  # zeros
+    rms_counter = math.sqrt(np.mean(np.arange(1, 51) ** 2))
+    assert abs(a["estimation"]["rmse"][0] - rms_counter) <= fx_true + 1e-9  # 1..50
+
+
+# --------------------------------------------------------------------------- 5, 6: sockets, report
+
+
+def _children(name_part: str) -> list[int]:
+    me = str(os.getpid())
+    found = []
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            lines = dict(
+                line.split(":\t", 1) for line in status.read_text().splitlines() if ":\t" in line
+            )
+            cmdline = (status.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if lines.get("PPid", "").strip() == me and name_part.encode() in cmdline:
+            found.append(int(status.parent.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/net/tcp").exists(), reason="needs Linux /proc")
+def test_teleop_run_listens_on_loopback_only_and_reports_measurements(tmp_path: Path) -> None:
+    """While `teleop run` runs, its estimator child listens on one TCP socket on 127.0.0.1
+    and nothing else (no UDP: no scouting); report.json names the process, pid and endpoint
+    and fills latency and compute time from what was measured."""
+    seen: dict[int, set[tuple[str, str]]] = {}
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            for pid in _children("estimator.cli"):
+                try:
+                    seen.setdefault(pid, set()).update(listening_sockets(pid))
+                except OSError:
+                    pass  # it exited between the listing and the look
+            done.wait(0.05)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        code = teleop_main(
+            [
+                "run",
+                str(PUSH),
+                "--estimator",
+                "oracle",
+                "--set",
+                "duration_s=1.0",
+                "--out",
+                str(tmp_path),
+                "--quiet",
+            ]
+        )
+    finally:
+        done.set()
+        watcher.join(5)
+    assert code == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    est = report["estimator"]
+    assert est["process"] == "zenoh" and isinstance(est["pid"], int)
+    port = int(est["endpoint"].rsplit(":", 1)[1])
+    assert est["endpoint"] == f"tcp/127.0.0.1:{port}"
+    assert seen.get(est["pid"]), f"never saw the child {est['pid']} running: {seen}"
+    assert seen[est["pid"]] == {("tcp", f"0100007F:{port:04X}")}  # 127.0.0.1, hex LE
+    t = report["timing"]
+    p50, p99, compute = (
+        t["estimate_latency_p50_ms"],
+        t["estimate_latency_p99_ms"],
+        t["estimator_compute_p50_ms"],
+    )
+    assert p50 is not None and p99 is not None and compute is not None
+    assert 0.0 < compute <= p50 <= p99 < 1000.0  # compute is part of the round trip
+    assert p50 < 50.0  # loopback, 50 fps camera: well inside a frame
+    assert report["link"]["compute_p50_ms"] == compute
+    assert report["faults"]["estimator_outages"] == 0
+
+
+# --------------------------------------------------------------------------- 7: realtime
+
+
+def test_realtime_run_through_zenoh_applies_estimates_as_they_arrive(tmp_path: Path) -> None:
+    """`teleop run --clock realtime`: the loop never waits for the estimator; estimates are
+    applied at the tick they are found, latency and deadline misses are reported."""
+    code = teleop_main(
+        [
+            "run",
+            str(PUSH),
+            "--estimator",
+            "oracle",
+            "--clock",
+            "realtime",
+            "--set",
+            "duration_s=1.0",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert r["clock"] == "realtime" and r["estimator"]["process"] == "zenoh"
+    t = r["timing"]
+    assert t["estimate_latency_p50_ms"] is not None and 0 < t["estimate_latency_p50_ms"] < 100
+    assert t["estimate_latency_p99_ms"] >= t["estimate_latency_p50_ms"]
+    assert 0 <= t["estimate_delay_sim_p50_ms"] < 100  # applied when it came, in sim time
+    assert isinstance(t["deadline_misses"], int)
+    assert r["estimation"]["answered_fraction"] > 0.9
+    assert r["faults"]["estimator_outages"] == 0
+
+
+# ------------------------------------------------------------------------- 8: --estimator-endpoint
+
+
+@pytest.fixture
+def served_counter(plugin_env: dict[str, str]) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """`estimator serve --listen tcp/127.0.0.1:PORT` hosting counter-estimator, started apart."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "estimator.cli",
+            "serve",
+            "--estimator",
+            "counter-estimator",
+            "--listen",
+            endpoint,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=plugin_env,
+    )
+    ready = threading.Event()
+    lines: list[str] = []
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith(READY_MARKER):
+                ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        assert ready.wait(30), "".join(lines)
+        yield endpoint, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+def test_estimator_endpoint_uses_a_running_service(
+    tmp_path: Path, served_counter: tuple[str, subprocess.Popen[str]]
+) -> None:
+    """`teleop run --estimator-endpoint` connects to the service instead of spawning one,
+    resets it first (the counter had 7 updates before), leaves it running, and says where it
+    ran: the endpoint given, no pid (not ours)."""
+    endpoint, proc = served_counter
+    with EstimatorClient.connect(endpoint, timeout_s=10) as before:
+        for seq in range(7):  # count to 7 without a reset
+            before.publish(_obs(seq))
+            assert before.wait_for(seq, 5.0) is not None
+    code = teleop_main(
+        [
+            "run",
+            str(PUSH),
+            "--estimator",
+            "counter-estimator",
+            "--estimator-endpoint",
+            endpoint,
+            "--set",
+            "duration_s=0.6",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert r["estimator"]["endpoint"] == endpoint and r["estimator"]["pid"] is None
+    assert r["estimator"]["process"] == "zenoh"
+    assert r["link"]["received"] == r["link"]["published"] == 30
+    # Fx estimates were 1..30 (reset), not 8..37: their RMSE against a small true Fx says so
+    rms_reset = math.sqrt(np.mean(np.arange(1, 31) ** 2))
+    rms_no_reset = math.sqrt(np.mean(np.arange(8, 38) ** 2))
+    fx_true = r["ground_truth"]["peak_wrench_sensor"][0]
+    assert fx_true < (rms_no_reset - rms_reset) / 2
+    assert abs(r["estimation"]["rmse"][0] - rms_reset) <= fx_true + 1e-9
+    assert proc.poll() is None  # the run closed its session, not the service
+
+
+# --------------------------------------------------------------------------- Supervisor policy
+
+
+class FakeLink:
+    """A link whose answers the test scripts (no process): for the supervisor's policy."""
+
+    def __init__(self) -> None:
+        self.stats = ClientStats()
+        self.alive = True
+        self.pid = None
+        self.answer: str = "nan"  # "nan": refused at once; "ok": an estimate
+        self.resets = 0
+        self.restart_gate = threading.Event()
+        self._unanswered: list[int] = []
+
+    def publish(self, obs: Observation) -> None:
+        self.stats.published += 1
+        self._unanswered.append(obs.seq)
+
+    def wait_for(self, seq: int, timeout_s: float = 1.0) -> WrenchEstimate | None:
+        if self.answer == "ok":
+            return WrenchEstimate(seq, np.zeros(6), 0.0, 0.0)
+        self.stats.rejected += 1
+        self.stats.lost += 1
+        return None
+
+    def poll(self) -> list[WrenchEstimate]:
+        seqs, self._unanswered = self._unanswered, []
+        if self.answer == "ok":
+            return [WrenchEstimate(s, np.zeros(6), 0.0, 0.0) for s in seqs]
+        if self.answer == "nan":
+            self.stats.rejected += len(seqs)
+        return []
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def restart(self) -> None:
+        assert self.restart_gate.wait(10)
+
+    def close(self) -> None:
+        pass
+
+
+def test_refused_answers_are_not_outages_and_trigger_a_reset() -> None:
+    """A service that answers, but unusably, is alive: refusals are counted, the estimator is
+    reset after `reset_after_refused` in a row, and nothing is restarted."""
+    link = FakeLink()
+    sup = Supervisor(link, timeout_s=1.0, reset_after_refused=5)
+    for seq in range(12):
+        assert sup.publish(_obs(seq), seq * 0.02)
+        assert sup.collect_lockstep(seq, seq * 0.02) is None
+    assert sup.up and sup.stats.outages == 0 and sup.stats.refused == 12
+    assert link.resets == sup.stats.resets == 2
+    link.answer = "silent"  # realtime: refusals, then silence
+    sup = Supervisor(link, timeout_s=0.0, reset_after_refused=0)
+    assert sup.publish(_obs(0), 0.0) and sup.collect_realtime(0.0) == []
+    assert sup.stats.outages == 1 and sup.stats.timeouts == 1
+    link.restart_gate.set()
+    sup.close()
+
+
+def test_realtime_never_blocks_on_a_restart() -> None:
+    """Realtime: a restart still running after restart_after_s keeps the link down, tick
+    after tick, without blocking; the first tick after it finished resumes."""
+    link = FakeLink()
+    link.answer = "ok"
+    sup = Supervisor(link, timeout_s=1.0, restart_after_s=0.2)
+    assert sup.publish(_obs(0), 0.0)
+    assert len(sup.collect_realtime(0.0)) == 1
+    link.alive = False
+    assert sup.collect_realtime(0.001) == [] and not sup.up
+    link.alive = True
+    t0 = time.perf_counter()
+    for k in range(2, 400):  # 0.4 s of ticks, the restart hangs throughout
+        assert sup.collect_realtime(k * 0.001) == []
+    assert time.perf_counter() - t0 < 1.0 and not sup.up
+    link.restart_gate.set()
+    assert sup._thread is not None
+    sup._thread.join(5)
+    assert sup.publish(_obs(1), 0.4) and sup.up
+    assert sup.stats.resume_times_s == [0.4] and sup.stats.restarts == 1

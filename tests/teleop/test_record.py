@@ -1,0 +1,310 @@
+"""teleop record: randomization, labels, determinism across workers, atomic and resumable output."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimator.dataset import list_episodes, read_episode
+from teleop.record import (
+    EpisodeDraw,
+    RecordError,
+    RecordRequest,
+    draw_episode,
+    outside_bands,
+    parse_size,
+    plan_episodes,
+    record_dataset,
+)
+from teleop.scenario import Range, load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+RECORD_SCENARIOS = [
+    ROOT / "scenarios" / "record_push.toml",
+    ROOT / "scenarios" / "record_pull.toml",
+]
+
+# A scenario that records in about a second: 0.3 s of a press, tissue of 4 x 4 vertices,
+# two 32 x 24 cameras.
+TINY = """
+name = "{name}"
+duration_s = 0.3
+[record]
+task = "{task}"
+speed_scale = {{ lo = 1.0, hi = 1.0 }}  # every episode 0.3 s long
+[tissue]
+resolution = 4
+[scaling]
+offset_m = [0.5, 0.0, 0.105]
+[[cameras]]
+name = "a"
+width = 32
+height = 24
+[[cameras]]
+name = "b"
+pos_m = [0.6, 0.2, 0.25]
+width = 32
+height = 24
+[[task]]
+type = "{first}"
+duration_s = 0.05
+[[task]]
+type = "approach"
+target_m = [0.0, 0.0, -0.01]
+duration_s = 0.1
+[[task]]
+type = "press"
+depth_m = 0.02
+duration_s = 0.15
+"""
+
+
+def tiny(tmp_path: Path) -> list[Path]:
+    out = []
+    for name, task, first in (("tiny_push", "push", "grasp"), ("tiny_pull", "pull", "release")):
+        p = tmp_path / f"{name}.toml"
+        p.write_text(TINY.format(name=name, task=task, first=first))
+        out.append(p)
+    return out
+
+
+def arrays(path: Path) -> dict[str, np.ndarray]:
+    ep = read_episode(path)
+    return {
+        "frames": ep.read_frames(0),
+        "x_tool": ep.x_tool,
+        "q": ep.q,
+        "dq": ep.dq,
+        "tau": ep.tau,
+        "wrench": ep.wrench,
+        "sim_time_s": ep.sim_time_s,
+    }
+
+
+def in_range(v: float, r: Range) -> bool:
+    return r.lo <= v <= r.hi
+
+
+# --- planning (no simulation) ---------------------------------------------------------------
+
+
+def test_plan_labels_ids_and_alternation() -> None:
+    """Episodes alternate push/pull in the given order, ids are unique and carry seed and split."""
+    train = plan_episodes(RecordRequest(RECORD_SCENARIOS, Path("d"), episodes=6, seed=3))
+    test = plan_episodes(
+        RecordRequest(RECORD_SCENARIOS, Path("d"), episodes=6, seed=3, test_set=True)
+    )
+    assert [p.task for p in train] == ["push", "pull"] * 3
+    ids = [p.episode_id for p in train + test]
+    assert len(set(ids)) == len(ids)
+    assert train[1].episode_id == "pull_s3_e0001"
+    assert test[0].episode_id == "test_push_s3_e0000"
+    assert all(p.path == Path("d") / f"{p.episode_id}.h5" for p in train)
+
+
+def test_training_draws_vary_within_the_ranges() -> None:
+    """Every randomized parameter varies across episodes and stays inside its [record] range."""
+    plans = plan_episodes(RecordRequest(RECORD_SCENARIOS, Path("d"), episodes=40))
+    rec = load_scenario(RECORD_SCENARIOS[0]).record
+    draws: list[EpisodeDraw] = [p.draw for p in plans]
+    scalars = {
+        "youngs_modulus_Pa": [d.youngs_modulus_Pa for d in draws],
+        "thickness_m": [d.thickness_m for d in draws],
+        "tissue_offset_m": [x for d in draws for x in d.tissue_offset_m],
+        "tissue_yaw_rad": [d.tissue_yaw_rad for d in draws],
+        "camera_jitter_m": [c.jitter_m for d in draws for c in d.cameras],
+        "light_scale": [d.light_scale for d in draws],
+        "depth_scale": [d.depth_scale for d in draws],
+        "path_offset_m": [x for d in draws for x in d.path_offset_m],
+        "speed_scale": [d.speed_scale for d in draws],
+    }
+    for name, values in scalars.items():
+        r = getattr(rec, name)
+        assert all(in_range(v, r) for v in values), name
+        assert np.std(values) > 0.15 * (r.hi - r.lo), name  # spread, not one value
+    views = [d.cameras[0].view for d in draws]
+    assert all(len(d.cameras) == 1 for d in draws) and set(views) == {0, 1, 2, 3}
+    # the stored scenario holds the drawn values (the file says what produced it)
+    scn = tomllib.loads(plans[0].scenario_toml)
+    nominal = load_scenario(RECORD_SCENARIOS[0])
+    d = draws[0]
+    assert scn["tissue"]["youngs_modulus_Pa"] == pytest.approx(d.youngs_modulus_Pa)
+    assert scn["tissue"]["pos_m"][0] == pytest.approx(
+        nominal.tissue.pos_m[0] + d.tissue_offset_m[0]
+    )
+    cam = scn["cameras"][0]
+    nominal_cam = nominal.cameras[d.cameras[0].view]
+    assert cam["name"] == nominal_cam.name
+    shift = np.subtract(cam["pos_m"], nominal_cam.pos_m)
+    assert np.linalg.norm(shift) == pytest.approx(d.cameras[0].jitter_m)
+    assert scn["estimator"]["name"] == "zero" and scn["clock"]["kind"] == "lockstep"
+
+
+def test_task_randomization() -> None:
+    """Durations shrink by the speed scale, presses and pulls scale by depth, except the
+    descent before a grasp; approach targets shift by the path offset (master = slave / k_p)."""
+    nominal = load_scenario(RECORD_SCENARIOS[1]).task  # pull: release, approach, press, grasp..
+    plan = plan_episodes(RecordRequest(RECORD_SCENARIOS[1:], Path("d"), episodes=1))[0]
+    task = tomllib.loads(plan.scenario_toml)["task"]
+    d = plan.draw
+    for a, b in zip(nominal, task, strict=True):
+        assert b["duration_s"] == pytest.approx(a["duration_s"] / d.speed_scale)
+    assert task[2]["type"] == "press" and task[2]["depth_m"] == nominal[2]["depth_m"]
+    assert task[4]["distance_m"] == pytest.approx(nominal[4]["distance_m"] * d.depth_scale)
+    shift = np.subtract(task[1]["target_m"], nominal[1]["target_m"])
+    np.testing.assert_allclose(shift, [d.path_offset_m[0] / 0.5, d.path_offset_m[1] / 0.5, 0.0])
+
+
+def test_test_set_draws_outside_the_ranges() -> None:
+    """Test-set tissue and camera values lie in the outer bands, at least 0.1 w beyond the range;
+    lights and the tool path stay inside."""
+    rec = load_scenario(RECORD_SCENARIOS[0]).record
+    draws = [
+        draw_episode(rec, 4, seed=1, index=i, test_set=True, all_views=True) for i in range(40)
+    ]
+    outside = {
+        "youngs_modulus_Pa": [d.youngs_modulus_Pa for d in draws],
+        "thickness_m": [d.thickness_m for d in draws],
+        "tissue_offset_m": [x for d in draws for x in d.tissue_offset_m],
+        "tissue_yaw_rad": [d.tissue_yaw_rad for d in draws],
+        "camera_jitter_m": [c.jitter_m for d in draws for c in d.cameras],
+    }
+    for name, values in outside.items():
+        r = getattr(rec, name)
+        w = r.hi - r.lo
+        assert all(v <= r.lo - 0.1 * w or v >= r.hi + 0.1 * w for v in values), name
+        assert all(r.lo - 0.5 * w <= v <= r.hi + 0.5 * w for v in values), name
+    assert min(outside["youngs_modulus_Pa"]) < rec.youngs_modulus_Pa.lo  # both ends are used
+    assert max(outside["youngs_modulus_Pa"]) > rec.youngs_modulus_Pa.hi
+    assert min(outside["camera_jitter_m"]) >= rec.camera_jitter_m.hi  # no negative distance
+    assert all(in_range(d.light_scale, rec.light_scale) for d in draws)
+    assert all(in_range(d.depth_scale, rec.depth_scale) for d in draws)
+    assert all(len(d.cameras) == 4 for d in draws)  # all_views: one draw per camera
+    assert outside_bands(Range(0.0, 0.02), floor=0.0) == [(pytest.approx(0.022), 0.03)]
+
+
+def test_bad_requests_are_refused(tmp_path: Path) -> None:
+    """A scenario that is neither push nor pull, bad counts and camera sizes raise RecordError."""
+    p = tmp_path / "palpate_me.toml"
+    p.write_text('[[task]]\ntype = "hold"\nduration_s = 0.1\n')
+    with pytest.raises(RecordError, match="record.task"):
+        plan_episodes(RecordRequest([p], tmp_path, episodes=1))
+    with pytest.raises(RecordError, match="--episodes"):
+        plan_episodes(RecordRequest(RECORD_SCENARIOS, tmp_path, episodes=0))
+    assert parse_size("160x120") == (160, 120)
+    for bad in ("160", "x120", "8x8", "axb"):
+        with pytest.raises(RecordError):
+            parse_size(bad)
+
+
+# --- recording ------------------------------------------------------------------------------
+
+
+def test_same_seed_same_data_with_one_or_two_workers(tmp_path: Path) -> None:
+    """Episode i's arrays depend on (seed, i) only: 1 worker and 2 spawned workers agree."""
+    scns = tiny(tmp_path)
+    one = record_dataset(RecordRequest(scns, tmp_path / "w1", episodes=3, progress=False))
+    two = record_dataset(
+        RecordRequest(scns, tmp_path / "w2", episodes=3, workers=2, progress=False)
+    )
+    assert len(one.recorded) == len(two.recorded) == 3
+    files1, files2 = list_episodes(tmp_path / "w1"), list_episodes(tmp_path / "w2")
+    assert [f.name for f in files1] == [f.name for f in files2]
+    for f1, f2 in zip(files1, files2, strict=True):
+        a1, a2 = arrays(f1), arrays(f2)
+        assert a1["frames"].shape[0] == 15  # 0.3 s at 50 fps
+        for k in a1:
+            np.testing.assert_array_equal(a1[k], a2[k], err_msg=f"{f1.name} {k}")
+        assert read_episode(f1).meta == read_episode(f2).meta
+    tasks = [read_episode(f).meta.task for f in files1]
+    assert sorted(tasks) == ["pull", "push", "push"]
+    assert all(read_episode(f).meta.camera_names[0] in ("a", "b") for f in files1)
+
+
+def test_exception_mid_episode_leaves_only_whole_episodes_and_resume_finishes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An error inside episode 1 leaves episode 0 complete and no file of episode 1 (no .h5,
+    no .tmp); the next run skips episode 0 and records the rest."""
+    from estimator.dataset import EpisodeWriter
+
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    real_append = EpisodeWriter.append_observation
+
+    def failing(self: EpisodeWriter, obs: object) -> None:
+        if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
+            raise RuntimeError("simulated crash")
+        real_append(self, obs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(EpisodeWriter, "append_observation", failing)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        record_dataset(RecordRequest(scns, out, episodes=3, progress=False))
+    assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]
+    monkeypatch.setattr(EpisodeWriter, "append_observation", real_append)
+    done = record_dataset(RecordRequest(scns, out, episodes=3, progress=False))
+    assert done.skipped == ("push_s0_e0000",)
+    assert [r.episode_id for r in done.recorded] == ["pull_s0_e0001", "push_s0_e0002"]
+    assert len(list_episodes(out)) == 3
+    # same directory, other settings: refused rather than mixed or overwritten
+    with pytest.raises(RecordError, match="other settings"):
+        plan = RecordRequest(scns, out, episodes=1, camera_size=(48, 32), progress=False)
+        record_dataset(plan)
+
+
+KILL_SCRIPT = """
+import os, signal, sys
+from estimator.dataset import EpisodeWriter
+from teleop.cli import main
+real = EpisodeWriter.append_observation
+def append(self, obs):
+    if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
+        os.kill(os.getpid(), getattr(signal, sys.argv[1]))
+    real(self, obs)
+EpisodeWriter.append_observation = append
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
+def test_killed_recorder_leaves_only_whole_episodes(tmp_path: Path, sig: str) -> None:
+    """`teleop record` killed inside episode 1: episode 0 is complete, episode 1 is at most a
+    .tmp that list_episodes ignores (SIGTERM: not even that); resuming completes the set and
+    `estimator inspect` reads it."""
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    args = [*map(str, scns), "--episodes", "3", "--out", str(out), "--quiet"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(KILL_SCRIPT), sig, "record", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    signum = getattr(signal, sig)
+    assert proc.returncode in (-signum, 128 + signum), proc.stderr
+    names = sorted(p.name for p in out.iterdir())
+    tmp = ["pull_s0_e0001.h5.tmp"] if sig == "SIGKILL" else []
+    assert names == sorted(["push_s0_e0000.h5", *tmp])
+    assert [p.name for p in list_episodes(out)] == ["push_s0_e0000.h5"]
+
+    from estimator.cli import main as estimator_main
+    from teleop.cli import main as teleop_main
+
+    assert teleop_main(["record", *args]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "pull_s0_e0001.h5",
+        "push_s0_e0000.h5",
+        "push_s0_e0002.h5",
+    ]
+    if sig == "SIGKILL":  # once is enough to show the output is a dataset
+        assert estimator_main(["inspect", str(out), "--out", str(tmp_path / "inspect")]) == 0
+        assert (tmp_path / "inspect" / "stats.json").is_file()
