@@ -153,8 +153,8 @@ def check_fade_and_resume(
     # nothing is displayed until the service is back, then feedback returns
     assert np.all(f[k_zero : k_resume + 1] <= 1e-12)
     k_back = round((t_resume + fb.fade_time_s) / dt) + 1
-    assert f[k_back] > 0.5, timeline
-    assert np.all(answered[log.obs_t_s >= t_resume][:5]), "no estimates after the restart"
+    assert f[k_back] > 0.5, (timeline, log.supervisor, log.link_stats)
+    assert np.all(answered[log.obs_t_s >= t_resume][:5]), (log.supervisor, log.link_stats)
     return timeline
 
 
@@ -191,13 +191,14 @@ def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None)
 
 def test_hung_estimator_times_out_fades_and_restarts(tmp_path: Path, plugins: None) -> None:
     """hang-estimator answers 20 frames with Fx = 4 N, then blocks: the lockstep wait runs
-    out (estimate_timeout_s = 0.3 s wall), and the same fade, restart and resumption follow."""
+    out (estimate_timeout_s = 1 s of wall time: short, yet long enough for a healthy answer on
+    a loaded host), and the same fade, restart and resumption follow."""
     scn, log, report, _ = run_loop(
         tmp_path,
         [
             'estimator.name="hang-estimator"',
             "estimator.options={hang_after = 20, fx = 4.0}",
-            "clock.estimate_timeout_s=0.3",
+            "clock.estimate_timeout_s=1.0",
             "duration_s=1.0",
             NO_PC,
         ],
@@ -206,7 +207,7 @@ def test_hung_estimator_times_out_fades_and_restarts(tmp_path: Path, plugins: No
     t_hang = 20 * 0.02  # observation 20 is the first unanswered one
     assert faults["outage_times_s"][0] == pytest.approx(t_hang)
     assert faults["estimate_timeouts"] >= 1 and faults["estimator_restarts"] >= 1
-    assert "within 0.3 s" in faults["last_error"]
+    assert "within 1 s" in faults["last_error"]
     timeline = check_fade_and_resume(scn, log, t_hang, faults["resume_times_s"][0])
     print("hang timeline [s]:", timeline)
     est = log.obs_wrench_est[np.all(np.isfinite(log.obs_wrench_est), axis=1)]
