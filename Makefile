@@ -8,7 +8,7 @@ APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 libglu1-mesa
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test lint bench clean apt
+.PHONY: setup demo test lint bench clean apt data model
 
 setup: $(STAMP)
 
@@ -27,8 +27,32 @@ $(STAMP): pyproject.toml | apt
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# The shipped default estimator (compact RCNN, case III-A); `make model` reproduces it.
+MODEL := models/rcnn_compact_IIIA.json
+
 demo: setup
-	$(VENV)/bin/teleop run scenarios/push.toml --out out/demo
+	@if [ -f $(MODEL) ]; then \
+	  $(VENV)/bin/teleop run scenarios/push.toml --estimator rcnn --model $(MODEL) --out out/demo; \
+	else \
+	  echo "no $(MODEL): using the oracle estimator"; \
+	  $(VENV)/bin/teleop run scenarios/push.toml --estimator oracle --out out/demo; \
+	fi
+
+# Default dataset recipe (docs/dataset.md): 40 training episodes + 16 held-out test episodes.
+data: setup
+	$(VENV)/bin/teleop record scenarios/record_push.toml scenarios/record_pull.toml \
+	  --episodes 40 --seed 0 --workers 2 --out data/train
+	$(VENV)/bin/teleop record scenarios/record_push.toml scenarios/record_pull.toml \
+	  --episodes 16 --seed 1 --workers 2 --test-set --out data/test
+
+# The shipped models (docs/training.md): compact RCNN III-A, and the baselines it is compared to.
+model: setup
+	$(VENV)/bin/estimator train --data data/train --case III --loss A --backbone compact \
+	  --preset cpu --train-preprocessing realtime --seed 0 --threads 1 \
+	  --out models/rcnn_compact_IIIA
+	$(VENV)/bin/estimator train --data data/train --case I --loss A --preset cpu \
+	  --train-preprocessing realtime --seed 0 --threads 1 --out models/tool_lstm_IA
+	$(VENV)/bin/estimator train --data data/train --case armax --seed 0 --out models/armax
 
 test: setup
 	$(PY) -m pytest

@@ -4,7 +4,8 @@ Usage: python bench/record.py [--episodes N] [--seconds S] [--workers K] [--came
 Records N episodes of S simulated seconds (push and pull in turn, the default recording
 scenarios cut short with duration_s) into a temporary directory and prints a table. The last
 line is one JSON object with episodes_per_min and mb_per_episode (for these short episodes),
-and the same per simulated second, from which full-length figures follow.
+the CPU seconds per episode (independent of other load), and the same per simulated second,
+from which full-length figures follow.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -24,6 +26,16 @@ from teleop.scenario import load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = [ROOT / "scenarios" / "record_push.toml", ROOT / "scenarios" / "record_pull.toml"]
+
+
+def _cpu_s() -> float:
+    """CPU time of this process and its finished workers [s]: unlike wall time, it does not
+    grow when other jobs share the cores."""
+    me, kids = (
+        resource.getrusage(resource.RUSAGE_SELF),
+        resource.getrusage(resource.RUSAGE_CHILDREN),
+    )
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def main() -> None:
@@ -44,9 +56,9 @@ def main() -> None:
             overrides=[f"duration_s={args.seconds}"],
             progress=False,
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         summary = record_dataset(req)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
     d = summary.to_dict()
     sim_s = d["samples"] / 50.0  # the scenarios' cameras run at 50 fps
     res = {
@@ -55,6 +67,7 @@ def main() -> None:
         "workers": args.workers,
         "camera": args.camera_size or "320x240",
         "wall_s": round(wall, 2),
+        "cpu_s_per_episode": round(cpu / d["recorded"], 2),
         "episodes_per_min": round(60.0 * d["recorded"] / wall, 3),
         "mb_per_episode": round(d["mb_per_episode"], 3),
         "sim_s_per_wall_s": round(sim_s / wall, 3),

@@ -262,13 +262,23 @@ def paper_reference(tables: dict[str, Any], info: ModelInfo, mode: EvalMode) -> 
     return ref
 
 
+def paper_tables_candidates() -> list[Path]:
+    """Where the paper's tables are looked for, first found wins: the repository's copy
+    ``docs/paper_tables.json``, then ``shared/paper/tables.json`` beside the repository (a
+    clean clone in CI has shared/ next to it), then ``paper/tables.json`` in the working
+    directory or the repository."""
+    repo = Path(__file__).resolve().parents[1]
+    return [
+        repo / "docs" / "paper_tables.json",
+        repo.parent / "shared" / "paper" / "tables.json",
+        Path.cwd() / "paper" / "tables.json",
+        repo / "paper" / "tables.json",
+    ]
+
+
 def default_paper_tables() -> Path | None:
-    """``paper/tables.json`` in the working directory or the repository, if there."""
-    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
-        p = root / "paper" / "tables.json"
-        if p.is_file():
-            return p
-    return None
+    """The first of `paper_tables_candidates` that exists, if any."""
+    return next((p for p in paper_tables_candidates() if p.is_file()), None)
 
 
 def evaluate(

@@ -17,7 +17,9 @@ def shaft_roll_rad(rotation_world_sensor: np.ndarray) -> float:
     ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     ref = ref - axis * float(ref @ axis)
     ref /= np.linalg.norm(ref)
-    return float(np.arctan2(np.cross(ref, x) @ axis, ref @ x))
+    # (ref x x) . axis as a triple product; np.cross is slow on 3-vectors in the tick loop.
+    triple = float(np.linalg.det(np.stack([ref, x, axis])))
+    return float(np.arctan2(triple, ref @ x))
 
 
 def tool_vector(

@@ -23,6 +23,13 @@ class WorldWrench:
     torque_Nm: np.ndarray  # (3,)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs ~20 us per call on 3-vectors; this is called per contact per tick.
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def external_wrench_on_bodies(
     model: mujoco.MjModel,
     data: mujoco.MjData,
@@ -54,7 +61,7 @@ def external_wrench_on_bodies(
         f_world = con.frame.reshape(3, 3).T @ c6[:3]
         f_on_tool = -f_world if on0 else f_world
         force += f_on_tool
-        torque += np.cross(con.pos - point_m, f_on_tool)
+        torque += _cross(con.pos - point_m, f_on_tool)
     if len(eq_ids):
         active = data.eq_active[eq_ids]
         if np.any(active):
@@ -69,7 +76,7 @@ def external_wrench_on_bodies(
                 b1 = int(model.eq_obj1id[eq])
                 anchor = data.xpos[b1] + data.xmat[b1].reshape(3, 3) @ model.eq_data[eq, 0:3]
                 force += f
-                torque += np.cross(anchor - point_m, f)
+                torque += _cross(anchor - point_m, f)
     return WorldWrench(force, torque)
 
 

@@ -42,14 +42,12 @@ from teleop.scenario import Range, RecordConfig, Scenario, load_scenario, scenar
 TEST_BAND_GAP = 0.1
 #: Outer edge of a test band, as a share of w: test values lie at most 0.5 w beyond it.
 TEST_BAND_REACH = 0.5
-#: Physical lower bound of each randomized quantity; a test band below it is not used.
+#: Physical lower bound of the quantities the test set draws outside their ranges; a test
+#: band reaching down to it is not used (tissue offset and yaw have none).
 _FLOOR = {
     "youngs_modulus_Pa": 0.0,
     "thickness_m": 0.002,  # TissueConfig.thickness_m must exceed this
     "camera_jitter_m": 0.0,  # a distance
-    "light_scale": 0.0,
-    "depth_scale": 0.0,
-    "speed_scale": 0.0,
 }
 _SPLIT_TAG = {"train": 0, "test": 1}  # mixed into the RNG seed: test draws differ for any seed
 
@@ -86,6 +84,8 @@ def outside_bands(r: Range, floor: float | None = None) -> list[tuple[float, flo
 def draw_out(rng: np.random.Generator, r: Range, floor: float | None = None) -> float:
     """A value outside the training range (see `outside_bands`), each band equally likely."""
     bands = outside_bands(r, floor)
+    if not bands:
+        raise RecordError(f"no test values beyond [{r.lo}, {r.hi}] above the bound {floor}")
     lo, hi = bands[int(rng.integers(len(bands)))] if len(bands) > 1 else bands[0]
     return float(rng.uniform(lo, hi))
 
@@ -197,9 +197,8 @@ def _scaled_task(
         p = dict(prim)
         kind = p["type"]
         nxt = task[i + 1]["type"] if i + 1 < len(task) else ""
-        for key in ("duration_s",):
-            if p.get(key) is not None:
-                p[key] = p[key] / draw.speed_scale
+        if p.get("duration_s") is not None:  # a palpation given in cycles keeps its length
+            p["duration_s"] = p["duration_s"] / draw.speed_scale
         if kind == "approach":
             p["target_m"] = [
                 float(a + b) for a, b in zip(p["target_m"], path_shift_master_m, strict=True)
@@ -338,6 +337,8 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     """
     if req.episodes < 1:
         raise RecordError(f"--episodes must be at least 1, got {req.episodes}")
+    if req.seed < 0:
+        raise RecordError(f"--seed must be >= 0, got {req.seed}")
     if req.workers < 1:
         raise RecordError(f"--workers must be at least 1, got {req.workers}")
     if not req.scenarios:

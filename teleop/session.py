@@ -83,29 +83,41 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
     return client, info
 
 
-def run_scenario(req: RunRequest) -> dict[str, Any]:
-    """Run and write report.json, scenario.toml, plots (and video.mp4); return the report."""
-    scn = resolve(req)
-    # Nothing is written until the scenario, the estimator and the scene have all been
-    # accepted, so a usage error (exit code 2) leaves no partial results behind.
-    link, info = open_link(scn, req.in_process)
+def simulate(
+    scn: Scenario, in_process: bool = False, video: bool = False, progress: bool = False
+) -> tuple[RunLog, dict[str, Any]]:
+    """Start the estimator, run the loop on a resolved scenario; returns the log and the
+    estimator's description. Writes nothing (tests and `run_scenario` build on it)."""
+    link, info = open_link(scn, in_process)
     try:
-        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=req.video, progress=req.progress)
+        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=video, progress=progress)
     except BaseException:
         link.close()
         raise
     try:
-        req.out.mkdir(parents=True, exist_ok=True)
-        (req.out / "scenario.toml").write_text(scn.to_toml())
         log = loop.run()
     finally:
         loop.close()
+    return log, info
+
+
+def run_scenario(req: RunRequest) -> dict[str, Any]:
+    """Run and write report.json, scenario.toml, plots (and video.mp4); return the report.
+
+    Nothing is written before the run has finished, so a usage error (exit code 2) or a crash
+    leaves no partial results behind.
+    """
+    scn = resolve(req)
+    log, info = simulate(scn, req.in_process, video=req.video, progress=req.progress)
+    req.out.mkdir(parents=True, exist_ok=True)
+    (req.out / "scenario.toml").write_text(scn.to_toml())
     return finish(scn, log, info, req.out, video=req.video)
 
 
 def finish(
     scn: Scenario, log: RunLog, info: dict[str, Any], out: Path, video: bool = False
 ) -> dict[str, Any]:
+    """Write report.json, the plots (and video.mp4) of a finished run into `out`."""
     report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     write_report(out, report)
     write_plots(out, log, scn, scn.estimator.name, report["stability"]["epsilon_J"])

@@ -57,8 +57,11 @@ class StudyRequest:
 
 
 def _stat(values: list[Any]) -> dict[str, Any]:
-    nums = [float(v) for v in values if isinstance(v, int | float) and v is not None
-            and math.isfinite(float(v))]
+    nums = [
+        float(v)
+        for v in values
+        if isinstance(v, int | float) and v is not None and math.isfinite(float(v))
+    ]
     if not nums:
         return {"mean": None, "std": None, "n": 0}
     return {"mean": float(np.mean(nums)), "std": float(np.std(nums)), "n": len(nums)}
@@ -79,20 +82,29 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
                 out = req.out / "runs" / name / est / f"seed{seed}"
                 done += 1
                 print(f"[{done}/{n_total}] {name} / {est} / seed {seed}", flush=True)
-                rr = RunRequest(scenario=scenario, out=out, estimator=est,
-                                model=req.models.get(est), seed=seed,
-                                overrides=list(req.overrides), progress=req.progress)
+                rr = RunRequest(
+                    scenario=scenario,
+                    out=out,
+                    estimator=est,
+                    model=req.models.get(est),
+                    seed=seed,
+                    overrides=list(req.overrides),
+                    progress=req.progress,
+                )
                 reports.append(run_scenario(rr))
             cell: dict[str, Any] = {}
             for sec, key, _, _ in COLUMNS:
                 vals = [r[sec][key] for r in reports]
                 if key == "passive":
-                    cell[key] = {"all": all(bool(v) for v in vals),
-                                 "fraction": float(np.mean([bool(v) for v in vals]))}
+                    cell[key] = {
+                        "all": all(bool(v) for v in vals),
+                        "fraction": float(np.mean([bool(v) for v in vals])),
+                    }
                 else:
                     cell[key] = _stat(vals)
-            cell["runs"] = [str(req.out / "runs" / name / est / f"seed{s}") for s in
-                            range(req.seeds)]
+            cell["runs"] = [
+                str(req.out / "runs" / name / est / f"seed{s}") for s in range(req.seeds)
+            ]
             results[name][est] = cell
     study = {
         "scenarios": [Path(s).stem for s in req.scenarios],
@@ -133,9 +145,11 @@ def study_markdown(study: dict[str, Any]) -> str:
     ]
     if study["overrides"]:
         lines += [f"Overrides: `{' '.join(study['overrides'])}`", ""]
-    head = ("| scenario | estimator | force NRMSE | force PCC | lag [ms] | position RMSE [mm] | "
-            "passive | min E [mJ] | oscillation | PC active | latency p50 [ms] | "
-            "peak F_e [N] |")
+    head = (
+        "| scenario | estimator | force NRMSE | force PCC | lag [ms] | position RMSE [mm] | "
+        "passive | min E [mJ] | oscillation | PC active | latency p50 [ms] | "
+        "peak F_e [N] |"
+    )
     lines += [head, "|" + "---|" * 12]
     for scen, by_est in study["results"].items():
         for est, cell in by_est.items():
@@ -146,7 +160,8 @@ def study_markdown(study: dict[str, Any]) -> str:
                 f"{_fmt(cell, 'min_energy_J', 1e3, 2)} | {_fmt(cell, 'oscillation_index')} | "
                 f"{_fmt(cell, 'pc_active_fraction', 100.0, 1)} % | "
                 f"{_fmt(cell, 'estimate_latency_p50_ms', digits=2)} | "
-                f"{_fmt(cell, 'peak_force_N', digits=2)} |")
+                f"{_fmt(cell, 'peak_force_N', digits=2)} |"
+            )
     lines += ["", f"Wall time of the study: {study['wall_s']:.0f} s.", ""]
     return "\n".join(lines)
 
@@ -155,10 +170,10 @@ def plot_study(study: dict[str, Any], out: Path) -> None:
     """Bar charts of force NRMSE and minimum energy per scenario and estimator."""
     scen = list(study["results"])
     ests = study["estimators"]
-    for key, label, scale, fname in (("force_nrmse", "force NRMSE (zero feedback = 1)", 1.0,
-                                      "study_nrmse.png"),
-                                     ("min_energy_J", "minimum energy E(n) [mJ]", 1e3,
-                                      "study_energy.png")):
+    for key, label, scale, fname in (
+        ("force_nrmse", "force NRMSE (zero feedback = 1)", 1.0, "study_nrmse.png"),
+        ("min_energy_J", "minimum energy E(n) [mJ]", 1e3, "study_energy.png"),
+    ):
         fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(scen) * max(1, len(ests)) / 3), 4))
         w = 0.8 / max(1, len(ests))
         x = np.arange(len(scen))

@@ -26,6 +26,7 @@ _CASES = ("I", "II", "III", "armax")
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
+    from estimator.models.recurrent import CELLS
     from estimator.training.presets import LOSSES, PRESETS
 
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="episode directory")
@@ -66,6 +67,17 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help="CNN start: torchvision vgg16 .pth (ImageNet) or a model checkpoint",
     )
+    p.add_argument(
+        "--reuse-cnn",
+        type=Path,
+        metavar="MODEL",
+        help="skip stage 1: take the trained CNN of a case II/III model or a run's cnn checkpoint",
+    )
+    p.add_argument(
+        "--cell",
+        choices=sorted(CELLS),
+        help="recurrent cell instead of the paper's LSTM-CIFG (cifg)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -90,6 +102,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--test-episodes",
         metavar="ID,ID,...",
         help="hold out exactly these episodes (ids or file names)",
+    )
+    p.add_argument("--max-train-episodes", type=int, metavar="N", help="use at most N of them")
+    p.add_argument(
+        "--max-heldout-episodes", type=int, metavar="N", help="score at most N held-out episodes"
     )
     p.add_argument(
         "--cache",
@@ -139,6 +155,10 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed,
             camera=args.camera,
             init_weights=args.init_weights,
+            reuse_cnn=args.reuse_cnn,
+            cell=args.cell,
+            max_train_episodes=args.max_train_episodes,
+            max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,
             overwrite=args.overwrite,
             test_fraction=args.test_fraction,

@@ -38,6 +38,8 @@ PAPER_LSTM_ITERATIONS_K: dict[str, float] = {
 }  # fmt: skip
 #: Table 2: VGG16 fine-tuning iterations.
 PAPER_CNN_ITERATIONS = 100_000
+#: Readable names of the recurrent cells (`models.recurrent.CELLS`).
+CELL_NAMES: dict[str, str] = {"cifg": "LSTM-CIFG", "lstm": "vanilla LSTM", "gru": "GRU"}
 
 
 @dataclass(frozen=True)
@@ -146,9 +148,11 @@ class TrainingPlan:
         """One line saying what was trained and how it differs from the paper."""
         m, c, lstm = self.model, self.cnn, self.lstm
         run = f"case {self.case}-{self.loss}, preset {self.preset}"
+        if m.cell != "cifg":
+            run += f", {CELL_NAMES[m.cell]} cell instead of the paper's LSTM-CIFG"
         budget = "" if lstm.iterations is None else f", LSTM {lstm.iterations} it"
         if c is None:
-            return f"LSTM-CIFG on tool data ({run}{budget})"
+            return f"{CELL_NAMES[m.cell]} on tool data ({run}{budget})"
         cnn_budget = (
             f"{c.iterations} x {c.batch_frames} frames"
             if c.iterations is not None
@@ -182,6 +186,20 @@ class TrainingPlan:
         if lstm_epochs is not None or lstm_iterations is not None:
             lstm = dataclasses.replace(lstm, epochs=lstm_epochs, iterations=lstm_iterations)
         return dataclasses.replace(self, cnn=cnn, lstm=lstm)
+
+    def with_cell(self, cell: str) -> TrainingPlan:
+        """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`)."""
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, cell=cell))
+
+    def with_episode_limits(
+        self, max_train: int | None = None, max_heldout: int | None = None
+    ) -> TrainingPlan:
+        """This plan using at most these many training / held-out episodes, where given."""
+        return dataclasses.replace(
+            self,
+            max_train_episodes=self.max_train_episodes if max_train is None else max_train,
+            max_heldout_episodes=self.max_heldout_episodes if max_heldout is None else max_heldout,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict (stored with the run and the model), with the label."""

@@ -57,7 +57,8 @@ def _arrays(e: FeatureEpisode) -> dict[str, npt.NDArray[Any]]:
 def _phi(arrays: dict[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
     """[phi_video, phi_tool] along the last axis, in `RCNN.encode`'s order."""
     parts = [np.asarray(arrays[k], np.float32) for k in ("video", "tool") if k in arrays]
-    return np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+    # A copy either way: a single part may be a read-only memory map of the feature cache.
+    return np.concatenate(parts, axis=-1) if len(parts) > 1 else np.array(parts[0])
 
 
 class LSTMStage:

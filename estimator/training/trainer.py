@@ -74,6 +74,7 @@ from estimator.models.vgg16 import VGG16Regressor, load_torchvision_weights
 from estimator.normalization import Normalizer
 from estimator.preprocessing import PAPER_K, PreprocessConfig
 from estimator.signal_metrics import summary
+from estimator.training.cnn_reuse import CNNSource, check_reusable, read_cnn_source
 from estimator.training.features import MODES, Mode, cached_features, cached_frames, state_digest
 from estimator.training.presets import (
     CNNStageConfig,
@@ -487,6 +488,11 @@ class TrainOptions:
         camera: Camera index the video cases use.
         init_weights: CNN initialization: torchvision VGG16 ``.pth`` (ImageNet) or a model
             checkpoint holding the same backbone.
+        reuse_cnn: Skip stage 1 and take the trained CNN of this model (case II/III) or of a
+            run's finished ``cnn`` checkpoint (`cnn_reuse`); its plan's stage 1 is recorded.
+        cell: Recurrent cell instead of the preset's LSTM-CIFG ("lstm", "gru").
+        max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
+            of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
         overwrite: Discard the checkpoints of an earlier run in ``<out>.run/`` (keeps caches).
         test_fraction: Share of episodes held out (per task).
@@ -512,6 +518,10 @@ class TrainOptions:
     seed: int = 0
     camera: int = 0
     init_weights: Path | None = None
+    reuse_cnn: Path | None = None
+    cell: str | None = None
+    max_train_episodes: int | None = None
+    max_heldout_episodes: int | None = None
     resume: bool = False
     overwrite: bool = False
     test_fraction: float = 0.25
@@ -595,6 +605,16 @@ def _init_backbone(backbone: nn.Module, path: Path) -> str:
     except RuntimeError as exc:
         raise ModelFileError(f"{path}: CNN weights do not fit ({exc})") from exc
     return f"checkpoint {path}"
+
+
+def _cnn_source(opts: TrainOptions, plan: TrainingPlan) -> CNNSource | None:
+    if opts.reuse_cnn is None:
+        return None
+    if plan.cnn is None:
+        raise ValueError(f"reuse_cnn: case {plan.case} has no CNN")
+    if opts.init_weights is not None:
+        raise ValueError("give init_weights or reuse_cnn, not both")
+    return read_cnn_source(opts.reuse_cnn)
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -728,10 +748,19 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     plan = resolve_plan(opts.preset, opts.case, opts.loss, opts.backbone).with_budget(
         opts.cnn_epochs, opts.cnn_iterations, opts.lstm_epochs, opts.lstm_iterations
     )
+    if opts.cell is not None:
+        plan = plan.with_cell(opts.cell)
+    plan = plan.with_episode_limits(opts.max_train_episodes, opts.max_heldout_episodes)
+    source = _cnn_source(opts, plan)
+    if source is not None and source.plan.get("cnn"):
+        # The plan records how the CNN this model carries was trained.
+        plan = dataclasses.replace(plan, cnn=CNNStageConfig(**source.plan["cnn"]))
     prep = prepare_data(opts, plan.max_train_episodes, plan.max_heldout_episodes)
     train_paths, held_paths, episodes = prep.train, prep.heldout, prep.episodes
     normalizer, scaling = prep.normalizer, prep.scaling
     preprocess = PreprocessConfig(k=_space_time_k(prep.fps), out_size=plan.model.input_size_px)
+    if source is not None:
+        check_reusable(source, plan.model, preprocess, opts.preprocessing, prep.describe(opts))
 
     out_files = checkpoint_files(opts.out)
     run_dir = run_dir_of(opts.out)
@@ -747,6 +776,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         "init_weights": str(opts.init_weights) if opts.init_weights else None,
         "world_size": ctx.world_size,
     }
+    if source is not None:  # absent otherwise, so runs from before the option still resume
+        record["reuse_cnn"] = str(source.path)
     if ctx.is_main:
         _prepare_run_dir(run_dir, record, opts)
     ctx.barrier()
@@ -763,22 +794,27 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             assert rcnn.backbone is not None
             if opts.init_weights is not None:
                 init_note = _init_backbone(rcnn.backbone, Path(opts.init_weights))
+            if source is not None:
+                init_note = f"stage 1 reused from {_init_backbone(rcnn.backbone, source.path)}"
 
             def frames(p: Path) -> npt.NDArray[Any]:
                 return cached_frames(cache_dir, p, preprocess, opts.camera, opts.preprocessing)
 
             _each_rank(ctx, list(episodes), frames, "space-time frames", opts.progress)
-            stage1 = CNNStage(
-                [FrameEpisode(frames(p), wrench[p]) for p in train_paths],
-                [FrameEpisode(frames(p), wrench[p]) for p in held_paths],
-                plan.cnn,
-                ctx.device,
-            )
-            files = StageFiles.in_dir(run_dir, "cnn")
-            result = run_stage(
-                stage1, rcnn.backbone, plan.cnn, files, ctx, opts.seed, budget, opts.progress
-            )
-            history["cnn"] = result.history
+            if source is None:
+                stage1 = CNNStage(
+                    [FrameEpisode(frames(p), wrench[p]) for p in train_paths],
+                    [FrameEpisode(frames(p), wrench[p]) for p in held_paths],
+                    plan.cnn,
+                    ctx.device,
+                )
+                files = StageFiles.in_dir(run_dir, "cnn")
+                result = run_stage(
+                    stage1, rcnn.backbone, plan.cnn, files, ctx, opts.seed, budget, opts.progress
+                )
+                history["cnn"] = result.history
+            else:
+                history["cnn"] = source.history
             weights = state_digest(rcnn.backbone)
 
             def features(p: Path) -> npt.NDArray[Any]:
@@ -820,8 +856,9 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     except TrainingInterrupted:
         return TrainResult(out_files, run_dir, plan, history, completed=False)
 
-    final = RCNN(dataclasses.replace(plan.model, normalization=scaling.to_mapping()))
-    final.load_state_dict(rcnn.cpu().state_dict())
+    # The trained net with the signal scales in its config (no second build: VGG16 is 134 M).
+    final = rcnn.cpu()
+    final.config = dataclasses.replace(plan.model, normalization=scaling.to_mapping())
     meta = {
         "estimator": CASE_ESTIMATORS[plan.case],
         "preprocessing": preprocess.to_dict(),
@@ -837,6 +874,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             "seed": opts.seed,
             "world_size": ctx.world_size,
             "init_weights": init_note if plan.cnn is not None else None,
+            "cnn_reused_from": str(source.path) if source is not None else None,
             "preprocessing": opts.preprocessing if plan.cnn else None,
             "plan": plan.to_dict(),
             "history": history,
@@ -858,7 +896,7 @@ def _write_rank_file(
     Parameters only: batch-norm running statistics are each replica's own after the last
     forward pass (DDP broadcasts rank 0's before every pass; the saved model has rank 0's).
     """
-    total = sum(float(t.detach().double().sum()) for t in model.parameters())
+    total = sum(float(t.detach().sum(dtype=torch.float64)) for t in model.parameters())
     steps = {k: (v[-1]["iteration"] if v else 0) for k, v in history.items()}
     path = run_dir / "ranks" / f"rank{ctx.rank}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

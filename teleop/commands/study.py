@@ -11,16 +11,34 @@ from teleop.study import DEFAULT_MODEL_FILES, StudyRequest, run_study
 
 def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenarios", nargs="+", help="scenario TOML files")
-    p.add_argument("--estimators", default="oracle,zero,momentum",
-                   help="comma-separated estimator names (default: oracle,zero,momentum)")
+    p.add_argument(
+        "--estimators",
+        default="oracle,zero,momentum",
+        help="comma-separated estimator names (default: oracle,zero,momentum)",
+    )
     p.add_argument("--seeds", type=int, default=1, help="seeds per cell (default 1)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--models-dir", default="models", metavar="DIR",
-                   help="where learned estimators' models are looked up (default: models/)")
-    p.add_argument("--model-for", action="append", default=[], metavar="NAME=PATH",
-                   help="model file of one estimator, e.g. --model-for rcnn=models/x.json")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="scenario override applied to every run (repeatable)")
+    p.add_argument(
+        "--models-dir",
+        default="models",
+        metavar="DIR",
+        help="where learned estimators' models are looked up (default: models/)",
+    )
+    p.add_argument(
+        "--model-for",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="model file of one estimator, e.g. --model-for rcnn=models/x.json",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario override applied to every run (repeatable)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -42,19 +60,33 @@ def _run(args: argparse.Namespace) -> int:
         models[name.strip()] = path.strip()
     for name in estimators:
         if name in DEFAULT_MODEL_FILES and name not in models:
-            raise UsageError(f"estimator {name!r} needs a model: put "
-                             f"{DEFAULT_MODEL_FILES[name]} in {args.models_dir} or pass "
-                             f"--model-for {name}=PATH")
+            raise UsageError(
+                f"estimator {name!r} needs a model: put "
+                f"{DEFAULT_MODEL_FILES[name]} in {args.models_dir} or pass "
+                f"--model-for {name}=PATH"
+            )
     for s in args.scenarios:
         if not Path(s).is_file():
             raise UsageError(f"scenario file not found: {s}")
-    study = run_study(StudyRequest(scenarios=list(args.scenarios), estimators=estimators,
-                                   seeds=args.seeds, out=Path(args.out), models=models,
-                                   overrides=list(args.overrides), progress=not args.quiet))
+    study = run_study(
+        StudyRequest(
+            scenarios=list(args.scenarios),
+            estimators=estimators,
+            seeds=args.seeds,
+            out=Path(args.out),
+            models=models,
+            overrides=list(args.overrides),
+            progress=not args.quiet,
+        )
+    )
     print((Path(args.out) / "study.md").read_text())
     print(f"wrote {Path(args.out) / 'study.json'} in {study['wall_s']:.0f} s")
     return 0
 
 
-register_command("study", _add_args, _run,
-                 "run every estimator on every scenario over seeds (study.json, study.md)")
+register_command(
+    "study",
+    _add_args,
+    _run,
+    "run every estimator on every scenario over seeds (study.json, study.md)",
+)

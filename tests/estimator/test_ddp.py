@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 from estimator.estimators.rcnn import load_rcnn
+from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.training.trainer import run_dir_of
-from tests.estimator.test_training import write_synthetic_episodes
 
 
 def test_two_processes_train_one_model(tmp_path: Path) -> None:

@@ -12,14 +12,12 @@ from estimator.dataset import read_episode
 from estimator.estimators.rcnn import RCNNEstimator, load_rcnn
 from estimator.evaluation import observations, predict_streaming
 from estimator.exceptions import ModelFileError
+from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.observation import Observation
 from estimator.preprocessing import RealtimePreprocessor
 from estimator.registry import create
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import (  # one_torch_thread: an autouse fixture
-    one_torch_thread,  # noqa: F401
-    write_synthetic_episodes,
-)
+from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
 
 #: Streaming and batch forward agree to this, on the normalized (+/-5) scale.
 STREAM_TOLERANCE = 1e-4

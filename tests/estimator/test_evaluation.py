@@ -12,12 +12,10 @@ import pytest
 from estimator.cli import main
 from estimator.estimators.rcnn import load_rcnn
 from estimator.evaluation import describe_model, select_episodes
+from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import (  # one_torch_thread: an autouse fixture
-    one_torch_thread,  # noqa: F401
-    write_synthetic_episodes,
-)
+from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
 
 # ------------------------------------------------------------------------------ metrics
 

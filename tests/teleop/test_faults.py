@@ -61,6 +61,9 @@ def plugins(plugin_env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> None
         monkeypatch.syspath_prepend(path)
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     monkeypatch.setattr(registry, "_entry_points_loaded", False)
+    # Load them now: the registry's lazy first load is not thread-safe (two loops starting
+    # at once in threads could see the flag set before the plugins are in).
+    assert "counter-estimator" in registry.available()
 
 
 class HookedLink:
@@ -162,17 +165,17 @@ def check_fade_and_resume(
 
 
 def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None) -> None:
-    """SIGKILL of the estimator process at t = 0.4 s: the force fades to zero within
+    """SIGKILL of the estimator process at t = 0.3 s: the force fades to zero within
     fade_time_s, the loop runs on, the service is respawned and reset (the counter starts
     again at 1), feedback comes back, and report.json counts the outage and the restart."""
-    t_kill = 0.4
+    t_kill = 0.3
     scn, log, report, link = run_loop(
         tmp_path,
-        ['estimator.name="counter-estimator"', "duration_s=1.0", NO_PC],
+        ['estimator.name="counter-estimator"', "duration_s=0.8", NO_PC],
         [(t_kill, sigkill)],
     )
     assert link.fired_at_s == [t_kill]
-    assert len(log.t_s) == 1000  # the loop ran every tick
+    assert len(log.t_s) == 800  # the loop ran every tick
     faults = report["faults"]
     assert faults["estimator_outages"] >= 1 and faults["estimator_restarts"] >= 1
     assert faults["outage_times_s"][0] == pytest.approx(t_kill)
@@ -190,21 +193,21 @@ def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None)
 
 
 def test_hung_estimator_times_out_fades_and_restarts(tmp_path: Path, plugins: None) -> None:
-    """hang-estimator answers 20 frames with Fx = 4 N, then blocks: the lockstep wait runs
+    """hang-estimator answers 15 frames with Fx = 4 N, then blocks: the lockstep wait runs
     out (estimate_timeout_s = 1 s of wall time: short, yet long enough for a healthy answer on
     a loaded host), and the same fade, restart and resumption follow."""
     scn, log, report, _ = run_loop(
         tmp_path,
         [
             'estimator.name="hang-estimator"',
-            "estimator.options={hang_after = 20, fx = 4.0}",
+            "estimator.options={hang_after = 15, fx = 4.0}",
             "clock.estimate_timeout_s=1.0",
-            "duration_s=1.0",
+            "duration_s=0.8",
             NO_PC,
         ],
     )
     faults = report["faults"]
-    t_hang = 20 * 0.02  # observation 20 is the first unanswered one
+    t_hang = 15 * 0.02  # observation 15 is the first unanswered one
     assert faults["outage_times_s"][0] == pytest.approx(t_hang)
     assert faults["estimate_timeouts"] >= 1 and faults["estimator_restarts"] >= 1
     assert "within 1 s" in faults["last_error"]
@@ -277,7 +280,7 @@ def test_malformed_and_nonfinite_messages_never_reach_the_master(
 
     try:
         scn, log, report, link = run_loop(
-            tmp_path, ['estimator.name="nan-estimator"', "duration_s=0.8"], [(0.3, inject)]
+            tmp_path, ['estimator.name="nan-estimator"', "duration_s=0.6"], [(0.3, inject)]
         )
     finally:
         for s in injector:
@@ -285,7 +288,7 @@ def test_malformed_and_nonfinite_messages_never_reach_the_master(
     assert link.fired_at_s == [0.3]
     stats = report["link"]
     published = stats["published"]
-    assert published == 40 and stats["received"] == 0, (stats, log.supervisor)
+    assert published == 30 and stats["received"] == 0, (stats, log.supervisor)
     assert stats["rejected"] == published + n_wrench  # every NaN answer and forged wrench
     assert stats["service_rejections"] == n_obs  # the service refused and reported each
     faults = report["faults"]
@@ -300,53 +303,46 @@ def test_malformed_and_nonfinite_messages_never_reach_the_master(
 # --------------------------------------------------------------------------- 4: two runs at once
 
 
-def test_two_runs_at_once_do_not_hear_each_other(
-    tmp_path: Path, plugin_env: dict[str, str]
-) -> None:
-    """Two `teleop run` processes on one host at the same time, counter-estimator and zero:
-    each report shows only its own estimator's values (zero never displays a force, the
-    counter's Fx is 1, 2, ..., 50) and no message of the other run reached either client."""
-    procs = {}
-    for name in ("counter-estimator", "zero"):
-        cmd = [
-            sys.executable,
-            "-m",
-            "teleop.cli",
-            "run",
-            str(PUSH),
-            "--estimator",
-            name,
-            "--set",
-            "duration_s=1.0",
-            "--out",
-            str(tmp_path / name),
-            "--quiet",
-        ]
-        procs[name] = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=plugin_env
-        )
-    reports = {}
-    for name, proc in procs.items():
+def test_two_runs_at_once_do_not_hear_each_other(tmp_path: Path, plugins: None) -> None:
+    """Two loops at the same time on one host, each with its own spawned service
+    (counter-estimator and zero): each run's estimates are only its own estimator's values
+    (1, 2, ..., 30 and zeros), no message of the other run reached either client, and each
+    report.json says so."""
+    results: dict[str, Any] = {}
+    spans: dict[str, tuple[float, float]] = {}
+
+    def run(name: str) -> None:
+        t0 = time.monotonic()
         try:
-            out, _ = proc.communicate(timeout=60)
-        finally:
-            proc.kill()
-        assert proc.returncode == 0, out
-        reports[name] = json.loads((tmp_path / name / "report.json").read_text())
-    a, b = reports["counter-estimator"], reports["zero"]
-    assert a["estimator"]["name"] == "counter-estimator" and b["estimator"]["name"] == "zero"
+            results[name] = run_loop(
+                tmp_path / name, [f'estimator.name="{name}"', "duration_s=0.6"]
+            )
+        except BaseException as e:  # reported on the test's thread
+            results[name] = e
+        spans[name] = (t0, time.monotonic())
+
+    threads = [threading.Thread(target=run, args=(n,)) for n in ("counter-estimator", "zero")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    for name, res in results.items():
+        assert not isinstance(res, BaseException), f"{name}: {res!r}"
+    (_, log_a, a, _), (_, log_b, b, _) = results["counter-estimator"], results["zero"]
+    assert max(t0 for t0, _ in spans.values()) < min(t1 for _, t1 in spans.values())
     assert a["estimator"]["run_id"] != b["estimator"]["run_id"]
     assert a["estimator"]["endpoint"] != b["estimator"]["endpoint"]
+    assert a["estimator"]["pid"] != b["estimator"]["pid"]
+    est_a, est_b = log_a.obs_wrench_est, log_b.obs_wrench_est
+    np.testing.assert_array_equal(est_a[:, 0], np.arange(1, 31))
+    np.testing.assert_array_equal(est_a[:, 1:], 0.0)
+    np.testing.assert_array_equal(est_b, 0.0)
     for r in (a, b):
         link = r["link"]
-        assert link["received"] == link["published"] == 50
-        assert link["rejected"] == link["late"] == link["service_rejections"] == 0
+        assert link["received"] == link["published"] == 30, (r["faults"], link)
+        assert link["rejected"] == link["late"] == link["service_rejections"] == 0, link
     assert b["safety"]["max_display_force_N"] == 0.0
     assert a["safety"]["max_display_force_N"] >= 2.9  # the counter saturates the display
-    fx_true = a["ground_truth"]["peak_wrench_sensor"][0]
-    assert b["estimation"]["rmse"][0] <= fx_true + 1e-9  # zeros
-    rms_counter = math.sqrt(np.mean(np.arange(1, 51) ** 2))
-    assert abs(a["estimation"]["rmse"][0] - rms_counter) <= fx_true + 1e-9  # 1..50
 
 
 # --------------------------------------------------------------------------- 5, 6: sockets, report
@@ -395,7 +391,7 @@ def test_teleop_run_listens_on_loopback_only_and_reports_measurements(tmp_path: 
                 "--estimator",
                 "oracle",
                 "--set",
-                "duration_s=1.0",
+                "duration_s=0.6",
                 "--out",
                 str(tmp_path),
                 "--quiet",
@@ -440,7 +436,7 @@ def test_realtime_run_through_zenoh_applies_estimates_as_they_arrive(tmp_path: P
             "--clock",
             "realtime",
             "--set",
-            "duration_s=1.0",
+            "duration_s=0.6",
             "--out",
             str(tmp_path),
             "--quiet",

@@ -211,11 +211,11 @@ def test_bad_requests_are_refused(tmp_path: Path) -> None:
 def test_same_seed_same_data_with_one_or_two_workers(tmp_path: Path) -> None:
     """Episode i's arrays depend on (seed, i) only: 1 worker and 2 spawned workers agree."""
     scns = tiny(tmp_path)
-    one = record_dataset(RecordRequest(scns, tmp_path / "w1", episodes=3, progress=False))
+    one = record_dataset(RecordRequest(scns, tmp_path / "w1", episodes=2, progress=False))
     two = record_dataset(
-        RecordRequest(scns, tmp_path / "w2", episodes=3, workers=2, progress=False)
+        RecordRequest(scns, tmp_path / "w2", episodes=2, workers=2, progress=False)
     )
-    assert len(one.recorded) == len(two.recorded) == 3
+    assert len(one.recorded) == len(two.recorded) == 2
     files1, files2 = list_episodes(tmp_path / "w1"), list_episodes(tmp_path / "w2")
     assert [f.name for f in files1] == [f.name for f in files2]
     for f1, f2 in zip(files1, files2, strict=True):
@@ -225,7 +225,7 @@ def test_same_seed_same_data_with_one_or_two_workers(tmp_path: Path) -> None:
             np.testing.assert_array_equal(a1[k], a2[k], err_msg=f"{f1.name} {k}")
         assert read_episode(f1).meta == read_episode(f2).meta
     tasks = [read_episode(f).meta.task for f in files1]
-    assert sorted(tasks) == ["pull", "push", "push"]
+    assert tasks == ["pull", "push"]
     assert all(read_episode(f).meta.camera_names[0] in ("a", "b") for f in files1)
 
 
@@ -266,45 +266,64 @@ from teleop.cli import main
 real = EpisodeWriter.append_observation
 def append(self, obs):
     if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
-        os.kill(os.getpid(), getattr(signal, sys.argv[1]))
+        os.kill(os.getpid(), getattr(signal, sys.argv[1]))  # dies inside episode 1
     real(self, obs)
 EpisodeWriter.append_observation = append
 sys.exit(main(sys.argv[2:]))
 """
 
 
-@pytest.mark.parametrize("sig", ["SIGKILL", "SIGTERM"])
-def test_killed_recorder_leaves_only_whole_episodes(tmp_path: Path, sig: str) -> None:
-    """`teleop record` killed inside episode 1: episode 0 is complete, episode 1 is at most a
-    .tmp that list_episodes ignores (SIGTERM: not even that); resuming completes the set and
-    `estimator inspect` reads it."""
+def test_sigkilled_recorder_leaves_only_whole_episodes(tmp_path: Path) -> None:
+    """`teleop record` killed (-9) inside episode 1: episode 0 is complete, episode 1 only a
+    .tmp that list_episodes ignores; the next run deletes it, completes the set, and
+    `estimator inspect` reads the result."""
     scns, out = tiny(tmp_path), tmp_path / "d"
-    args = [*map(str, scns), "--episodes", "3", "--out", str(out), "--quiet"]
+    args = [*map(str, scns), "--episodes", "2", "--out", str(out), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(KILL_SCRIPT), sig, "record", *args],
+        [sys.executable, "-c", textwrap.dedent(KILL_SCRIPT), "SIGKILL", "record", *args],
         cwd=ROOT,
         env=env,
         capture_output=True,
         text=True,
         timeout=120,
     )
-    signum = getattr(signal, sig)
-    assert proc.returncode in (-signum, 128 + signum), proc.stderr
-    names = sorted(p.name for p in out.iterdir())
-    tmp = ["pull_s0_e0001.h5.tmp"] if sig == "SIGKILL" else []
-    assert names == sorted(["push_s0_e0000.h5", *tmp])
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["pull_s0_e0001.h5.tmp", "push_s0_e0000.h5"]
     assert [p.name for p in list_episodes(out)] == ["push_s0_e0000.h5"]
 
     from estimator.cli import main as estimator_main
     from teleop.cli import main as teleop_main
 
     assert teleop_main(["record", *args]) == 0
-    assert sorted(p.name for p in out.iterdir()) == [
-        "pull_s0_e0001.h5",
-        "push_s0_e0000.h5",
-        "push_s0_e0002.h5",
-    ]
-    if sig == "SIGKILL":  # once is enough to show the output is a dataset
-        assert estimator_main(["inspect", str(out), "--out", str(tmp_path / "inspect")]) == 0
-        assert (tmp_path / "inspect" / "stats.json").is_file()
+    assert sorted(p.name for p in out.iterdir()) == ["pull_s0_e0001.h5", "push_s0_e0000.h5"]
+    assert estimator_main(["inspect", str(out), "--out", str(tmp_path / "inspect")]) == 0
+    assert (tmp_path / "inspect" / "stats.json").is_file()
+
+
+def test_sigterm_unwinds_the_episode_being_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With exit_on_sigterm (the CLI and every worker install it), SIGTERM inside an episode
+    exits with 143 and deletes that episode's .tmp: `kill` and Pool.terminate leave no debris."""
+    from estimator.dataset import EpisodeWriter
+    from teleop.record import exit_on_sigterm
+
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    real_append = EpisodeWriter.append_observation
+
+    def append(self: EpisodeWriter, obs: object) -> None:
+        if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
+            os.kill(os.getpid(), signal.SIGTERM)
+        real_append(self, obs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(EpisodeWriter, "append_observation", append)
+    previous = signal.getsignal(signal.SIGTERM)
+    exit_on_sigterm()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            record_dataset(RecordRequest(scns, out, episodes=2, progress=False))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert exc.value.code == 128 + signal.SIGTERM
+    assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]

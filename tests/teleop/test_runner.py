@@ -1,7 +1,6 @@
 """`teleop run` end to end: the real command for a fraction of the push scenario into tmp_path."""
 
 import json
-import math
 import os
 import re
 from pathlib import Path
@@ -11,13 +10,16 @@ import numpy as np
 import pytest
 
 from teleop.cli import main
+from teleop.report import build_report
 from teleop.scenario import load_scenario
+from teleop.session import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 PUSH = ROOT / "scenarios" / "push.toml"
 METRICS_DOC = ROOT / "docs" / "metrics.md"
-# 2.5 s of push: grasp, approach and most of the first press (contact from about 1.75 s)
-SHORT = ["--set", "duration_s=2.5"]
+# 2.2 s of push: grasp, approach and the start of the first press (contact from about 1.75 s)
+SECONDS = 2.2
+SHORT = ["--set", f"duration_s={SECONDS}"]
 FPS = 50
 
 
@@ -97,7 +99,7 @@ def test_report_has_every_documented_key(report):
         get(report, k)
     assert report["scenario"] == "push" and report["clock"] == "lockstep"
     assert report["seed"] == 3 and report["estimator"]["name"] == "oracle"
-    assert report["duration_s"] == pytest.approx(2.5)
+    assert report["duration_s"] == pytest.approx(SECONDS)
     for k in ("estimation.rmse", "estimation.pcc"):
         values = get(report, k)
         assert len(values) == 6 and all(isinstance(v, float) for v in values)
@@ -135,11 +137,11 @@ def test_outputs_exist_and_decode(run_dir):
 def test_resolved_scenario_round_trips(run_dir):
     """The written scenario.toml carries the command line and reloads to the same scenario."""
     written = load_scenario(run_dir / "scenario.toml")
-    assert written.duration_s == 2.5 and written.seed == 3
+    assert written.duration_s == SECONDS and written.seed == 3
     assert written.estimator.name == "oracle"
     again_text = written.to_toml()
     assert again_text == (run_dir / "scenario.toml").read_text()
-    expected = load_scenario(PUSH, ["duration_s=2.5", "seed=3"])
+    expected = load_scenario(PUSH, [f"duration_s={SECONDS}", "seed=3"])
     assert written.to_toml() == expected.to_toml()
 
 
@@ -152,15 +154,17 @@ def test_video_is_decodable_with_one_frame_per_observation(run_dir, report):
         meta = reader.get_meta_data()
     finally:
         reader.close()
-    assert len(frames) == math.ceil(report["duration_s"] * FPS) == 125
+    assert len(frames) == round(SECONDS * FPS)
     assert meta["fps"] == pytest.approx(FPS)
     assert frames[0].ndim == 3 and frames[0].shape[2] == 3
     assert frames[-1].std() > 5  # the scene, not a black frame
 
 
-def test_lockstep_same_seed_gives_identical_numbers(tmp_path, report):
+def test_lockstep_same_seed_gives_identical_numbers(report):
     """Lockstep is deterministic: the same seed reproduces every number but the timings."""
-    again = teleop_run(tmp_path / "again", "--in-process", "--seed", "3")
+    scn = load_scenario(PUSH, [f"duration_s={SECONDS}", "seed=3"])
+    log, info = simulate(scn, in_process=True)  # the same run again, without writing files
+    again = build_report(scn, log, estimator_info=info, clock="lockstep", seed=3)
     assert numbers_except_timing(again) == numbers_except_timing(report)
 
 

@@ -1,0 +1,145 @@
+"""Whole-episode predictions of trained models, batch-wise from the training caches.
+
+`ModelRunner.predict` runs a model over one episode the way the streaming estimator does
+(causal realtime frames, recurrent state carried from the first step to the last) but in one
+batch: the space-time frames and CNN features come from the same per-episode caches training
+used (`training.cached_features`), so every CNN sees each episode once however many LSTMs
+read its features. The frame cache is float16, so the result differs from streaming
+`estimator.update` by float16 rounding (`streaming_difference` measures it).
+
+``mode="offline"`` gives the paper's offline preprocessing instead (whole-sequence mean,
+frames t - k, t, t + k). Tool noise, for the robustness experiment, is added to the
+normalized tool vector the LSTM (or ARMAX) reads.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from estimator.dataset import Episode
+from estimator.estimators.armax import ArmaxModel
+from estimator.estimators.rcnn import LoadedRCNN, SignalScaling, load_rcnn
+from estimator.evaluation import EpisodePrediction, describe_model, predict_streaming
+from estimator.observation import FloatArray
+from estimator.registry import create
+from estimator.training.features import Mode, cached_features, state_digest
+
+
+class ModelRunner:
+    """One trained model (an `estimator train` RCNN or ARMAX file) run over whole episodes.
+
+    Args:
+        path: The model (either file or their stem).
+        cache_dir: Frame and feature cache (the one it was trained with, to reuse features).
+        device: Torch device.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], cache_dir: str | os.PathLike[str], device: str = "cpu"
+    ) -> None:
+        self.path = Path(path)
+        self.cache_dir = Path(cache_dir)
+        self.device = device
+        self.info = describe_model(path)
+        self.rcnn: LoadedRCNN | None = None
+        self.armax: ArmaxModel | None = None
+        self._digest = ""
+        if self.info.kind == "armax":
+            self.armax = ArmaxModel.load(path)
+            self.scaling: SignalScaling = self.armax.scaling
+        else:
+            self.rcnn = load_rcnn(path)
+            self.scaling = self.rcnn.scaling
+            if self.rcnn.model.backbone is not None:
+                self._digest = state_digest(self.rcnn.model.backbone)
+
+    @property
+    def uses_video(self) -> bool:
+        """Whether the model reads camera frames."""
+        return self.info.uses_video
+
+    def features(self, episode: Episode, mode: Mode = "realtime") -> npt.NDArray[Any]:
+        """phi_video of every frame of `episode`, (N, D), cached."""
+        assert self.rcnn is not None and self.rcnn.model.backbone is not None
+        return cached_features(
+            self.cache_dir,
+            episode.path,
+            self.rcnn.model.backbone,
+            self.rcnn.preprocess,
+            self.rcnn.camera,
+            mode,
+            self.device,
+            self._digest,
+        )
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        episode: Episode,
+        mode: Mode = "realtime",
+        tool_noise: npt.NDArray[np.float64] | None = None,
+    ) -> FloatArray:
+        """Estimated wrench [N, N m], (N, 6), over the whole episode from a zero state.
+
+        Args:
+            episode: The episode.
+            mode: Frame preprocessing ("realtime": causal; "offline": the paper's).
+            tool_noise: Added to the normalized tool vector, (N, 8); None: none.
+        """
+        tool = self.scaling.normalize_tool(episode.x_tool)
+        if tool_noise is not None:
+            tool = tool + tool_noise
+        if self.armax is not None:
+            return self.scaling.denormalize_wrench(self.armax.simulate(tool))
+        assert self.rcnn is not None
+        model = self.rcnn.model.to(self.device).eval()
+        parts = []
+        if model.config.uses_video:
+            parts.append(np.asarray(self.features(episode, mode), np.float32))
+        if model.config.uses_tool:
+            parts.append(tool.astype(np.float32))
+        phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(self.device)[None]  # (1, N, D)
+        y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
+        return self.scaling.denormalize_wrench(y)
+
+
+def episode_prediction(
+    episode: Episode, estimate: FloatArray, scaling: SignalScaling
+) -> EpisodePrediction:
+    """Target and estimate of `episode`, normalized with `scaling` (one for every model)."""
+    return EpisodePrediction(
+        episode.meta.episode_id,
+        episode.meta.task,
+        episode.sim_time_s - episode.sim_time_s[0],
+        episode.wrench,
+        estimate,
+        scaling.normalize_wrench(episode.wrench),
+        scaling.normalize_wrench(estimate),
+    )
+
+
+def tool_noise(
+    n_samples: int, sigma: float, seed: int, episode_index: int, dim: int = 8
+) -> npt.NDArray[np.float64]:
+    """Gaussian noise N(0, sigma^2) for the normalized tool data of one episode, (N, dim);
+    the same for a (seed, sigma, episode) whichever model reads it."""
+    rng = np.random.default_rng([seed, episode_index, round(sigma * 1e6)])
+    return rng.normal(0.0, sigma, size=(n_samples, dim))
+
+
+def streaming_difference(runner: ModelRunner, episode: Episode) -> float:
+    """Max |batch - streaming| of `runner`'s model over `episode`, on the +/-5 scale.
+
+    Streaming is the registered estimator's `update`, observation by observation.
+    """
+    estimator = create(runner.info.estimator, model=str(runner.path), device=runner.device)
+    streamed = predict_streaming(estimator, episode, runner.uses_video)
+    batch = runner.predict(episode)
+    diff = runner.scaling.normalize_wrench(batch) - runner.scaling.normalize_wrench(streamed)
+    return float(np.abs(diff).max())

@@ -1,0 +1,167 @@
+"""`estimator experiments --quick`: the report, its figures, and the shared stage 1."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+from safetensors.numpy import load_file
+
+from estimator.cli import main
+from estimator.evaluation import default_paper_tables
+from estimator.experiments import CASES, CELLS
+from estimator.experiments.predictions import tool_noise
+from estimator.experiments.report import FIGURES, SECTIONS
+from estimator.experiments.runner import relative_error_pct
+from estimator.training.trainer import TrainOptions, train
+from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
+
+
+class QuickRun:
+    """The outputs of one quick run."""
+
+    def __init__(self, out: Path, work: Path) -> None:
+        self.out = out
+        self.work = work
+        self.report = (out / "report.md").read_text()
+        self.results: dict[str, Any] = json.loads((out / "results.json").read_text())
+        tables = default_paper_tables()
+        assert tables is not None, "docs/paper_tables.json is part of the repository"
+        self.paper: dict[str, Any] = json.loads(tables.read_text())
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> QuickRun:
+    """One `estimator experiments --quick` run (synthetic episodes written by the command)."""
+    root = tmp_path_factory.mktemp("experiments")
+    out, work = root / "report", root / "work"
+    rc = main(["experiments", "--quick", "--out", str(out), "--work", str(work), "--threads", "1"])
+    assert rc == 0
+    return QuickRun(out, work)
+
+
+def _paper(v: float) -> str:
+    return f"({v:.4f})"
+
+
+def test_report_has_every_section(quick: QuickRun) -> None:
+    """Every experiment of the brief has its section, in order, and the run says it is quick."""
+    positions = {title: quick.report.find(f"## {title}") for title in SECTIONS}
+    assert all(p >= 0 for p in positions.values()), positions
+    assert list(positions.values()) == sorted(positions.values())
+    assert "QUICK RUN" in quick.report and "REDUCED" in quick.report
+
+
+def test_table4_cells_hold_ours_beside_the_papers(quick: QuickRun) -> None:
+    """Table 4: for every case, task and statistic, "ours (paper)" with both numbers exact."""
+    t4 = quick.paper["table4_metric_statistics"]
+    for case, loss in CASES:
+        key = f"{case}-{loss}"
+        for task in ("push", "pull"):
+            ours = [v for v in quick.results["metrics"][key]["test"][task]["pcc"] if v is not None]
+            cell = f"{max(ours):.4f} {_paper(t4['pcc'][task][key][0])}"
+            assert cell in quick.report, cell
+            for stat in range(3):
+                assert _paper(t4["rmse"][task][key][stat]) in quick.report
+
+
+def test_tables_5_to_7_print_every_paper_number(quick: QuickRun) -> None:
+    """Tables 5, 6 and 7: each of the paper's numbers appears next to one of ours."""
+    p = quick.paper
+    numbers = [*p["table5_case_IIIA_rmse_physical_units"]["push"]]
+    numbers += p["table5_case_IIIA_rmse_physical_units"]["pull"]
+    for task in ("push", "pull"):
+        for metric in ("pcc", "rmse"):
+            numbers += p["table6_offline_vs_realtime"][task][metric]["offline"]
+            numbers += p["table6_offline_vs_realtime"][task][metric]["realtime"]
+        numbers += p["table7_rcnn_vs_armax_pcc"][task]["RCNN_IIIA"]
+        numbers += p["table7_rcnn_vs_armax_pcc"][task]["ARMAX"]
+    missing = [v for v in numbers if _paper(v) not in quick.report]
+    assert not missing
+    rel = p["table6_offline_vs_realtime"]["push"]["rmse"]["rel_error_pct"]
+    assert all(f"({v:.2f})" in quick.report for v in rel)
+
+
+def test_figures_decode_and_are_linked(quick: QuickRun) -> None:
+    """Every PNG of the report exists, decodes to a real image and is linked from report.md."""
+    for name in FIGURES.values():
+        with Image.open(quick.out / name) as img:
+            img.load()
+            assert img.format == "PNG" and img.width > 400 and img.height > 300
+        assert f"]({name})" in quick.report
+
+
+def test_stage_one_is_trained_once_and_shared(quick: QuickRun) -> None:
+    """Cases II and III and the other cells carry the very CNN weights of III-A's stage 1."""
+    models = quick.results["models"]
+    first = Path(models["III-A"]["path"])
+    reference = load_file(first.with_name(first.name + ".safetensors"))
+    backbone = {k: v for k, v in reference.items() if k.startswith("backbone.")}
+    assert backbone
+    shared = [f"{c}-{lo}" for c, lo in CASES if c != "I" and (c, lo) != ("III", "A")]
+    shared += [f"III-A {cell}" for cell in CELLS[1:]]
+    for key in shared:
+        assert models[key]["cnn_reused_from"] == str(first), key
+        path = Path(models[key]["path"])
+        tensors = load_file(path.with_name(path.name + ".safetensors"))
+        assert all(np.array_equal(tensors[k], v) for k, v in backbone.items()), key
+        assert not (Path(f"{path}.run") / "cnn.safetensors").exists(), f"{key} trained a CNN"
+    assert models["III-A gru"]["plan"]["model"]["cell"] == "gru"
+
+
+def test_zero_noise_reproduces_the_clean_scores(quick: QuickRun) -> None:
+    """The noise sweep at sigma = 0 gives exactly the clean test metrics of the same models."""
+    noise = quick.results["noise"]
+    assert noise["sigmas"][0] == 0.0
+    for key in ("III-A", "I-A", "armax"):
+        for task in ("push", "pull"):
+            clean = quick.results["metrics"][key]["test"][task]
+            assert noise["models"][key][0][task]["pcc"] == clean["pcc"]
+
+
+def test_tool_noise_is_seeded_per_episode_and_sigma() -> None:
+    """The same (seed, episode, sigma) draws the same noise; another episode draws other."""
+    a = tool_noise(50, 0.2, seed=0, episode_index=3)
+    assert np.array_equal(a, tool_noise(50, 0.2, seed=0, episode_index=3))
+    assert not np.array_equal(a, tool_noise(50, 0.2, seed=0, episode_index=4))
+    assert a.shape == (50, 8) and 0.15 < a.std() < 0.25
+    assert not tool_noise(10, 0.0, 0, 0).any()
+
+
+def test_relative_error_is_positive_when_real_time_is_worse() -> None:
+    """Table 6's convention: a lower PCC or a higher RMSE in real time is a positive error."""
+    assert relative_error_pct([0.5], [0.4], higher_is_better=True) == pytest.approx([20.0])
+    assert relative_error_pct([0.5], [0.6], higher_is_better=False) == pytest.approx([20.0])
+    assert relative_error_pct([0.0, None], [0.3, 0.1], higher_is_better=True) == [None, None]
+
+
+def test_reusing_a_cnn_refuses_a_split_that_leaks(quick: QuickRun, tmp_path: Path) -> None:
+    """A CNN whose training episodes this run would hold out is refused, naming the fix."""
+    model = quick.results["models"]["III-A"]
+    train_ids = json.loads(Path(model["path"] + ".json").read_text())["meta"]["data"]["train"]
+    data = Path(quick.results["data"]["train"]["dir"])
+    opts = TrainOptions(
+        data_dir=data,
+        out=tmp_path / "leak",
+        case="II",
+        preset="quick",
+        preprocessing="realtime",
+        reuse_cnn=Path(model["path"]),
+        test_episodes=(train_ids[0],),
+        progress=False,
+    )
+    with pytest.raises(ValueError, match="were training episodes of its CNN"):
+        train(opts)
+    with pytest.raises(ValueError, match="learnt from realtime frames"):
+        train(dataclasses.replace(opts, test_episodes=None, preprocessing="offline"))
+
+
+def test_full_run_needs_data(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """Without --quick, --data is required: exit code 2 and a message saying so."""
+    assert main(["experiments", "--out", str(tmp_path)]) == 2
+    assert "--data is required" in capsys.readouterr().err
