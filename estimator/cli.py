@@ -105,8 +105,19 @@ def _add_serve_args(p: argparse.ArgumentParser) -> None:
         "--prefix", default=DEFAULT_PREFIX, help="first key segment (default %(default)s)"
     )
     p.add_argument("--run-id", help="key namespace of the run (default: random, printed)")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
+                        "at a time is latency-bound, and extra threads contend with the loop)")
     # Used by EstimatorClient.spawn: exit when the spawning process is gone.
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+
+
+def _limit_threads(n: int) -> None:
+    """Cap the math libraries' thread pools (only those the estimator imported)."""
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(max(1, n))
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(max(1, n))
 
 
 def _run_serve(args: argparse.Namespace) -> int:
@@ -126,6 +137,7 @@ def _run_serve(args: argparse.Namespace) -> int:
     except (EstimatorError, TypeError, ValueError) as e:  # unknown name, bad model or options
         print(f"estimator serve: {e}", file=sys.stderr)
         return EXIT_USAGE
+    _limit_threads(args.threads)
     try:
         keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
         listen = [] if args.connect else [resolve_port(args.listen or DEFAULT_LISTEN)]

@@ -302,10 +302,10 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     a0.legend(loc="lower left", fontsize=8)
     e_min = min(0.0, float(np.min(log.energy_J, initial=0.0)))
     verdict = "passive" if e_min >= -epsilon_J else "NOT passive"
-    on = "on" if scn.feedback.passivity.enabled else "off"
+    pc = scn.feedback.passivity
+    pc_text = f"on, observer {pc.observer}" if pc.enabled else "off"
     a0.set_title(
-        f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ "
-        f"(passivity controller {on}, observer {scn.feedback.passivity.observer})",
+        f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ (passivity controller {pc_text})",
         pad=14,
     )
     # What the hand feels of the controller: the damping force |alpha v_m|.

@@ -470,6 +470,14 @@ def _reproduce(results: Mapping[str, Any]) -> list[str]:
     if total is not None:
         rows.append(["**total**", f"**{total:.0f}** ({total / 60:.1f} min)"])
     lines += _table(["part", "wall s"], rows)
+    code = results.get("code") or {}
+    if code.get("commit"):
+        modified = code.get("modified") or []
+        lines += [
+            f"Code: commit `{code['commit']}`"
+            + (f" with uncommitted changes to {', '.join(modified)}." if modified else "."),
+            "",
+        ]
     m = results["machine"]
     lines += [
         f"Machine: {m['cpus']} CPU cores, torch {m['torch']} with {m['torch_threads']} "

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -415,6 +416,7 @@ class Study:
                 for k, m in self.models.items()
             },
             **evaluation,
+            "code": _code_state(),
             "machine": {
                 "python": platform.python_version(),
                 "torch": torch.__version__,
@@ -425,6 +427,25 @@ class Study:
         }
         doc["timings_s"] = {k: round(v, 1) for k, v in self.clock.parts.items()}
         return doc
+
+
+def _code_state() -> dict[str, Any]:
+    """The repository's commit and its modified tracked files (read-only git), if any."""
+    repo = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str:
+        done = subprocess.run(
+            ["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=20
+        )
+        return done.stdout if done.returncode == 0 else ""
+
+    try:
+        commit = git("rev-parse", "--short", "HEAD").strip()
+        status = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    modified = sorted(line[3:] for line in status.splitlines() if line[3:])
+    return {"commit": commit or None, "modified": modified}
 
 
 def _per_task(episodes: list[Episode], n: int) -> list[Episode]:

@@ -1,9 +1,10 @@
 """Faults across the estimator boundary, with real `estimator serve` processes in the loop.
 
-Each test runs the push scenario for about a second through `TeleopLoop` (with a test hook
-around the link) or through `teleop run` (`teleop.cli.main`, or as processes), against a
-spawned or separately started service on loopback. The misbehaving estimators come from the
-test plugin package (tests/estimator/plugin_fixture, registered through tests/plugin_env.py).
+Each test runs the push scenario for 0.6-0.8 s of simulated time through `TeleopLoop` (with a
+test hook around the link, `HookedLink`: runner.py is unchanged) or through `teleop run`
+(`teleop.cli.main`), against a spawned or separately started service on loopback. The
+misbehaving estimators come from the test plugin package (tests/estimator/plugin_fixture,
+registered through tests/plugin_env.py).
 Every wait is bounded; no test sleeps to let time pass.
 
 The fault tests switch the passivity controller off: its damping (-alpha v_m) is added to the
@@ -293,7 +294,7 @@ def test_malformed_and_nonfinite_messages_never_reach_the_master(
     assert stats["service_rejections"] == n_obs  # the service refused and reported each
     faults = report["faults"]
     assert faults["rejected_messages"] == published + n_wrench + n_obs
-    assert faults["estimator_outages"] == 0 and faults["estimator_restarts"] == 0
+    assert faults["estimator_outages"] == 0 and faults["estimator_restarts"] == 0, faults
     assert report["feedback"]["accepted"] == 0 and report["estimation"]["answered_fraction"] == 0
     assert np.all(log.f_display_N == 0.0)
     assert log.supervisor["refused"] == published
@@ -418,7 +419,7 @@ def test_teleop_run_listens_on_loopback_only_and_reports_measurements(tmp_path: 
     assert 0.0 < compute <= p50 <= p99 < 1000.0  # compute is part of the round trip
     assert p50 < 50.0  # loopback, 50 fps camera: well inside a frame
     assert report["link"]["compute_p50_ms"] == compute
-    assert report["faults"]["estimator_outages"] == 0
+    assert report["faults"]["estimator_outages"] == 0, report["faults"]
 
 
 # --------------------------------------------------------------------------- 7: realtime
@@ -451,7 +452,7 @@ def test_realtime_run_through_zenoh_applies_estimates_as_they_arrive(tmp_path: P
     assert 0 <= t["estimate_delay_sim_p50_ms"] < 100  # applied when it came, in sim time
     assert isinstance(t["deadline_misses"], int)
     assert r["estimation"]["answered_fraction"] > 0.9
-    assert r["faults"]["estimator_outages"] == 0
+    assert r["faults"]["estimator_outages"] == 0, r["faults"]
 
 
 # ------------------------------------------------------------------------- 8: --estimator-endpoint
