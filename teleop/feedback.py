@@ -199,6 +199,7 @@ class ForceFeedback:
         self._held_stamp_s = -math.inf
         self._accepted_at_s = -math.inf
         self._rate_limited = np.zeros(3)
+        self._out = np.zeros(3)  # displayed force of the last tick, damping included
         self._fade_phase = 0.0  # in [0, 1]; gain = smoothstep of it
         self._silent = True
         self._R = np.eye(3)
@@ -311,8 +312,12 @@ class ForceFeedback:
         else:
             # Power into the network behind the device is -F_fb · v_m (F_fb acts on the master).
             action = self._pc.step(-f_fb, v_master_m_per_s)
+        # The damping fades with the feedback (silence must bring the display to zero) and the
+        # total obeys the rate limit, so switching the damping off cannot jump the display.
+        target = f_fb + gain * action.force_N
+        self._out = self._out + clip_norm(target - self._out, max_delta)
         return FeedbackOutput(
-            force_N=f_fb + action.force_N,
+            force_N=self._out.copy(),
             held_sensor_N=held.copy(),
             scaled_N=scaled,
             filtered_N=filtered.copy(),
@@ -329,8 +334,12 @@ class ForceFeedback:
         """The passivity ledger watches the teleoperator two-port, not the display one-port."""
         return self.config.passivity.observer != "display"
 
-    def book_slave_port(self, wrench_estimate: FloatArray, R_slave_sensor: FloatArray,
-                        tool_displacement_m: FloatArray) -> None:
+    def book_slave_port(
+        self,
+        wrench_estimate: FloatArray,
+        R_slave_sensor: FloatArray,
+        tool_displacement_m: FloatArray,
+    ) -> None:
         """Observer "two_port": book (k_f/k_p) F_hat . dx_s for an estimate that just arrived.
 
         Args:
@@ -363,7 +372,11 @@ class ForceFeedback:
         """
         if self.two_port and f_hand_N is not None:
             true_env = self.config.passivity.observer == "two_port_true"
-            self._pc.record(np.asarray(f_hand_N, dtype=float), port_velocity_m_per_s,
-                            f_env_N if true_env else None, v_tool_m_per_s if true_env else None)
+            self._pc.record(
+                np.asarray(f_hand_N, dtype=float),
+                port_velocity_m_per_s,
+                f_env_N if true_env else None,
+                v_tool_m_per_s if true_env else None,
+            )
             return
         self._pc.record(-np.asarray(applied_force_N, dtype=float), port_velocity_m_per_s)

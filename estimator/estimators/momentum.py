@@ -54,6 +54,7 @@ class MomentumObserver(Estimator):
         self._integral = np.zeros(self.model.nv)
         self._p0: FloatArray | None = None
         self._t_prev: float | None = None
+        self._f_prev: FloatArray | None = None  # tau - beta at the previous sample
 
     def update(self, observation: Observation) -> FloatArray:
         m = self.model
@@ -63,12 +64,16 @@ class MomentumObserver(Estimator):
         p = m.mass_matrix(q) @ dq
         beta = m.gravity(q) - m.coriolis(q, dq).T @ dq  # g - C^T dq
         t = observation.sim_time_s
-        if self._p0 is None or self._t_prev is None:
+        f_now = tau - beta
+        if self._p0 is None or self._t_prev is None or self._f_prev is None:
             self._p0 = p
         else:
             dt = max(t - self._t_prev, 0.0)
-            self._integral += dt * (tau - beta + self._r)
+            # Samples come at camera rate (20 ms): the trapezoid rule on tau - beta halves the
+            # integration error of a rectangle; r is the residual at the previous sample.
+            self._integral += dt * (0.5 * (f_now + self._f_prev) + self._r)
             self._r = self.gain_per_s * (p - self._p0 - self._integral)
+        self._f_prev = f_now
         self._t_prev = t
         J = m.frame_jacobian(q, m.sensor_frame_id)  # (6, nv) world-aligned at the sensor
         A = J @ J.T + self.damping * np.eye(6)
