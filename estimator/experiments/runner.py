@@ -142,9 +142,8 @@ class Clock:
 
 
 def _model_meta(path: Path) -> dict[str, Any]:
-    files = [path.with_name(path.name + ".json")]
-    data = json.loads(files[0].read_text())
-    meta = data.get("meta") or {}
+    """An `estimator train` model's training record (label, plan, history) from its JSON."""
+    meta = json.loads(path.with_name(path.name + ".json").read_text()).get("meta") or {}
     return dict(meta.get("training") or meta)
 
 
