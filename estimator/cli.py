@@ -105,9 +105,14 @@ def _add_serve_args(p: argparse.ArgumentParser) -> None:
         "--prefix", default=DEFAULT_PREFIX, help="first key segment (default %(default)s)"
     )
     p.add_argument("--run-id", help="key namespace of the run (default: random, printed)")
-    p.add_argument("--threads", type=int, default=1, metavar="N",
-                   help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
-                        "at a time is latency-bound, and extra threads contend with the loop)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
+        "at a time is latency-bound, and extra threads contend with the loop)",
+    )
     # Used by EstimatorClient.spawn: exit when the spawning process is gone.
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
 
