@@ -55,6 +55,7 @@ model: setup
 	$(VENV)/bin/estimator train --data data/train --case armax --seed 0 --out models/armax
 
 test: setup
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . && $(VENV)/bin/mypy
 	$(PY) -m pytest
 
 lint: setup
