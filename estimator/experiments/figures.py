@@ -121,10 +121,23 @@ def plot_noise(noise: Mapping[str, Any], path: str | os.PathLike[str], title: st
                 ax.plot(
                     x, per[:, j], "-o", ms=3, color=_COMPONENT_COLOURS[j], label=f"III-A {comp}"
                 )
+            top = float(np.nanmax(per)) if np.isfinite(per).any() else 1.0
+            off_scale = []
             for key, style in (("I-A", "--"), ("armax", ":")):
-                if key in models:
-                    mean = [np.nanmean(_values(s[task][metric])) for s in models[key]]
-                    ax.plot(x, mean, style, color="black", lw=1.5, label=f"{key}, mean of 6")
+                if key not in models:
+                    continue
+                mean = np.array([np.nanmean(_values(s[task][metric])) for s in models[key]])
+                if metric != "pcc" and np.nanmax(mean) > 3.0 * top:
+                    # A diverging baseline would flatten III-A's curves: name it, do not draw it.
+                    off_scale.append(f"{key}: {np.nanmin(mean):.3g} to {np.nanmax(mean):.3g}")
+                    continue
+                ax.plot(x, mean, style, color="black", lw=1.5, label=f"{key}, mean of 6")
+                top = max(top, float(np.nanmax(mean)))
+            if metric != "pcc":
+                ax.set_ylim(0.0, 1.15 * top)
+            if off_scale:
+                note = "off scale (mean of 6): " + "; ".join(off_scale)
+                ax.text(0.02, 0.97, note, transform=ax.transAxes, va="top", fontsize=8)
             ax.set_xticks(x, [f"{s:g}" for s in sigmas])
             ax.set_xlabel("noise sigma on normalized tool data (position spans +/-1)")
             ax.set_title(f"{task}: {name}")

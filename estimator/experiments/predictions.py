@@ -15,6 +15,7 @@ normalized tool vector the LSTM (or ARMAX) reads.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -143,3 +144,21 @@ def streaming_difference(runner: ModelRunner, episode: Episode) -> float:
     batch = runner.predict(episode)
     diff = runner.scaling.normalize_wrench(batch) - runner.scaling.normalize_wrench(streamed)
     return float(np.abs(diff).max())
+
+
+def feature_variation(runner: ModelRunner, episodes: Sequence[Episode]) -> dict[str, Any]:
+    """How much phi_video moves within an episode: per episode, the mean over the feature
+    dimensions of their standard deviation over time; returned as the median and maximum over
+    `episodes`, with the median of mean |phi|. A CNN that learnt nothing from the frames gives
+    (nearly) constant features, so the LSTM can use only the tool data."""
+    stds, sizes = [], []
+    for e in episodes:
+        f = np.asarray(runner.features(e), np.float64)  # (N, D)
+        stds.append(float(f.std(axis=0).mean()))
+        sizes.append(float(np.abs(f).mean()))
+    return {
+        "episodes": len(stds),
+        "std_over_time_median": float(np.median(stds)) if stds else None,
+        "std_over_time_max": float(np.max(stds)) if stds else None,
+        "mean_abs_median": float(np.median(sizes)) if sizes else None,
+    }

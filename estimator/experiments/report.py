@@ -49,6 +49,10 @@ def _f(v: float | None, digits: int = 3) -> str:
     return f"{v:.{digits}f}"
 
 
+def _e(v: float | None) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.1e}"
+
+
 def _cell(ours: float | None, paper: float | None, digits: int = 4) -> str:
     return f"{_f(ours, digits)} ({_f(paper, digits)})"
 
@@ -116,6 +120,7 @@ def _budget_text(model: Mapping[str, Any]) -> tuple[str, str]:
 
 def _paper_budget(key: str) -> str:
     case_loss = key.split()[-1] if key.startswith("vgg16") else key.split()[0]
+    case_loss = "III-A" if key == "shipped" else case_loss
     lstm = PAPER_LSTM_ITERATIONS_K.get(case_loss)
     cnn = "" if case_loss.startswith("I-") else f"VGG16 224 px, {PAPER_CNN_ITERATIONS} it x 50; "
     return f"{cnn}LSTM {lstm}k it x 512" if lstm else "MATLAB line searches"
@@ -155,8 +160,9 @@ def _setup(results: Mapping[str, Any], paper_path: str) -> list[str]:
     rows = []
     for key, model in results["models"].items():
         s1, s2 = _budget_text(model)
-        name = f"**REDUCED** {key}" if key.startswith("vgg16") else key
-        rows.append([name, s1, s2, _paper_budget(key), f"{model.get('wall_s', 0):.0f}"])
+        name = f"**REDUCED** {key}" if key.startswith("vgg16") else _name(key)
+        wall = "trained before (`--reuse-cnn`)" if key == "shipped" else f"{model['wall_s']:.0f}"
+        rows.append([name, s1, s2, _paper_budget(key), wall])
     lines += _table(["model", "stage 1 (CNN)", "stage 2", "paper", "wall s (this run)"], rows)
     return lines
 
@@ -334,6 +340,18 @@ def _armax(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
             name = {"armax": "ARMAX", "I-A": "tool-LSTM I-A"}.get(key, f"RCNN {_name(key)}")
             rows.append([task, name] + [_cell(o, p) for o, p in zip(ours, ref, strict=True)])
     lines += _table(["task", "model", *WRENCH_COMPONENTS], rows)
+    scale = [
+        f"{_name(k)} {_f(_m(results, k, 'test', 'all').get('rmse_normalized_mean'), 3)} test / "
+        f"{_f(_m(results, k, 'heldout', 'all').get('rmse_normalized_mean'), 3)} held-out"
+        for k in ("armax", "I-A", "III-A")
+    ]
+    lines += [
+        "PCC ignores offsets and gains; for scale, the mean RMSE (+/-5) of the six components: "
+        + "; ".join(scale)
+        + ". ARMAX is simulated from its own past outputs (the force is not measured at run "
+        "time), so a large static gain on an almost constant input shows up as a large bias.",
+        "",
+    ]
     return lines
 
 
@@ -384,7 +402,7 @@ def _backbones(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str
     subset = results["episodes"]["vgg16_test_subset"]
     lines += [
         f"Case III-A on the same {len(subset)} test episodes ({', '.join(subset)}); the "
-        "REDUCED VGG16 is scored on these only (its features cost ~50 ms a frame). Means "
+        "REDUCED VGG16 is scored on these only (its features are slow on the CPU). Means "
         "over the six components. Frames per second: the registered streaming estimator "
         "(`rcnn`: real-time preprocessing + CNN + LSTM step) on one test episode, "
         f"{results['fps']['compact'].get('torch_threads')} torch thread(s).",
@@ -453,6 +471,14 @@ def _checks(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
                 ]
                 verdict = "every component" if not worse else f"not on {', '.join(worse)}"
                 lines.append(f"- {task}: {_name(key)} PCC higher than {name}: {verdict}.")
+    for name, v in (results.get("feature_variation") or {}).items():
+        lines.append(
+            f"- phi_video of the {name} CNN over {v['episodes']} test episode(s): per-dimension "
+            f"std over time {_e(v['std_over_time_median'])} (median over episodes; max "
+            f"{_e(v['std_over_time_max'])}), mean |phi| {_e(v['mean_abs_median'])}. "
+            "Features that do not move within an episode carry no force information: the LSTM "
+            "then leans on the tool data alone."
+        )
     check = results["streaming_check"]
     lines.append(
         f"- Batch scoring vs the streaming `rcnn` estimator on {check['episode']}: max "

@@ -51,6 +51,7 @@ from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget
 from estimator.experiments.predictions import (
     ModelRunner,
     episode_prediction,
+    feature_variation,
     streaming_difference,
     tool_noise,
 )
@@ -319,6 +320,10 @@ class Study:
             "compact": self._fps(self.models["III-A"].path, test[0]),
             "vgg16": self._fps(self.models["vgg16 III-A"].path, test[0]),
         }
+        variation = {
+            "compact": feature_variation(ref, test),
+            "vgg16": feature_variation(runners["vgg16 III-A"], subset),
+        }
         self.clock.lap("streaming check + fps")
         return {
             "metrics": metrics,
@@ -326,6 +331,7 @@ class Study:
             "offline_vs_realtime": offline,
             "streaming_check": check,
             "fps": fps,
+            "feature_variation": variation,
             "episodes": {
                 "test": [e.meta.episode_id for e in test],
                 "heldout": [e.meta.episode_id for e in heldout],
