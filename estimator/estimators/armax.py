@@ -113,6 +113,22 @@ def _lags(x: FloatArray, lags: Sequence[int]) -> FloatArray:
     return np.concatenate(cols, axis=1) if cols else np.zeros((n, 0))
 
 
+#: Ridge penalty of the least-squares fits, relative to the mean squared regressor [-]. The
+#: shaft-axis inputs are nearly constant, i.e. collinear with the offset column: plain least
+#: squares gives them cancelling gains of thousands, harmless on the fit, explosive in
+#: simulation. A small penalty (the offset column excluded) removes that direction.
+RIDGE = 1e-4
+
+
+def _ridge(x: FloatArray, y: FloatArray) -> FloatArray:
+    """argmin |x b - y|^2 + RIDGE * mean(x^2) |b[:-1]|^2 (last column: the unpenalized offset)."""
+    gram = x.T @ x
+    pen = RIDGE * float(np.trace(gram)) / gram.shape[0]
+    reg = np.eye(gram.shape[0]) * pen
+    reg[-1, -1] = 0.0
+    return np.linalg.solve(gram + reg, x.T @ y)
+
+
 def _stabilize(a: FloatArray, radius: float) -> tuple[FloatArray, bool]:
     """A's coefficients with roots beyond `radius` pulled onto it."""
     if a.size == 0:
@@ -155,7 +171,7 @@ class ArmaxModel:
         scaling: SignalScaling,
         orders: ArmaxOrders | None = None,
     ) -> ArmaxModel:
-        """Hannan-Rissanen least squares on normalized episodes.
+        """Hannan-Rissanen least squares (lightly ridge-regularized) on normalized episodes.
 
         Args:
             inputs: Per episode, the normalized tool vectors (N_i, 8).
@@ -194,7 +210,7 @@ class ArmaxModel:
             x_all, y_all, k_all = np.vstack(rows), np.concatenate(targets), np.concatenate(keep)
             if k_all.sum() <= x_all.shape[1]:
                 raise ValueError(f"armax: {int(k_all.sum())} usable samples are too few")
-            theta, *_ = np.linalg.lstsq(x_all[k_all], y_all[k_all], rcond=None)
+            theta = _ridge(x_all[k_all], y_all[k_all])
             # Step 2: regress on output, input and innovation lags.
             rows, targets, keep = [], [], []
             start = 0
@@ -216,7 +232,7 @@ class ArmaxModel:
                 targets.append(yj)
                 keep.append(np.arange(n) >= o.long_ar + o.nc)
             x2, y2, k2 = np.vstack(rows), np.concatenate(targets), np.concatenate(keep)
-            beta, *_ = np.linalg.lstsq(x2[k2], y2[k2], rcond=None)
+            beta = _ridge(x2[k2], y2[k2])
             aj = beta[: o.na]
             bj = beta[o.na : o.na + o.nb * TOOL_DIM].reshape(o.nb, TOOL_DIM).T  # (8, nb)
             cj = beta[o.na + o.nb * TOOL_DIM : -1]
