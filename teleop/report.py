@@ -190,16 +190,23 @@ def plot_forces(log: RunLog, scn: Scenario, path: Path, estimator_name: str) -> 
     fig.suptitle(
         f"{scn.name}: force on the instrument, true vs estimated vs displayed (k_f = {k_f:g})"
     )
+    _save_with_top_legend(fig, handles, labels, ncol=3, top=0.96, path=path)
+
+
+def _save_with_top_legend(
+    fig: Any, handles: list[Any], labels: list[str], ncol: int, top: float, path: Path
+) -> None:
+    """One legend for all panels under the title, then save and close the figure."""
     fig.legend(
         handles,
         labels,
         loc="upper center",
-        ncol=3,
+        ncol=ncol,
         fontsize=8,
         frameon=False,
-        bbox_to_anchor=(0.5, 0.965),
+        bbox_to_anchor=(0.5, top + 0.005),
     )
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.tight_layout(rect=(0, 0, 1, top))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -266,18 +273,7 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
     handles.append(h2[-1])
     labels.append(l2[-1])
     fig.suptitle(f"{scn.name}: master vs slave position")
-    fig.legend(
-        handles,
-        labels,
-        loc="upper center",
-        ncol=4,
-        fontsize=8,
-        frameon=False,
-        bbox_to_anchor=(0.5, 0.955),
-    )
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save_with_top_legend(fig, handles, labels, ncol=4, top=0.95, path=path)
 
 
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
