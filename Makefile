@@ -38,10 +38,10 @@ demo: setup
 	  $(VENV)/bin/teleop run scenarios/push.toml --estimator oracle --out out/demo; \
 	fi
 
-# Default dataset recipe (docs/dataset.md): 40 training episodes + 16 held-out test episodes.
+# Default dataset recipe (docs/dataset.md): 120 training episodes + 16 held-out test episodes.
 data: setup
 	$(VENV)/bin/teleop record scenarios/record_push.toml scenarios/record_pull.toml \
-	  --episodes 40 --seed 0 --workers 2 --out data/train
+	  --episodes 120 --seed 0 --workers 2 --out data/train
 	$(VENV)/bin/teleop record scenarios/record_push.toml scenarios/record_pull.toml \
 	  --episodes 16 --seed 1 --workers 2 --test-set --out data/test
 

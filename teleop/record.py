@@ -124,6 +124,8 @@ class EpisodeDraw:
     path_offset_m: tuple[float, float]  # [m] shift of every approach target, slave x, y
     speed_scale: float  # [-] every task duration is divided by it
     sim_seed: int  # seeds the simulation (sensor noise, arm model mismatch)
+    drag_yaw_rad: float = 0.0  # [rad] turns every pull direction about the vertical axis
+    tissue_height_m: float = 0.0  # [m] shift of the tissue surface in world z
 
 
 def draw_episode(
@@ -174,6 +176,9 @@ def draw_episode(
         path_offset_m=(draw_in(rng, rec.path_offset_m), draw_in(rng, rec.path_offset_m)),
         speed_scale=draw_in(rng, rec.speed_scale),
         sim_seed=int(rng.integers(2**31 - 1)),
+        # drawn last, so the draws above keep their values for a given seed
+        drag_yaw_rad=draw_in(rng, rec.drag_yaw_rad),
+        tissue_height_m=tissue_or_camera("tissue_height_m"),
     )
 
 
@@ -209,10 +214,19 @@ def _scaled_task(
                     p[key] = p[key] * draw.depth_scale
         elif kind == "pull":
             p["distance_m"] = p["distance_m"] * draw.depth_scale
+            if draw.drag_yaw_rad and p.get("direction") is not None:
+                p["direction"] = _yawed(p["direction"], draw.drag_yaw_rad)
         elif kind == "palpate":
             p["amplitude_m"] = p["amplitude_m"] * draw.depth_scale
         out.append(p)
     return out
+
+
+def _yawed(direction: list[float], yaw_rad: float) -> list[float]:
+    """`direction` turned by `yaw_rad` about the vertical (z) axis."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    x, y, z = (float(v) for v in direction)
+    return [c * x - s * y, s * x + c * y, z]
 
 
 def randomized_scenario(
@@ -235,7 +249,7 @@ def randomized_scenario(
     t["pos_m"] = [
         t["pos_m"][0] + draw.tissue_offset_m[0],
         t["pos_m"][1] + draw.tissue_offset_m[1],
-        t["pos_m"][2],
+        t["pos_m"][2] + draw.tissue_height_m,
     ]
     t["yaw_rad"] = t["yaw_rad"] + draw.tissue_yaw_rad
     cams = []

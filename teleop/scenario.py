@@ -63,11 +63,17 @@ class RecordConfig:
     thickness_m: Range = field(default_factory=lambda: Range(0.015, 0.025))
     tissue_offset_m: Range = field(default_factory=lambda: Range(-0.01, 0.01))  # x, y shift
     tissue_yaw_rad: Range = field(default_factory=lambda: Range(-0.3, 0.3))
+    # [m] raises (lowers) the tissue surface; the scripted operator does not know it, so the
+    # tool's height alone no longer says how deep it is in the tissue
+    tissue_height_m: Range = field(default_factory=lambda: Range(0.0, 0.0))
     camera_jitter_m: Range = field(default_factory=lambda: Range(0.0, 0.02))  # position noise
     light_scale: Range = field(default_factory=lambda: Range(0.7, 1.2))
     depth_scale: Range = field(default_factory=lambda: Range(0.6, 1.3))  # press depth / pull
     path_offset_m: Range = field(default_factory=lambda: Range(-0.012, 0.012))  # contact point
     speed_scale: Range = field(default_factory=lambda: Range(0.8, 1.25))  # task durations
+    # [rad] turns the horizontal part of every pull direction (drags, lateral pulls) about
+    # the master's vertical axis; the default (0, 0) keeps the scenario's directions
+    drag_yaw_rad: Range = field(default_factory=lambda: Range(0.0, 0.0))
     task: str = field("", choices=("", "push", "pull"))  # label; "" takes the scenario name
 
 

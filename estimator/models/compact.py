@@ -26,6 +26,9 @@ class CompactCNN(nn.Module):
         dropout: Dropout probability before and after the feature layer.
         batch_norm: Batch normalization after each convolution.
         in_channels: Input channels (3: the space-time frame's three grayscale frames).
+        pool_size: Side of the adaptive average pool after the convolutions: 1 is a global
+            pool (where things are is lost); 4 keeps a 4x4 map, so the feature layer sees
+            where the tool and the tissue deformation are in the window.
 
     Inputs are (B, in_channels, H, W), designed for 112x112 (3.5x3.5 after the five blocks);
     any size works thanks to the global pool.
@@ -38,6 +41,7 @@ class CompactCNN(nn.Module):
         dropout: float = 0.5,
         batch_norm: bool = True,
         in_channels: int = 3,
+        pool_size: int = 1,
     ) -> None:
         super().__init__()
         if not channels:
@@ -47,6 +51,9 @@ class CompactCNN(nn.Module):
         self.dropout = dropout
         self.batch_norm = batch_norm
         self.in_channels = in_channels
+        if pool_size < 1:
+            raise ValueError(f"pool_size must be >= 1, got {pool_size}")
+        self.pool_size = pool_size
         blocks: list[nn.Module] = []
         c_in = in_channels
         for c_out in self.channels:
@@ -56,15 +63,15 @@ class CompactCNN(nn.Module):
             blocks.append(nn.ReLU(inplace=True))
             c_in = c_out
         self.convs = nn.Sequential(*blocks)
-        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.pool = nn.AdaptiveAvgPool2d(pool_size)
         self.drop_in = nn.Dropout(dropout)
-        self.fc7 = nn.Linear(c_in, feature_dim)
+        self.fc7 = nn.Linear(c_in * pool_size * pool_size, feature_dim)
         self.drop_out = nn.Dropout(dropout)
         self.head = nn.Linear(feature_dim, WRENCH_DIM)
 
     def _fc7_preactivation(self, x: Tensor) -> Tensor:
         x = self.convs(x)  # (B, channels[-1], H/32, W/32)
-        x = torch.flatten(self.pool(x), 1)  # (B, channels[-1])
+        x = torch.flatten(self.pool(x), 1)  # (B, channels[-1] * pool_size^2)
         return self.fc7(self.drop_in(x))  # (B, feature_dim)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -83,6 +90,7 @@ class CompactCNN(nn.Module):
             "dropout": self.dropout,
             "batch_norm": self.batch_norm,
             "in_channels": self.in_channels,
+            "pool_size": self.pool_size,
         }
 
     @classmethod

@@ -56,6 +56,8 @@ class RCNNConfig:
         in_channels: Channels of that frame (3 grayscale frames of the space-time transform).
         feature_dim: Width of phi_video; must be 4096 (FC7) for "vgg16".
         cnn_dropout: Dropout on the CNN's FC layers (paper: 0.5).
+        cnn_pool_size: Compact CNN only: side of the pooled map its feature layer reads
+            (1: global average pool; 4: a 4x4 map that keeps where things are).
         hidden: Recurrent cells per layer (paper: 64 for I, 256 for II and III).
         layers: Recurrent layers (paper: 2).
         cell: Recurrent cell in `CELLS`: "cifg" (paper), "lstm" or "gru".
@@ -74,6 +76,7 @@ class RCNNConfig:
     in_channels: int = 3
     feature_dim: int = 256
     cnn_dropout: float = 0.5
+    cnn_pool_size: int = 1
     hidden: int = 256
     layers: int = 2
     cell: str = "cifg"
@@ -93,7 +96,7 @@ class RCNNConfig:
         if self.cell not in CELLS:
             raise ValueError(f"cell: unknown {self.cell!r}; choose from {sorted(CELLS)}")
         for name in ("input_size_px", "in_channels", "feature_dim", "hidden", "layers",
-                     "tool_dim", "time_steps"):  # fmt: skip
+                     "tool_dim", "time_steps", "cnn_pool_size"):  # fmt: skip
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}: must be a positive integer, got {value!r}")
@@ -189,7 +192,10 @@ def _build_vgg16(config: RCNNConfig) -> nn.Module:
 
 def _build_compact(config: RCNNConfig) -> nn.Module:
     return CompactCNN(
-        feature_dim=config.feature_dim, dropout=config.cnn_dropout, in_channels=config.in_channels
+        feature_dim=config.feature_dim,
+        dropout=config.cnn_dropout,
+        in_channels=config.in_channels,
+        pool_size=config.cnn_pool_size,
     )
 
 

@@ -8,8 +8,11 @@ copy so it costs tens of microseconds:
 1. Downscale the raw and the mean-normalized frame by repeated halving to about
    `analysis_width_px` wide, and Gaussian-blur both (noise, specular speckle).
 2. Foreground = differs from the mean frame (``|mean-normalized| > mean_threshold``) AND lies
-   near present motion (``|raw_t - raw_{t-1}| > diff_threshold``, dilated). Requiring motion
-   rejects "ghosts" where the tool used to rest and is still in the running mean.
+   near present motion (``|raw_t - raw_{t-L}| > diff_threshold``, dilated, L =
+   `motion_lag_frames`). Requiring motion rejects "ghosts" where the tool used to rest and is
+   still in the running mean. The lag matters: a tool moving slowly (under a pixel per frame
+   of the downscaled copy, as while pressing) shows almost no difference to the previous
+   frame, so with L = 1 only a fragment of the shaft's border was found, not the tip.
 3. Morphological closing (join the tool's pieces: a slow tool differs from the mean only
    along its edges) then opening (drop speckle).
 4. The largest blob is the tool. Where it touches the image border the shaft enters; its
@@ -31,6 +34,7 @@ inside the frame.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -63,6 +67,8 @@ class RoiConfig:
     mean_threshold: float = dataclasses.field(default=20.0, metadata={"gt": 0.0})
     # |frame_t - frame_{t-1}| above this is motion [gray levels, 0..255].
     diff_threshold: float = dataclasses.field(default=6.0, metadata={"gt": 0.0})
+    # Motion is the difference to the frame this many frames earlier (the oldest one early on).
+    motion_lag_frames: int = dataclasses.field(default=10, metadata={"min": 1})
     # Foreground blobs smaller than this share of the frame are ignored.
     min_area_fraction: float = dataclasses.field(default=0.002, metadata={"min": 0.0, "max": 1.0})
     # A foreground larger than this share of the frame (lighting change) is ignored.
@@ -97,6 +103,8 @@ class RoiConfig:
             raise ValueError(f"smoothing must lie in (0, 1], got {self.smoothing}")
         if self.min_area_fraction >= self.max_area_fraction:
             raise ValueError("min_area_fraction must be below max_area_fraction")
+        if self.motion_lag_frames < 1:
+            raise ValueError(f"motion_lag_frames must be >= 1, got {self.motion_lag_frames}")
         if self.offline_span_frames < 1:
             raise ValueError(f"offline_span_frames must be >= 1, got {self.offline_span_frames}")
 
@@ -151,7 +159,10 @@ class RoiTracker:
 
     def reset(self) -> None:
         """Forget the previous frame and the window (start of an episode)."""
-        self._prev_small: npt.NDArray[Any] | None = None
+        # downscaled frames of the last motion_lag_frames steps, oldest first
+        self._past_small: collections.deque[npt.NDArray[Any]] = collections.deque(
+            maxlen=self.config.motion_lag_frames
+        )
         self._frame_hw: tuple[int, int] | None = None
         self._center: tuple[float, float] | None = None  # (row, col) [px]
         self._tracking = False  # True once a target was seen
@@ -211,8 +222,9 @@ class RoiTracker:
         c = self.config
         small = self._blur(self._downscale(gray))
         mn = self._blur(self._downscale(mean_normalized))
-        prev = small if self._prev_small is None else self._prev_small
-        self._prev_small = small
+        past = self._past_small
+        prev = past[0] if past else small  # lag frames ago, or the oldest seen so far
+        past.append(small)
         moved = (cv2.absdiff(small, prev) > c.diff_threshold).view(np.uint8)
         near_motion = cv2.dilate(moved, self._motion_kernel).view(bool)
         differs = np.abs(mn) > c.mean_threshold * self.pixel_scale

@@ -25,7 +25,14 @@ from estimator.models.rcnn import RCNNConfig
 from estimator.preprocessing import PreprocessConfig
 
 #: RCNNConfig fields that make up the CNN (they must match to reuse it).
-CNN_FIELDS = ("backbone", "input_size_px", "in_channels", "feature_dim", "cnn_dropout")
+CNN_FIELDS = (
+    "backbone",
+    "input_size_px",
+    "in_channels",
+    "feature_dim",
+    "cnn_dropout",
+    "cnn_pool_size",
+)
 _LISTED = 4  # episodes named in an error message before "..."
 
 

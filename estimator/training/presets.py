@@ -53,6 +53,11 @@ class CNNStageConfig:
     epochs: float | None = None  # passes over the training frames
     loss_alpha: float = CNN_STAGE.alpha  # weight of L_RMSE (paper: 0.8)
     loss_eps: float = CNN_STAGE.eps  # epsilon of rho(x) = ln(x^gamma + eps) (paper: 0.01)
+    # rho(x) = ln(x^gamma + eps) as the paper (True), or rho(x) = x as in its LSTM stage (False)
+    loss_log_rho: bool = True
+    # Training-time augmentation, one draw per clip (0 turns it off; the paper has none):
+    augment_shift_px: int = 0  # shift the frames by up to this many px in x and y (zero fill)
+    augment_gain: float = 0.0  # multiply the frames by a gain in [1 - g, 1 + g]
     rmsprop_decay: float = 0.9  # RMSProp moving-average decay (TensorFlow's default)
     rmsprop_eps: float = 1e-8  # RMSProp denominator epsilon
     grad_clip_norm: float | None = None  # clip the gradient's global norm; None: no clipping
@@ -61,6 +66,11 @@ class CNNStageConfig:
 
     def __post_init__(self) -> None:
         _check_budget(self, "cnn")
+        if self.augment_shift_px < 0 or not 0.0 <= self.augment_gain < 1.0:
+            raise ValueError(
+                f"cnn: augment_shift_px ({self.augment_shift_px}) must be >= 0 and augment_gain "
+                f"({self.augment_gain}) in [0, 1)"
+            )
         if self.batch_frames < 1 or self.clip_frames < 2 or self.batch_frames % self.clip_frames:
             raise ValueError(
                 f"cnn: batch_frames ({self.batch_frames}) must be a multiple of clip_frames "
@@ -272,20 +282,28 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     model = RCNNConfig(backbone="compact", case=case, input_size_px=112, feature_dim=256, **rec)
     cnn: CNNStageConfig | None = None
     if uses_video:
+        # Departures from the paper's stage 1, measured in docs/training.md: rho(x) = x (with
+        # ln(x^2 + eps) the CNN fits the contact-free majority of frames and learns nothing
+        # of contact), clips of 2 frames (16 per batch: batch norm sees 16 moments, not 4)
+        # and shift/gain augmentation (a few hundred episodes from four viewpoints).
         cnn = CNNStageConfig(
-            learning_rate=1e-3,
+            learning_rate=3e-4,  # 1e-3 killed every ReLU of the feature layer in epoch 0
             batch_frames=32,
-            clip_frames=8,
-            epochs=20,
+            clip_frames=2,
+            epochs=4,
             eval_max_frames=2000,
-            checkpoint_every=200,
+            checkpoint_every=500,
+            loss_log_rho=False,
+            augment_shift_px=8,
+            augment_gain=0.2,
+            grad_clip_norm=5.0,
         )
     lstm = LSTMStageConfig(
         learning_rate=1e-3,
         batch_windows=64,
         loss_alpha=LOSSES[loss],
         window_stride=8,
-        epochs=50,
+        epochs=20,
         grad_clip_norm=5.0,
         checkpoint_every=200,
     )

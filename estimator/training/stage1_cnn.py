@@ -42,6 +42,36 @@ class CNNBatch(NamedTuple):
     wrench: Tensor
 
 
+def augment_clips(frames: Tensor, max_shift_px: int, gain: float) -> Tensor:
+    """Randomly shifted and scaled copies of clips (C, L, 3, S, S), one draw per clip.
+
+    The shift moves every frame of a clip by the same (dy, dx), each uniform in
+    [-max_shift_px, max_shift_px], filling with 0 (no change from the mean frame); the gain
+    multiplies the clip by a value uniform in [1 - gain, 1 + gain]. Draws come from torch's
+    global generator, which the trainer seeds.
+    """
+    out = torch.zeros_like(frames)
+    size_y, size_x = frames.shape[-2:]
+    for i in range(frames.shape[0]):
+        dy, dx = (
+            torch.randint(-max_shift_px, max_shift_px + 1, (2,)).tolist()
+            if max_shift_px
+            else (0, 0)
+        )
+        g = 1.0 + gain * (2.0 * float(torch.rand(())) - 1.0) if gain else 1.0
+        ys, yd = _shift_slices(dy, size_y)
+        xs, xd = _shift_slices(dx, size_x)
+        out[i, ..., yd, xd] = frames[i, ..., ys, xs] * g
+    return out
+
+
+def _shift_slices(d: int, size: int) -> tuple[slice, slice]:
+    """(source, destination) slices that move an axis of `size` by `d` (cut, not wrapped)."""
+    if d >= 0:
+        return slice(0, size - d), slice(d, size)
+    return slice(-d, size), slice(0, size + d)
+
+
 def _dataset(episodes: Sequence[FrameEpisode], clip: int) -> SequenceDataset:
     return SequenceDataset.from_arrays(
         [{"frames": e.frames, "wrench": e.wrench} for e in episodes], window=clip, stride=1
@@ -74,7 +104,9 @@ class CNNStage:
         self.window_stride = config.clip_frames  # an epoch visits non-overlapping clips
         self.windows_per_batch = config.clips_per_batch
         self.items_per_window = config.clip_frames
-        self.loss_config = LossConfig(alpha=config.loss_alpha, log_rho=True, eps=config.loss_eps)
+        self.loss_config = LossConfig(
+            alpha=config.loss_alpha, log_rho=config.loss_log_rho, eps=config.loss_eps
+        )
         held = _dataset(heldout, config.clip_frames)
         # Held-out clips spread evenly over the held-out windows (non-overlapping if possible).
         n_clips = min(len(held), max(1, config.eval_max_frames // config.clip_frames))
@@ -84,11 +116,12 @@ class CNNStage:
     def collate(self, indices: Iterable[int]) -> CNNBatch:
         """The batch of training clips `indices` (window indices of `windows`)."""
         items = [self.windows[int(i)] for i in indices]
-        frames = np.stack([it["frames"] for it in items]).astype(np.float32)
+        frames = torch.from_numpy(np.stack([it["frames"] for it in items]).astype(np.float32))
         wrench = np.stack([it["wrench"] for it in items]).astype(np.float32)
-        return CNNBatch(
-            torch.from_numpy(frames).to(self.device), torch.from_numpy(wrench).to(self.device)
-        )
+        c = self.config
+        if c.augment_shift_px or c.augment_gain:
+            frames = augment_clips(frames, c.augment_shift_px, c.augment_gain)
+        return CNNBatch(frames.to(self.device), torch.from_numpy(wrench).to(self.device))
 
     def loss(self, model: nn.Module, batch: CNNBatch) -> Tensor:
         """cnn_stage_loss of the model's per-frame wrenches, clip by clip."""

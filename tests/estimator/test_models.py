@@ -186,6 +186,23 @@ def test_compact_cnn_features_are_tanh_and_forward_uses_relu() -> None:
         torch.testing.assert_close(model(x), model.head(torch.relu(fc)))
 
 
+def test_compact_cnn_pool_size_keeps_where_things_are() -> None:
+    """pool_size 4 feeds a 4x4 map to the feature layer: moving a blob changes the feature,
+    which a global pool of a translation-equivariant net would not notice; it round-trips."""
+    torch.manual_seed(0)
+    model = CompactCNN(channels=(4, 8), feature_dim=16, batch_norm=False, pool_size=4).eval()
+    assert model.fc7.in_features == 8 * 4 * 4
+    a, b = torch.zeros(1, 3, 64, 64), torch.zeros(1, 3, 64, 64)
+    a[..., 8:16, 8:16] = 1.0
+    b[..., 40:48, 40:48] = 1.0  # same blob, elsewhere
+    with torch.no_grad():
+        assert not torch.allclose(model.features(a), model.features(b), atol=1e-4)
+    again = CompactCNN.from_config(model.config_dict())
+    assert again.pool_size == 4 and again.fc7.in_features == 128
+    with pytest.raises(ValueError, match="pool_size"):
+        CompactCNN(pool_size=0)
+
+
 def test_compact_cnn_five_stride_two_blocks() -> None:
     """The default net has five 3x3 stride-2 convs, 16 to 256 channels."""
     convs = [m for m in CompactCNN().modules() if isinstance(m, nn.Conv2d)]

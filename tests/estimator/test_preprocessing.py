@@ -212,6 +212,40 @@ def test_roi_hysteresis_ignores_small_tool_jitter() -> None:
     assert len(set(rois[2:])) == 1
 
 
+def test_roi_finds_a_slowly_pressing_tool_by_its_motion_over_several_frames() -> None:
+    """A bar entering from the top at 0.15 px per frame (a press seen from afar).
+
+    Frame-to-frame differences stay under the motion threshold; against the frame
+    `motion_lag_frames` earlier they do not, so the default tracker finds the tip and the
+    one-frame variant (the old behaviour) finds it far less often.
+    """
+    bg = textured_background()
+    frames, tips = [], []
+    for t in range(80):
+        tip = 40.0 + 0.15 * t
+        f = bg.astype(np.float32)
+        rows = np.arange(H, dtype=np.float32)[:, None]
+        cover = np.clip(tip - rows, 0.0, 1.0)  # anti-aliased tip: sub-pixel motion
+        f[:, 60:68] = f[:, 60:68] * (1.0 - cover) + 20.0 * cover
+        frames.append(np.repeat(np.clip(f, 0, 255).astype(np.uint8)[:, :, None], 3, axis=2))
+        tips.append((tip, 64.0))
+
+    def hits(lag: int) -> int:
+        tracker = RoiTracker(RoiConfig(motion_lag_frames=lag))
+        remover = RunningMeanRemover()
+        n = 0
+        for f, (ty, tx) in zip(frames, tips, strict=True):
+            g = gray_of(f)
+            target = tracker.measure(g, remover.apply(g))
+            n += target is not None and abs(target[0] - ty) < 6 and abs(target[1] - tx) < 6
+        return int(n)
+
+    assert RoiConfig().motion_lag_frames == 10
+    lagged, one = hits(10), hits(1)
+    assert lagged >= 50, lagged  # of 80 (at first too little differs from the running mean)
+    assert one <= 5, (one, lagged)
+
+
 # -- space-time frames ----------------------------------------------------------------------
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Iterator
@@ -20,7 +21,7 @@ from estimator.preprocessing import PreprocessConfig
 from estimator.training import features
 from estimator.training.features import cached_features, cached_frames, extract_features
 from estimator.training.presets import PRESETS, resolve_plan
-from estimator.training.stage1_cnn import CNNStage, FrameEpisode
+from estimator.training.stage1_cnn import CNNStage, FrameEpisode, augment_clips
 from estimator.training.trainer import (
     TrainOptions,
     epoch_batches,
@@ -87,6 +88,7 @@ def test_paper_preset_is_tables_2_and_3() -> None:
     assert c is not None
     assert (c.learning_rate, c.batch_frames, c.iterations) == (1e-5, 50, 100_000)
     assert (c.loss_alpha, c.loss_eps, plan.model.cnn_dropout) == (0.8, 0.01, 0.5)
+    assert c.loss_log_rho and (c.augment_shift_px, c.augment_gain) == (0, 0.0)  # no augmentation
     assert (plan.model.input_size_px, plan.model.feature_dim) == (224, 4096)
     lstm = plan.lstm
     assert (lstm.learning_rate, lstm.batch_windows, lstm.loss_alpha) == (0.0025, 512, 0.75)
@@ -121,6 +123,38 @@ def test_unknown_names_are_refused() -> None:
 
 
 # ------------------------------------------------------------------------------ batching
+
+
+def test_augmentation_shifts_and_scales_each_clip_as_one() -> None:
+    """Every frame of a clip moves by the same (dy, dx) with zero fill and gets the same gain."""
+    torch.manual_seed(0)
+    x = torch.zeros(6, 4, 3, 16, 16)
+    x[..., 8, 8] = 1.0  # one bright pixel per frame and channel
+    out = augment_clips(x, max_shift_px=3, gain=0.2)
+    assert out.shape == x.shape
+    moved = set()
+    for clip in out:
+        pos = [tuple(torch.nonzero(f[0]).tolist()[0]) for f in clip]
+        val = {round(float(f[0].max()), 6) for f in clip}
+        assert len(set(pos)) == 1 and len(val) == 1  # the whole clip moved and scaled alike
+        (dy, dx), (g,) = (pos[0][0] - 8, pos[0][1] - 8), val
+        assert max(abs(dy), abs(dx)) <= 3 and 0.8 <= g <= 1.2
+        assert float(clip.abs().sum()) == pytest.approx(4 * 3 * g)  # nothing else appeared
+        moved.add((dy, dx))
+    assert len(moved) > 1  # clips get their own draws
+    torch.manual_seed(0)
+    a = augment_clips(x, 3, 0.2)
+    torch.manual_seed(0)
+    assert torch.equal(a, out)  # seeded by torch's generator
+
+
+def test_cnn_stage_loss_follows_the_plan() -> None:
+    """The cpu compact plan trains stage 1 with rho(x) = x and augmentation; paper: ln, none."""
+    cpu = resolve_plan("cpu", "III", "A", "compact").cnn
+    assert cpu is not None and not cpu.loss_log_rho
+    assert cpu.augment_shift_px > 0 and cpu.augment_gain > 0
+    with pytest.raises(ValueError, match="augment"):
+        dataclasses.replace(cpu, augment_gain=1.5)
 
 
 def test_epoch_batches_are_seeded_and_split_between_ranks(dataset: Path, tmp_path: Path) -> None:

@@ -125,6 +125,8 @@ def test_training_draws_vary_within_the_ranges() -> None:
         "depth_scale": [d.depth_scale for d in draws],
         "path_offset_m": [x for d in draws for x in d.path_offset_m],
         "speed_scale": [d.speed_scale for d in draws],
+        "drag_yaw_rad": [d.drag_yaw_rad for d in draws],
+        "tissue_height_m": [d.tissue_height_m for d in draws],
     }
     for name, values in scalars.items():
         r = getattr(rec, name)
@@ -140,6 +142,7 @@ def test_training_draws_vary_within_the_ranges() -> None:
     assert scn["tissue"]["pos_m"][0] == pytest.approx(
         nominal.tissue.pos_m[0] + d.tissue_offset_m[0]
     )
+    assert scn["tissue"]["pos_m"][2] == pytest.approx(nominal.tissue.pos_m[2] + d.tissue_height_m)
     cam = scn["cameras"][0]
     nominal_cam = nominal.cameras[d.cameras[0].view]
     assert cam["name"] == nominal_cam.name
@@ -161,6 +164,14 @@ def test_task_randomization() -> None:
     assert task[4]["distance_m"] == pytest.approx(nominal[4]["distance_m"] * d.depth_scale)
     shift = np.subtract(task[1]["target_m"], nominal[1]["target_m"])
     np.testing.assert_allclose(shift, [d.path_offset_m[0] / 0.5, d.path_offset_m[1] / 0.5, 0.0])
+    # the sideways pull turns by the drawn yaw about the vertical; the lift stays vertical
+    side = [i for i, p in enumerate(nominal) if p["type"] == "pull" and "direction" in p]
+    assert side, "record_pull.toml has a sideways pull"
+    c, s_ = np.cos(d.drag_yaw_rad), np.sin(d.drag_yaw_rad)
+    for i in side:
+        x, y, z = nominal[i]["direction"]
+        np.testing.assert_allclose(task[i]["direction"], [c * x - s_ * y, s_ * x + c * y, z])
+    assert "direction" not in task[4]  # the lift keeps the default, straight up
 
 
 def test_test_set_draws_outside_the_ranges() -> None:
@@ -176,6 +187,7 @@ def test_test_set_draws_outside_the_ranges() -> None:
         "tissue_offset_m": [x for d in draws for x in d.tissue_offset_m],
         "tissue_yaw_rad": [d.tissue_yaw_rad for d in draws],
         "camera_jitter_m": [c.jitter_m for d in draws for c in d.cameras],
+        "tissue_height_m": [d.tissue_height_m for d in draws],
     }
     for name, values in outside.items():
         r = getattr(rec, name)
