@@ -38,6 +38,7 @@ from estimator.estimators.rcnn import (
     load_rcnn,
 )
 from estimator.exceptions import ModelFileError
+from estimator.models.rcnn import tool_inputs
 from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
 from estimator.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
 from estimator.preprocessing import preprocess_offline
@@ -210,7 +211,7 @@ def predict_offline(loaded: LoadedRCNN, ep: Episode, device: str = "cpu") -> Flo
             frames = preprocess_offline(ds, loaded.preprocess)  # (N, 3, S, S)
         parts.append(extract_features(model.backbone, frames, device))
     if cfg.uses_tool:
-        parts.append(loaded.scaling.normalize_tool(ep.x_tool).astype(np.float32))
+        parts.append(tool_inputs(loaded.scaling.normalize_tool(ep.x_tool), cfg.tool_velocity_gain))
     phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(device)[None]  # (1, N, D)
     y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
     return loaded.scaling.denormalize_wrench(y)

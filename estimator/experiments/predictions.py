@@ -27,6 +27,7 @@ from estimator.dataset import Episode
 from estimator.estimators.armax import ArmaxModel
 from estimator.estimators.rcnn import LoadedRCNN, SignalScaling, load_rcnn
 from estimator.evaluation import EpisodePrediction, describe_model, predict_streaming
+from estimator.models.rcnn import tool_inputs
 from estimator.observation import FloatArray
 from estimator.registry import create
 from estimator.training.features import Mode, cached_features, state_digest
@@ -104,7 +105,7 @@ class ModelRunner:
         if model.config.uses_video:
             parts.append(np.asarray(self.features(episode, mode), np.float32))
         if model.config.uses_tool:
-            parts.append(tool.astype(np.float32))
+            parts.append(tool_inputs(tool, model.config.tool_velocity_gain))
         phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(self.device)[None]  # (1, N, D)
         y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
         return self.scaling.denormalize_wrench(y)

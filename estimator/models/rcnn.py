@@ -14,6 +14,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
+import numpy as np
+import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
@@ -65,6 +67,10 @@ class RCNNConfig:
         peephole: Peephole connections in the CIFG cell.
         tool_dim: Width of phi_tool (8: [P, Lambda, theta, s]; the paper used 4).
         time_steps: Training sequence length T (paper: 64); the model itself runs any length.
+        tool_velocity_gain: 0 (the paper): phi_tool is the normalized X_tool. > 0: three more
+            inputs, gain * (P_t - P_{t-1}) of the normalized tip position (causal; 0 at the
+            first step), so the recurrent net need not learn to differentiate a position that
+            moves ~0.01 normalized units per step (see `tool_inputs`).
         normalization: Placeholder for the scales the estimator applies outside the model,
             normalized = (physical - offset) * scale, per key in `NORMALIZATION_KEYS`
             (tool_* of length tool_dim, wrench_* of length 6). Empty: identity.
@@ -84,6 +90,7 @@ class RCNNConfig:
     peephole: bool = False
     tool_dim: int = TOOL_DIM
     time_steps: int = 64
+    tool_velocity_gain: float = 0.0
     normalization: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -104,6 +111,9 @@ class RCNNConfig:
             raise ValueError(
                 f"input_size_px: must be >= 32 (five 2x downsamplings), got {self.input_size_px}"
             )
+        g = self.tool_velocity_gain
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g < 1e6:
+            raise ValueError(f"tool_velocity_gain: must be a number >= 0, got {g!r}")
         for name in ("dropout", "cnn_dropout"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not 0.0 <= value < 1.0:
@@ -137,7 +147,12 @@ class RCNNConfig:
     @property
     def recurrent_input_dim(self) -> int:
         """Width of Phi_t for this case."""
-        return self.feature_dim * self.uses_video + self.tool_dim * self.uses_tool
+        return self.feature_dim * self.uses_video + self.tool_input_dim * self.uses_tool
+
+    @property
+    def tool_input_dim(self) -> int:
+        """Width of phi_tool: tool_dim, plus 3 velocity inputs when tool_velocity_gain > 0."""
+        return self.tool_dim + (VELOCITY_DIM if self.tool_velocity_gain > 0 else 0)
 
     @classmethod
     def paper(cls, case: str = "III", backbone: str = "vgg16") -> RCNNConfig:
@@ -206,6 +221,32 @@ BACKBONES: dict[str, Callable[[RCNNConfig], nn.Module]] = {
 }
 
 
+VELOCITY_DIM = 3  # the tip position's three coordinates
+
+
+def tool_inputs(
+    tool: npt.NDArray[np.floating[Any]], gain: float, previous: npt.ArrayLike | None = None
+) -> npt.NDArray[np.float32]:
+    """phi_tool of a normalized tool sequence (N, tool_dim): itself, and with `gain` > 0 the
+    causal first difference of its first three columns (the tip position) times `gain`.
+
+    Args:
+        tool: Normalized X_tool sequence, (N, tool_dim).
+        gain: `RCNNConfig.tool_velocity_gain`; 0 returns the input unchanged.
+        previous: The normalized tool vector before `tool[0]` (streaming); None: the first
+            step's difference is 0.
+    """
+    x = np.asarray(tool, np.float32)
+    if x.ndim != 2:
+        raise ValueError(f"tool must be (N, tool_dim), got {x.shape}")
+    if gain <= 0:
+        return x
+    before = x[:1] if previous is None else np.asarray(previous, np.float32).reshape(1, -1)
+    prev = np.concatenate([before, x[:-1]])  # (N, tool_dim): the step before each step
+    velocity = np.float32(gain) * (x[:, :VELOCITY_DIM] - prev[:, :VELOCITY_DIM])
+    return np.concatenate([x, velocity], axis=1)
+
+
 class RCNN(nn.Module):
     """CNN features and tool data, per the config's case, into a recurrent wrench regressor.
 
@@ -232,15 +273,20 @@ class RCNN(nn.Module):
             peephole=config.peephole,
         )
         self._state: RecurrentState | None = None
+        self._prev_tool: Tensor | None = None  # last streamed tool vector (velocity inputs)
 
     def _video_features(self, frames: Tensor) -> Tensor:
         assert self.backbone is not None
         return cast(Backbone, self.backbone).features(frames)
 
-    def encode(self, frames: Tensor | None, tool: Tensor | None) -> Tensor:
+    def encode(
+        self, frames: Tensor | None, tool: Tensor | None, previous_tool: Tensor | None = None
+    ) -> Tensor:
         """Phi, (B, T, recurrent_input_dim), from frames (B, T, C, H, W) and tool (B, T, tool_dim).
 
-        Inputs the case does not use may be None (and are ignored otherwise).
+        Inputs the case does not use may be None (and are ignored otherwise). `previous_tool`
+        (B, 1, tool_dim) is the tool vector before `tool[:, 0]` for the velocity inputs
+        (`RCNNConfig.tool_velocity_gain`); None: the first step's velocity is 0.
         """
         parts = []
         if self.config.uses_video:
@@ -256,7 +302,13 @@ class RCNN(nn.Module):
                 raise ValueError(
                     f"tool data has {tool.shape[-1]} values, config says {self.config.tool_dim}"
                 )
-            parts.append(tool)  # (B, T, tool_dim)
+            g = self.config.tool_velocity_gain
+            if g > 0:  # the same as `tool_inputs`, per sequence of the batch
+                first = tool[:, :1] if previous_tool is None else previous_tool
+                prev = torch.cat([first, tool[:, :-1]], dim=1)
+                vel = g * (tool[..., :VELOCITY_DIM] - prev[..., :VELOCITY_DIM])
+                tool = torch.cat([tool, vel], dim=-1)
+            parts.append(tool)  # (B, T, tool_input_dim)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]  # (B, T, D)
 
     def forward(self, frames: Tensor | None, tool: Tensor | None = None) -> Tensor:
@@ -266,6 +318,7 @@ class RCNN(nn.Module):
     def reset_state(self) -> None:
         """Forget the streaming state (call at the start of each episode)."""
         self._state = None
+        self._prev_tool = None
 
     def step(self, frame: Tensor | None, tool: Tensor | None = None) -> Tensor:
         """Advance the streaming state by one observation and return its wrench, (6,).
@@ -277,7 +330,8 @@ class RCNN(nn.Module):
         with torch.inference_mode():
             frames = None if frame is None else frame.reshape(1, 1, *frame.shape[-3:])
             tools = None if tool is None else tool.reshape(1, 1, -1)
-            phi = self.encode(frames, tools)[:, 0]  # (1, D)
+            phi = self.encode(frames, tools, previous_tool=self._prev_tool)[:, 0]  # (1, D)
+            self._prev_tool = tools
             y, self._state = self.recurrent.step(phi, self._state)  # (1, 6)
         return y[0]
 

@@ -274,12 +274,31 @@ def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
     return TrainingPlan("cpu", case, loss, "vgg16", model, cnn, lstm, "reduced", 8, 4)
 
 
+#: `RCNNConfig.tool_velocity_gain` of the cpu compact plans: a tip moving 7.5 mm/s (a drag)
+#: gives velocity inputs of ~0.15 at 50 fps with positions normalized to +/-1 over ~4 cm.
+TOOL_VELOCITY_GAIN = 20.0
+#: Recurrent dropout of the cpu compact plans (the paper's table 3: 0.75 case I, 0.25 else).
+CPU_RECURRENT_DROPOUT = 0.1
+
+
 def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     uses_video = CASES[case][0]
     if uses_video and backbone == "vgg16":
         return _cpu_vgg16(case, loss)
     rec = _recurrent_table3(case)
-    model = RCNNConfig(backbone="compact", case=case, input_size_px=112, feature_dim=256, **rec)
+    # Velocity inputs (departure from the paper's phi_tool, docs/training.md): the LSTM did not
+    # learn the drag forces from positions that move ~0.01 normalized units per step.
+    # Recurrent dropout 0.1 instead of table 3's 0.75 (I) / 0.25 (II, III): with 0.75 the
+    # tool-only LSTM's held-out mean PCC stayed at 0.20 (0.54 with 0.1), docs/training.md.
+    rec["dropout"] = CPU_RECURRENT_DROPOUT
+    model = RCNNConfig(
+        backbone="compact",
+        case=case,
+        input_size_px=112,
+        feature_dim=256,
+        tool_velocity_gain=TOOL_VELOCITY_GAIN,
+        **rec,
+    )
     cnn: CNNStageConfig | None = None
     if uses_video:
         # Departures from the paper's stage 1, measured in docs/training.md: rho(x) = x (with
@@ -303,7 +322,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         batch_windows=64,
         loss_alpha=LOSSES[loss],
         window_stride=8,
-        epochs=20,
+        epochs=40,
         grad_clip_norm=5.0,
         checkpoint_every=200,
     )

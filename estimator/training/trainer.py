@@ -69,7 +69,7 @@ from estimator.dataset import (
 from estimator.estimators.armax import ArmaxModel, ArmaxOrders
 from estimator.estimators.rcnn import CASE_ESTIMATORS, SignalScaling
 from estimator.exceptions import ModelFileError
-from estimator.models.rcnn import RCNN
+from estimator.models.rcnn import RCNN, tool_inputs
 from estimator.models.vgg16 import VGG16Regressor, load_torchvision_weights
 from estimator.normalization import Normalizer
 from estimator.preprocessing import PAPER_K, PreprocessConfig
@@ -834,7 +834,9 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             video = {p: features(p) for p in episodes}
 
         def feature_episode(p: Path) -> FeatureEpisode:
-            tool = scaling.normalize_tool(episodes[p].x_tool).astype(np.float32)
+            tool = tool_inputs(
+                scaling.normalize_tool(episodes[p].x_tool), plan.model.tool_velocity_gain
+            )
             return FeatureEpisode(
                 video.get(p) if plan.model.uses_video else None,
                 tool if plan.model.uses_tool else None,

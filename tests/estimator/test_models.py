@@ -6,6 +6,7 @@ import dataclasses
 import pickle
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -21,6 +22,7 @@ from estimator.models import (
     VGG16Regressor,
     load_torchvision_weights,
 )
+from estimator.models.rcnn import tool_inputs
 
 # torchvision.models.vgg16().state_dict().keys(), in order.
 TORCHVISION_VGG16_KEYS = [
@@ -201,6 +203,35 @@ def test_compact_cnn_pool_size_keeps_where_things_are() -> None:
     assert again.pool_size == 4 and again.fc7.in_features == 128
     with pytest.raises(ValueError, match="pool_size"):
         CompactCNN(pool_size=0)
+
+
+def test_tool_velocity_inputs_stream_like_the_sequence() -> None:
+    """With tool_velocity_gain > 0, phi_tool gains gain * (P_t - P_{t-1}); forward over a
+    sequence, `tool_inputs` on the arrays and step-by-step streaming give the same wrench."""
+    torch.manual_seed(0)
+    cfg = RCNNConfig(case="I", hidden=8, layers=1, tool_velocity_gain=20.0)
+    assert cfg.recurrent_input_dim == 8 + 3
+    model = RCNN(cfg).eval()
+    tool = torch.randn(1, 12, 8)
+    with torch.no_grad():
+        batch = model(None, tool)[0]
+        phi = tool_inputs(tool[0].numpy(), 20.0)
+        np.testing.assert_allclose(
+            phi[1:, 8:], 20.0 * np.diff(tool[0, :, :3].numpy(), axis=0), rtol=1e-5
+        )
+        assert not phi[0, 8:].any()  # no step before the first
+        arrays = model.recurrent(torch.from_numpy(phi)[None])[0]
+    model.reset_state()
+    streamed = torch.stack([model.step(None, tool[0, t]) for t in range(12)])
+    torch.testing.assert_close(batch, arrays)
+    torch.testing.assert_close(batch, streamed)
+    model.reset_state()  # a reset forgets the last position: the first velocity is 0 again
+    torch.testing.assert_close(
+        model.step(None, tool[0, 5]),
+        model.recurrent(torch.from_numpy(tool_inputs(tool[0, 5:6].numpy(), 20.0))[None])[0, 0],
+    )
+    with pytest.raises(ValueError, match="tool_velocity_gain"):
+        RCNNConfig(tool_velocity_gain=-1.0)
 
 
 def test_compact_cnn_five_stride_two_blocks() -> None:

@@ -149,12 +149,20 @@ def test_augmentation_shifts_and_scales_each_clip_as_one() -> None:
 
 
 def test_cnn_stage_loss_follows_the_plan() -> None:
-    """The cpu compact plan trains stage 1 with rho(x) = x and augmentation; paper: ln, none."""
+    """The cpu compact plan trains stage 1 with rho(x) = x and augmentation and gives the LSTM
+    velocity inputs and dropout 0.1; the paper plan keeps ln, no augmentation, X_tool only."""
     cpu = resolve_plan("cpu", "III", "A", "compact").cnn
     assert cpu is not None and not cpu.loss_log_rho
     assert cpu.augment_shift_px > 0 and cpu.augment_gain > 0
     with pytest.raises(ValueError, match="augment"):
         dataclasses.replace(cpu, augment_gain=1.5)
+    for case in ("I", "III"):  # the same recurrent departures for rcnn and its tool baseline
+        model = resolve_plan("cpu", case, "A", "compact").model
+        assert model.tool_velocity_gain > 0 and model.dropout == 0.1
+        assert model.recurrent_input_dim == model.feature_dim * model.uses_video + 8 + 3
+        paper = resolve_plan("paper", case, "A", "vgg16").model
+        assert paper.tool_velocity_gain == 0
+        assert paper.recurrent_input_dim == 4096 * paper.uses_video + 8
 
 
 def test_epoch_batches_are_seeded_and_split_between_ranks(dataset: Path, tmp_path: Path) -> None:
