@@ -79,15 +79,19 @@ def geometry_of(
     return EpisodeGeometry(task, depth, lift, float(stiffness), np.asarray(fz, np.float64))
 
 
-def design(geoms: Sequence[EpisodeGeometry], with_stiffness: bool) -> FloatArray:
-    """Regressors: 1, depth^1..3, lift^1..3 (and each times the stiffness), stacked."""
+def design(
+    geoms: Sequence[EpisodeGeometry], with_stiffness: bool, stiffness_scale: float = 1.0
+) -> FloatArray:
+    """Regressors: 1, depth^1..3, lift^1..3 (depth and lift in cm), and with `with_stiffness`
+    each of those times stiffness * stiffness_scale, stacked over the episodes."""
     rows = []
     for g in geoms:
-        cols = [np.ones_like(g.depth_m)]
-        cols += [g.depth_m**k for k in range(1, DEGREE + 1)]
-        cols += [g.lift_m**k for k in range(1, DEGREE + 1)]
+        depth_cm, lift_cm = 100.0 * g.depth_m, 100.0 * g.lift_m
+        cols = [np.ones_like(depth_cm)]
+        cols += [depth_cm**k for k in range(1, DEGREE + 1)]
+        cols += [lift_cm**k for k in range(1, DEGREE + 1)]
         if with_stiffness:
-            cols += [c * g.stiffness for c in cols[1:]]
+            cols += [c * (g.stiffness * stiffness_scale) for c in cols[1:]]
         rows.append(np.stack(cols, axis=1))
     return np.concatenate(rows)
 
@@ -110,14 +114,8 @@ def reference_pcc(
     if not source:
         raise ValueError("no episodes to fit")
     scale = 1.0 / float(np.mean([g.stiffness for g in source]))  # keep columns comparable
-    rescale = [
-        EpisodeGeometry(g.task, g.depth_m * 100, g.lift_m * 100, g.stiffness * scale, g.fz)
-        for g in (*source, *scored)
-    ]
-    a_fit, a_score = (
-        design(rescale[: len(source)], with_stiffness),
-        design(rescale[len(source) :], with_stiffness),
-    )
+    a_fit = design(source, with_stiffness, scale)
+    a_score = design(scored, with_stiffness, scale)
     coef = np.linalg.lstsq(a_fit, np.concatenate([g.fz for g in source]), rcond=None)[0]
     return _pcc(a_score @ coef, np.concatenate([g.fz for g in scored]))
 
@@ -157,6 +155,6 @@ def reference_table(
         out[task] = {
             "geometry": reference_pcc(mine, src),
             "geometry_and_stiffness": reference_pcc(mine, src, with_stiffness=True),
-            "episodes": float(len(mine)),
+            "episodes": len(mine),
         }
     return out

@@ -224,27 +224,24 @@ BACKBONES: dict[str, Callable[[RCNNConfig], nn.Module]] = {
 VELOCITY_DIM = 3  # the tip position's three coordinates
 
 
-def tool_inputs(
-    tool: npt.NDArray[np.floating[Any]], gain: float, previous: npt.ArrayLike | None = None
-) -> npt.NDArray[np.float32]:
-    """phi_tool of a normalized tool sequence (N, tool_dim): itself, and with `gain` > 0 the
-    causal first difference of its first three columns (the tip position) times `gain`.
+def with_velocity(tool: Tensor, gain: float, previous: Tensor | None = None) -> Tensor:
+    """(B, T, tool_dim) -> (B, T, tool_dim + 3): the causal first difference of the tip
+    position (the first three columns) times `gain` appended; `previous` (B, 1, tool_dim) is
+    the step before `tool[:, 0]` (None: the first step's difference is 0)."""
+    first = tool[:, :1] if previous is None else previous
+    prev = torch.cat([first, tool[:, :-1]], dim=1)
+    return torch.cat([tool, gain * (tool[..., :VELOCITY_DIM] - prev[..., :VELOCITY_DIM])], dim=-1)
 
-    Args:
-        tool: Normalized X_tool sequence, (N, tool_dim).
-        gain: `RCNNConfig.tool_velocity_gain`; 0 returns the input unchanged.
-        previous: The normalized tool vector before `tool[0]` (streaming); None: the first
-            step's difference is 0.
-    """
+
+def tool_inputs(tool: npt.NDArray[np.floating[Any]], gain: float) -> npt.NDArray[np.float32]:
+    """phi_tool of a whole normalized tool sequence (N, tool_dim), as `RCNN.encode` forms it:
+    itself, and with `gain` > 0 (`RCNNConfig.tool_velocity_gain`) `with_velocity` of it."""
     x = np.asarray(tool, np.float32)
     if x.ndim != 2:
         raise ValueError(f"tool must be (N, tool_dim), got {x.shape}")
     if gain <= 0:
         return x
-    before = x[:1] if previous is None else np.asarray(previous, np.float32).reshape(1, -1)
-    prev = np.concatenate([before, x[:-1]])  # (N, tool_dim): the step before each step
-    velocity = np.float32(gain) * (x[:, :VELOCITY_DIM] - prev[:, :VELOCITY_DIM])
-    return np.concatenate([x, velocity], axis=1)
+    return with_velocity(torch.from_numpy(x)[None], gain)[0].numpy()
 
 
 class RCNN(nn.Module):
@@ -302,12 +299,8 @@ class RCNN(nn.Module):
                 raise ValueError(
                     f"tool data has {tool.shape[-1]} values, config says {self.config.tool_dim}"
                 )
-            g = self.config.tool_velocity_gain
-            if g > 0:  # the same as `tool_inputs`, per sequence of the batch
-                first = tool[:, :1] if previous_tool is None else previous_tool
-                prev = torch.cat([first, tool[:, :-1]], dim=1)
-                vel = g * (tool[..., :VELOCITY_DIM] - prev[..., :VELOCITY_DIM])
-                tool = torch.cat([tool, vel], dim=-1)
+            if self.config.tool_velocity_gain > 0:
+                tool = with_velocity(tool, self.config.tool_velocity_gain, previous_tool)
             parts.append(tool)  # (B, T, tool_input_dim)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]  # (B, T, D)
 
