@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 
 from robots.arm_description import arm_spec, clean_urdf
 from robots.instrument import HOUSING_LENGTH_M, HOUSING_RADIUS_M, InstrumentGeometry
@@ -69,6 +70,29 @@ def camera_xyaxes(cam: CameraConfig) -> np.ndarray:
     x /= np.linalg.norm(x)
     y = np.cross(x, fwd)
     return np.concatenate([x, y])
+
+
+def project_point(cam: CameraConfig, point_m: npt.ArrayLike) -> tuple[float, float]:
+    """Pixel (row, column) of world point `point_m` in `cam`'s image, as MuJoCo renders it.
+
+    Pinhole with the vertical field of view `fovy_deg`, square pixels, rows counted from the
+    top. The point must lie in front of the camera.
+
+    Raises:
+        ValueError: The point is behind the camera or in its plane.
+    """
+    pos = np.asarray(cam.pos_m, dtype=float)
+    xy = camera_xyaxes(cam)
+    right, up = xy[:3], xy[3:]
+    fwd = np.cross(up, right)  # MuJoCo cameras look along -z, z = x cross y
+    point = np.asarray(point_m, dtype=float)
+    d = point - pos
+    depth = float(d @ fwd)
+    if depth <= 1e-9:
+        raise ValueError(f"camera {cam.name}: point {point.tolist()} is not in front of it")
+    f = 0.5 * cam.height / np.tan(np.radians(cam.fovy_deg) / 2.0)  # [px]
+    row = 0.5 * cam.height - f * float(d @ up) / depth
+    return (row, 0.5 * cam.width + f * float(d @ right) / depth)
 
 
 def _arm_mjcf(name: str) -> ET.Element:

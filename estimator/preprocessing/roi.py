@@ -30,6 +30,15 @@ interpolation, then a centred moving average of `offline_span_frames` (zero lag)
 
 The window has the paper's size in proportion to the frame (`fraction_hw`) and always lies
 inside the frame.
+
+Thresholds. The first defaults (80 px copy, thresholds 20 / 6 gray levels) were tuned on
+synthetic bars. On the recorded episodes (docs/dataset.md) the gray shaft differs from the
+running mean by 5-15 gray levels after the downscaling and blur, so the mask was empty in most
+frames, and the wrist at the top of the frame became the target when the tool dragged. In
+contact frames the projected tool tip then lay inside the CNN's square in 38 % of them
+(9 episodes). A full-resolution copy with thresholds 3.5 / 2.5 raised that to 95 %, and to
+93 % on 14 other episodes (train and test, all four views), for about 1 ms more per 320x240
+frame (`bench/estimator.py`).
 """
 
 from __future__ import annotations
@@ -59,14 +68,16 @@ class RoiConfig:
     fraction_hw: tuple[float, float] = dataclasses.field(
         default=PAPER_ROI_FRACTION_HW, metadata={"gt": 0.0, "max": 1.0, "length": 2}
     )
-    # Width [px] of the downscaled copy the mask is computed on (reached by halving: approx.).
-    analysis_width_px: int = dataclasses.field(default=80, metadata={"min": 16})
+    # Width [px] of the downscaled copy the mask is computed on (reached by halving: approx.);
+    # 320 keeps a 320-wide frame whole: a shaft a few pixels wide vanishes in a 4x smaller copy.
+    analysis_width_px: int = dataclasses.field(default=320, metadata={"min": 16})
     # Gaussian blur before thresholding [px of the downscaled copy].
     blur_sigma_px: float = dataclasses.field(default=1.0, metadata={"min": 0.0})
-    # |frame - mean frame| above this is foreground [gray levels, 0..255].
-    mean_threshold: float = dataclasses.field(default=20.0, metadata={"gt": 0.0})
-    # |frame_t - frame_{t-1}| above this is motion [gray levels, 0..255].
-    diff_threshold: float = dataclasses.field(default=6.0, metadata={"gt": 0.0})
+    # |frame - mean frame| above this is foreground [gray levels, 0..255]. A gray shaft over
+    # gray and red tissue differs from the running mean by only ~5-15 levels (module doc).
+    mean_threshold: float = dataclasses.field(default=3.5, metadata={"gt": 0.0})
+    # |frame_t - frame_{t-L}| above this is motion [gray levels, 0..255].
+    diff_threshold: float = dataclasses.field(default=2.5, metadata={"gt": 0.0})
     # Motion is the difference to the frame this many frames earlier (the oldest one early on).
     motion_lag_frames: int = dataclasses.field(default=10, metadata={"min": 1})
     # Foreground blobs smaller than this share of the frame are ignored.

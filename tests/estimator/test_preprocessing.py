@@ -216,8 +216,10 @@ def test_roi_finds_a_slowly_pressing_tool_by_its_motion_over_several_frames() ->
     """A bar entering from the top at 0.15 px per frame (a press seen from afar).
 
     Frame-to-frame differences stay under the motion threshold; against the frame
-    `motion_lag_frames` earlier they do not, so the default tracker finds the tip and the
-    one-frame variant (the old behaviour) finds it far less often.
+    `motion_lag_frames` earlier they do not, so the default lag finds the tip and the
+    one-frame variant (the old behaviour) finds it far less often. Copy width and thresholds
+    are set explicitly (80 px, 6 and 20 gray levels): the lag is what is tested, at a threshold
+    the per-frame motion stays under.
     """
     bg = textured_background()
     frames, tips = [], []
@@ -231,7 +233,10 @@ def test_roi_finds_a_slowly_pressing_tool_by_its_motion_over_several_frames() ->
         tips.append((tip, 64.0))
 
     def hits(lag: int) -> int:
-        tracker = RoiTracker(RoiConfig(motion_lag_frames=lag))
+        cfg = RoiConfig(
+            motion_lag_frames=lag, analysis_width_px=80, diff_threshold=6.0, mean_threshold=20.0
+        )
+        tracker = RoiTracker(cfg)
         remover = RunningMeanRemover()
         n = 0
         for f, (ty, tx) in zip(frames, tips, strict=True):

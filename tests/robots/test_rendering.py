@@ -3,26 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from robots.scene_builder import camera_xyaxes, project_point
 from robots.scene_config import CameraConfig, SceneConfig
 from robots.simulation import SlaveSimulation
 
 from .conftest import Driver
-
-
-def _project(cam: CameraConfig, point: np.ndarray) -> tuple[int, int]:
-    """Pixel (row, col) of a world point for a camera looking at cam.look_at_m."""
-    from robots.scene_builder import camera_xyaxes
-
-    ax = camera_xyaxes(cam)
-    x, y = ax[:3], ax[3:]
-    z = np.cross(x, y)
-    rel = point - np.asarray(cam.pos_m)
-    pc = np.array([rel @ x, rel @ y, rel @ z])
-    f = 0.5 * cam.height / np.tan(np.deg2rad(cam.fovy_deg) / 2)
-    col = cam.width / 2 + f * pc[0] / -pc[2]
-    row = cam.height / 2 - f * pc[1] / -pc[2]
-    return int(row), int(col)
 
 
 def test_frames_of_every_camera_including_480x640() -> None:
@@ -53,9 +40,22 @@ def test_frame_changes_where_the_tissue_deforms() -> None:
     after = sim.render()[0].astype(int)
     sim.close()
     diff = np.abs(after - before).sum(axis=2)
-    r, c = _project(cam, np.array([0.525, 0.0, 0.1]))
+    r, c = (int(v) for v in project_point(cam, [0.525, 0.0, 0.1]))
     near = diff[max(r - 20, 0) : r + 20, max(c - 20, 0) : c + 20]
     corner = diff[:15, :15]
     assert near.mean() > 5.0 * (corner.mean() + 0.1)
     assert corner.max() == 0
     assert sim.cameras is None  # closed cleanly
+
+
+def test_project_point_is_the_pinhole_of_the_camera() -> None:
+    """The look-at point is the image centre, the frustum's top edge is row 0, and a point
+    behind the camera is refused (the rendering test above checks it against real pixels)."""
+    cam = CameraConfig(name="c", width=160, height=120, pos_m=(0.7, 0.1, 0.3))
+    assert project_point(cam, cam.look_at_m) == pytest.approx((60.0, 80.0))
+    look, pos = np.asarray(cam.look_at_m), np.asarray(cam.pos_m)
+    up = camera_xyaxes(cam)[3:]
+    top = look + up * float(np.linalg.norm(look - pos)) * np.tan(np.deg2rad(cam.fovy_deg) / 2)
+    assert project_point(cam, top)[0] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="not in front"):
+        project_point(cam, 2 * pos - look)
