@@ -97,11 +97,26 @@ class LSTMStageConfig:
     rmsprop_eps: float = 1e-8
     grad_clip_norm: float | None = None
     checkpoint_every: int = 1000
+    # Cosine annealing of the step size from learning_rate down to learning_rate * this over
+    # the stage's steps; None keeps it constant (the paper gives no schedule).
+    lr_final_fraction: float | None = None
 
     def __post_init__(self) -> None:
         _check_budget(self, "lstm")
         if self.batch_windows < 1 or self.window_stride < 1:
             raise ValueError("lstm: batch_windows and window_stride must be >= 1")
+        if self.lr_final_fraction is not None and not 0.0 <= self.lr_final_fraction <= 1.0:
+            raise ValueError(
+                f"lstm: lr_final_fraction must lie in [0, 1], got {self.lr_final_fraction}"
+            )
+
+    def learning_rate_at(self, step: int, total: int) -> float:
+        """Step size of optimizer step `step` (0-based) of `total`."""
+        if self.lr_final_fraction is None or total <= 1:
+            return self.learning_rate
+        f = self.lr_final_fraction
+        cosine = 0.5 * (1.0 + math.cos(math.pi * min(step, total - 1) / (total - 1)))
+        return self.learning_rate * (f + (1.0 - f) * cosine)
 
 
 def _check_budget(cfg: CNNStageConfig | LSTMStageConfig, stage: str) -> None:

@@ -20,7 +20,7 @@ from estimator.models import RCNN
 from estimator.preprocessing import PreprocessConfig
 from estimator.training import features
 from estimator.training.features import cached_features, cached_frames, extract_features
-from estimator.training.presets import PRESETS, resolve_plan
+from estimator.training.presets import PRESETS, LSTMStageConfig, resolve_plan
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode, augment_clips
 from estimator.training.trainer import (
     TrainOptions,
@@ -94,6 +94,7 @@ def test_paper_preset_is_tables_2_and_3() -> None:
     assert (lstm.learning_rate, lstm.batch_windows, lstm.loss_alpha) == (0.0025, 512, 0.75)
     assert (plan.model.layers, plan.model.hidden, plan.model.time_steps) == (2, 256, 64)
     assert plan.model.dropout == 0.25 and lstm.iterations == 57_900
+    assert lstm.lr_final_fraction is None  # a constant step size: the paper names no schedule
     one = resolve_plan("paper", "I", "B", "vgg16")
     assert one.cnn is None and one.model.hidden == 64 and one.model.dropout == 0.75
     assert one.lstm.loss_alpha == 1.0 and one.lstm.iterations == 99_000
@@ -107,6 +108,21 @@ def test_cpu_vgg16_is_labelled_reduced() -> None:
         assert "REDUCED" in plan.label and plan.model.input_size_px < 224
         assert plan.to_dict()["label"] == plan.label
     assert resolve_plan("cpu", "III", "A", "compact").fidelity == "compact"
+
+
+def test_cosine_schedule_runs_from_the_step_size_to_its_final_fraction() -> None:
+    """lr(0) = lr, lr(last) = lr * f, falling monotonically; None keeps it constant; a
+    fraction outside [0, 1] is refused."""
+    cfg = LSTMStageConfig(learning_rate=1e-3, batch_windows=8, loss_alpha=0.75, epochs=1)
+    assert {cfg.learning_rate_at(s, 100) for s in range(100)} == {1e-3}
+    cos = dataclasses.replace(cfg, lr_final_fraction=0.05)
+    lrs = [cos.learning_rate_at(s, 100) for s in range(100)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(5e-5)
+    assert lrs[50] == pytest.approx(1e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * 50 / 99))))
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert cos.learning_rate_at(500, 100) == pytest.approx(5e-5)  # past the end: the floor
+    with pytest.raises(ValueError, match="lr_final_fraction"):
+        dataclasses.replace(cfg, lr_final_fraction=1.5)
 
 
 def test_unknown_names_are_refused() -> None:
