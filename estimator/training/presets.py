@@ -266,6 +266,12 @@ def _recurrent_table3(case: str) -> dict[str, Any]:
     return {"hidden": rec.hidden, "layers": rec.layers, "dropout": rec.dropout}
 
 
+#: Stage 2's step size falls by a cosine to this share of its start (`cpu` and `quick`; the
+#: paper preset keeps it constant): with a constant one the held-out mean PCC swung by up to
+#: 0.28 from one epoch to the next over the last 20 of 40 (docs/training.md).
+CPU_LR_FINAL_FRACTION = 0.05
+
+
 def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
     """A reduced VGG16: the paper's network at 96 px, a few hundred steps on few episodes."""
     model = dataclasses.replace(RCNNConfig.paper(case, "vgg16"), input_size_px=96)
@@ -285,6 +291,7 @@ def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
         epochs=30,
         grad_clip_norm=5.0,
         checkpoint_every=100,
+        lr_final_fraction=CPU_LR_FINAL_FRACTION,
     )
     return TrainingPlan("cpu", case, loss, "vgg16", model, cnn, lstm, "reduced", 8, 4)
 
@@ -324,7 +331,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
             learning_rate=3e-4,  # 1e-3 killed every ReLU of the feature layer in epoch 0
             batch_frames=32,
             clip_frames=2,
-            epochs=4,
+            epochs=8,  # held-out Fz PCC 0.71 after 4 epochs, 0.77 after 8 (docs/training.md)
             eval_max_frames=2000,
             checkpoint_every=500,
             loss_log_rho=False,
@@ -340,6 +347,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         epochs=40,
         grad_clip_norm=5.0,
         checkpoint_every=200,
+        lr_final_fraction=CPU_LR_FINAL_FRACTION,
     )
     fidelity = "compact" if uses_video else "reduced"
     return TrainingPlan("cpu", case, loss, backbone, model, cnn, lstm, fidelity)
@@ -377,6 +385,7 @@ def _quick(case: str, loss: str, backbone: str) -> TrainingPlan:
         epochs=2,
         grad_clip_norm=5.0,
         checkpoint_every=10,
+        lr_final_fraction=CPU_LR_FINAL_FRACTION,
     )
     fidelity = "reduced" if vgg or not uses_video else "compact"
     limits = (2, 1) if vgg else (None, None)
