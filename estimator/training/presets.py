@@ -266,9 +266,11 @@ def _recurrent_table3(case: str) -> dict[str, Any]:
     return {"hidden": rec.hidden, "layers": rec.layers, "dropout": rec.dropout}
 
 
-#: Stage 2's step size falls by a cosine to this share of its start (`cpu` and `quick`; the
-#: paper preset keeps it constant): with a constant one the held-out mean PCC swung by up to
-#: 0.28 from one epoch to the next over the last 20 of 40 (docs/training.md).
+#: Stage 2's step size falls by a cosine to this share of its start in the video cases (II,
+#: III) of `cpu` and `quick`: with a constant one the RCNN's held-out mean PCC swung by up to
+#: 0.28 from one epoch to the next over the last 20 of 40. The tool-only LSTM (case I) and
+#: the paper preset keep a constant step: with the cosine, case I's held-out mean PCC after
+#: 40 epochs was 0.62 instead of 0.83 (docs/training.md).
 CPU_LR_FINAL_FRACTION = 0.05
 
 
@@ -347,7 +349,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         epochs=40,
         grad_clip_norm=5.0,
         checkpoint_every=200,
-        lr_final_fraction=CPU_LR_FINAL_FRACTION,
+        lr_final_fraction=CPU_LR_FINAL_FRACTION if uses_video else None,
     )
     fidelity = "compact" if uses_video else "reduced"
     return TrainingPlan("cpu", case, loss, backbone, model, cnn, lstm, fidelity)
@@ -385,7 +387,7 @@ def _quick(case: str, loss: str, backbone: str) -> TrainingPlan:
         epochs=2,
         grad_clip_norm=5.0,
         checkpoint_every=10,
-        lr_final_fraction=CPU_LR_FINAL_FRACTION,
+        lr_final_fraction=CPU_LR_FINAL_FRACTION if uses_video else None,
     )
     fidelity = "reduced" if vgg or not uses_video else "compact"
     limits = (2, 1) if vgg else (None, None)

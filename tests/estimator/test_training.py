@@ -123,6 +123,9 @@ def test_cosine_schedule_runs_from_the_step_size_to_its_final_fraction() -> None
     assert cos.learning_rate_at(500, 100) == pytest.approx(5e-5)  # past the end: the floor
     with pytest.raises(ValueError, match="lr_final_fraction"):
         dataclasses.replace(cfg, lr_final_fraction=1.5)
+    # the cpu preset anneals the video cases only (case I learnt less with it)
+    assert resolve_plan("cpu", "III").lstm.lr_final_fraction == 0.05
+    assert resolve_plan("cpu", "I").lstm.lr_final_fraction is None
 
 
 def test_unknown_names_are_refused() -> None:
