@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +47,30 @@ def resolve(req: RunRequest) -> Scenario:
         extra.append(f"seed={req.seed}")
     if req.endpoint:
         extra.append(f'estimator.endpoint="{req.endpoint}"')
-    return load_scenario(req.scenario, extra)
+    scn = load_scenario(req.scenario, extra)
+    shipped = default_model(scn)
+    if shipped is not None:
+        print(
+            f"teleop: {scn.estimator.name} uses {shipped} (the shipped model; --model picks "
+            "another)",
+            file=sys.stderr,
+        )
+        scn = load_scenario(req.scenario, [*extra, f'estimator.model="{shipped.as_posix()}"'])
+    return scn
+
+
+def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | None:
+    """The shipped model file of a learned estimator that names none, if it is there.
+
+    None when the scenario names a model or an endpoint, or the estimator needs no model.
+    """
+    from teleop.study import DEFAULT_MODEL_FILES
+
+    sel = scn.estimator
+    if sel.model or sel.endpoint or sel.name not in DEFAULT_MODEL_FILES:
+        return None
+    path = models_dir / DEFAULT_MODEL_FILES[sel.name]
+    return path if path.is_file() else None
 
 
 def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, dict[str, Any]]:

@@ -116,3 +116,21 @@ def test_summary_prints_undefined_values_as_na():
     assert "NRMSE n/a" in text and "lag n/a" in text and "position RMSE n/a" in text
     assert "real-time factor n/a" in text
     assert "outages 1" in text  # faults get their own line when there were any
+
+
+def test_learned_estimator_without_model_uses_the_shipped_one(tmp_path: Path) -> None:
+    """`teleop run ... --estimator rcnn` with no --model picks models/rcnn_compact_IIIA.json
+    when it is there; a named model, an estimator without one, or a missing file pick none."""
+    from teleop.scenario import load_scenario
+    from teleop.session import default_model
+
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "rcnn_compact_IIIA.json").write_text("{}")
+    rcnn = load_scenario(PUSH, ['estimator.name="rcnn"'])
+    assert default_model(rcnn, models) == models / "rcnn_compact_IIIA.json"
+    named = load_scenario(PUSH, ['estimator.name="rcnn"', f'estimator.model="{PUSH}"'])
+    assert default_model(named, models) is None
+    assert default_model(load_scenario(PUSH, ['estimator.name="oracle"']), models) is None
+    tool = load_scenario(PUSH, ['estimator.name="tool-lstm"'])
+    assert default_model(tool, models) is None  # no tool_lstm_IA.json there
