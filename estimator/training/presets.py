@@ -333,7 +333,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
             learning_rate=3e-4,  # 1e-3 killed every ReLU of the feature layer in epoch 0
             batch_frames=32,
             clip_frames=2,
-            epochs=8,  # held-out Fz PCC 0.71 after 4 epochs, 0.77 after 8 (docs/training.md)
+            epochs=8,  # held-out Fz PCC 0.71 after 4, 0.77 after 8 in one run (docs/training.md)
             eval_max_frames=2000,
             checkpoint_every=500,
             loss_log_rho=False,
