@@ -59,13 +59,21 @@ def resolve(req: RunRequest) -> Scenario:
     return scn
 
 
+#: Shipped model files of the learned estimators, in `models/` (`teleop run` without --model)
+#: or `teleop study --models-dir` (without --model-for).
+DEFAULT_MODEL_FILES = {
+    "rcnn": "rcnn_compact_IIIA.json",
+    "tool-lstm": "tool_lstm_IA.json",
+    "video-lstm": "video_lstm_IIA.json",
+    "armax": "armax.json",
+}
+
+
 def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | None:
     """The shipped model file of a learned estimator that names none, if it is there.
 
     None when the scenario names a model or an endpoint, or the estimator needs no model.
     """
-    from teleop.study import DEFAULT_MODEL_FILES
-
     sel = scn.estimator
     if sel.model or sel.endpoint or sel.name not in DEFAULT_MODEL_FILES:
         return None

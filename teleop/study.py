@@ -36,14 +36,6 @@ COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("ground_truth", "peak_force_N", "peak tissue force", "N"),
 )
 
-#: Model files looked up in --models-dir when --model-for does not name one.
-DEFAULT_MODEL_FILES = {
-    "rcnn": "rcnn_compact_IIIA.json",
-    "tool-lstm": "tool_lstm_IA.json",
-    "video-lstm": "video_lstm_IIA.json",
-    "armax": "armax.json",
-}
-
 
 @dataclass
 class StudyRequest:

@@ -2,8 +2,9 @@
 
 The paper extracts a 200x300 window (h x w) from 480x640 frames around the tool-tissue
 interaction, found from a foreground mask built from the mean-normalized and the raw frames
-with filtering, foreground extraction and morphology. Our version, on a downscaled grayscale
-copy so it costs tens of microseconds:
+with filtering, foreground extraction and morphology. Our version, on a grayscale copy
+halved down to about `analysis_width_px` (by default a 320-wide frame is used whole, about
+1 ms per frame; see "Thresholds" below):
 
 1. Downscale the raw and the mean-normalized frame by repeated halving to about
    `analysis_width_px` wide, and Gaussian-blur both (noise, specular speckle).

@@ -64,6 +64,10 @@ class CNNStageConfig:
     eval_max_frames: int = 5000  # held-out frames scored after each epoch (evenly spread clips)
     checkpoint_every: int = 1000  # optimizer steps between checkpoints (also every epoch end)
 
+    def learning_rate_at(self, step: int, total: int) -> float:
+        """Step size of optimizer step `step` of `total`: constant in stage 1."""
+        return self.learning_rate
+
     def __post_init__(self) -> None:
         _check_budget(self, "cnn")
         if self.augment_shift_px < 0 or not 0.0 <= self.augment_gain < 1.0:

@@ -371,9 +371,8 @@ def run_stage(
             t0 = time.perf_counter()
             for b in range(first, ipe):
                 torch.manual_seed(_step_seed(seed, stage.name, step, ctx.rank))
-                if isinstance(config, LSTMStageConfig):  # a pure function of step: resumable
-                    for group in optimizer.param_groups:
-                        group["lr"] = config.learning_rate_at(step, total)
+                for group in optimizer.param_groups:  # a pure function of step: resumable
+                    group["lr"] = config.learning_rate_at(step, total)
                 loss = stage.loss(net, stage.collate(batches[b]))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()

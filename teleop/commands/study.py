@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from teleop.cli import UsageError, _dump, register_command  # noqa: F401
-from teleop.study import DEFAULT_MODEL_FILES, StudyRequest, run_study
+from teleop.session import DEFAULT_MODEL_FILES
+from teleop.study import StudyRequest, run_study
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
