@@ -43,6 +43,7 @@ class SceneModel:
     arm_dof_ids: np.ndarray  # (n_arm,)
     arm_qpos_ids: np.ndarray  # (n_arm,)
     jaw_qpos_ids: np.ndarray  # (2,)
+    jaw_dof_ids: np.ndarray  # (2,)
     jaw_actuator_ids: np.ndarray  # (2,)
     arm_actuator_ids: np.ndarray  # (n_arm,) motor actuators
     instrument_body_ids: np.ndarray  # bodies rigidly or by joint part of the instrument
@@ -479,6 +480,7 @@ def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
         arm_dof_ids=np.array([model.jnt_dofadr[j] for j in arm_joint_ids]),
         arm_qpos_ids=np.array([model.jnt_qposadr[j] for j in arm_joint_ids]),
         jaw_qpos_ids=np.array([model.jnt_qposadr[model.joint(n).id] for n in JAW_JOINTS]),
+        jaw_dof_ids=np.array([model.jnt_dofadr[model.joint(n).id] for n in JAW_JOINTS]),
         jaw_actuator_ids=np.array([model.actuator(f"{n}_act").id for n in JAW_JOINTS]),
         arm_actuator_ids=np.array([model.actuator(f"{n}_motor").id for n in arm_joint_names]),
         instrument_body_ids=np.array(inst_bodies),

@@ -16,6 +16,13 @@ from robots.tool_data import tool_vector
 from robots.wrench_sensor import external_wrench_on_bodies, to_sensor_frame
 
 JAW_CLOSED_RAD = 0.05  # jaws count as closed below this opening [rad]
+#: Physics time the tissue gets to sag under gravity onto its foundation at `reset`, with the
+#: arm held still, before the clock starts at 0. Without it the first 0.2 s of every episode
+#: showed the shell settling by about 0.05 mm: sub-pixel, but on a tissue edge that lies
+#: along a pixel row (no yaw, the loop scenarios' front camera) a whole row flips at once,
+#: the window tracker took it for the tool, and the RCNN read a phantom tension of up to
+#: 2.5 N in free space. Measured: the shell comes within 1 % of its sag in about 0.15 s.
+TISSUE_SETTLE_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -70,14 +77,34 @@ class SlaveSimulation:
     def time_s(self) -> float:
         return float(self.data.time)
 
-    def reset(self, q: np.ndarray | None = None) -> None:
-        """Back to the home configuration (or q), jaws closed, tissue at rest."""
+    def reset(self, q: np.ndarray | None = None, settle_s: float = TISSUE_SETTLE_S) -> None:
+        """Back to the home configuration (or q), jaws closed, tissue at rest, time 0.
+
+        Args:
+            q: Arm configuration (n_arm,) [rad]; the home configuration if None.
+            settle_s: Physics time the tissue settles under gravity first, with the arm and
+                jaws held where they are (`TISSUE_SETTLE_S`); 0 starts from the unloaded,
+                flat shell.
+        """
+        if not settle_s >= 0.0:
+            raise ValueError(f"settle_s must be >= 0, got {settle_s!r}")
         mujoco.mj_resetData(self.model, self.data)
         self.grasp.release(self.data)
         q0 = self.slave_model.q_home if q is None else np.asarray(q, dtype=float)
         self.data.qpos[self.scene.arm_qpos_ids] = q0
         self._tau = np.zeros(self.n_arm)
         self.set_jaw(open_=False)
+        mujoco.mj_forward(self.model, self.data)
+        held = np.concatenate([self.scene.arm_qpos_ids, self.scene.jaw_qpos_ids])
+        held_dof = np.concatenate([self.scene.arm_dof_ids, self.scene.jaw_dof_ids])
+        pose = self.data.qpos[held].copy()
+        for _ in range(round(settle_s / self.model.opt.timestep)):
+            mujoco.mj_step(self.model, self.data)
+            self.data.qpos[held] = pose
+            self.data.qvel[held_dof] = 0.0
+        self.data.qvel[held_dof] = 0.0
+        self.data.qacc_warmstart[:] = 0.0
+        self.data.time = 0.0
         mujoco.mj_forward(self.model, self.data)
 
     def set_jaw(self, open_: bool) -> None:
