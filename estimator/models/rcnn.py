@@ -71,6 +71,12 @@ class RCNNConfig:
             inputs, gain * (P_t - P_{t-1}) of the normalized tip position (causal; 0 at the
             first step), so the recurrent net need not learn to differentiate a position that
             moves ~0.01 normalized units per step (see `tool_inputs`).
+        tool_input_scale: 1 (the paper): phi_tool as above. Otherwise phi_tool (X_tool and
+            the velocity inputs) is multiplied by it before it joins phi_video: 11 tool
+            inputs of about unit size beside 256 video features get a small share of the
+            first layer's input, and the video-first fit learned the pulling forces' lateral
+            components (which the tool path determines, in world axes, whatever the view)
+            poorly; see docs/training.md.
         normalization: Placeholder for the scales the estimator applies outside the model,
             normalized = (physical - offset) * scale, per key in `NORMALIZATION_KEYS`
             (tool_* of length tool_dim, wrench_* of length 6). Empty: identity.
@@ -91,6 +97,7 @@ class RCNNConfig:
     tool_dim: int = TOOL_DIM
     time_steps: int = 64
     tool_velocity_gain: float = 0.0
+    tool_input_scale: float = 1.0
     normalization: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -114,6 +121,9 @@ class RCNNConfig:
         g = self.tool_velocity_gain
         if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g < 1e6:
             raise ValueError(f"tool_velocity_gain: must be a number >= 0, got {g!r}")
+        g = self.tool_input_scale
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 < g < 1e6:
+            raise ValueError(f"tool_input_scale: must be a number > 0, got {g!r}")
         for name in ("dropout", "cnn_dropout"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not 0.0 <= value < 1.0:
@@ -233,15 +243,18 @@ def with_velocity(tool: Tensor, gain: float, previous: Tensor | None = None) -> 
     return torch.cat([tool, gain * (tool[..., :VELOCITY_DIM] - prev[..., :VELOCITY_DIM])], dim=-1)
 
 
-def tool_inputs(tool: npt.NDArray[np.floating[Any]], gain: float) -> npt.NDArray[np.float32]:
+def tool_inputs(
+    tool: npt.NDArray[np.floating[Any]], gain: float, scale: float = 1.0
+) -> npt.NDArray[np.float32]:
     """phi_tool of a whole normalized tool sequence (N, tool_dim), as `RCNN.encode` forms it:
-    itself, and with `gain` > 0 (`RCNNConfig.tool_velocity_gain`) `with_velocity` of it."""
+    itself, and with `gain` > 0 (`RCNNConfig.tool_velocity_gain`) `with_velocity` of it, all
+    times `scale` (`RCNNConfig.tool_input_scale`)."""
     x = np.asarray(tool, np.float32)
     if x.ndim != 2:
         raise ValueError(f"tool must be (N, tool_dim), got {x.shape}")
-    if gain <= 0:
-        return x
-    return with_velocity(torch.from_numpy(x)[None], gain)[0].numpy()
+    if gain > 0:
+        x = with_velocity(torch.from_numpy(x)[None], gain)[0].numpy()
+    return x if scale == 1.0 else x * np.float32(scale)
 
 
 class RCNN(nn.Module):
@@ -301,6 +314,8 @@ class RCNN(nn.Module):
                 )
             if self.config.tool_velocity_gain > 0:
                 tool = with_velocity(tool, self.config.tool_velocity_gain, previous_tool)
+            if self.config.tool_input_scale != 1.0:
+                tool = tool * self.config.tool_input_scale
             parts.append(tool)  # (B, T, tool_input_dim)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]  # (B, T, D)
 

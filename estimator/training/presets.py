@@ -307,6 +307,10 @@ def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
 TOOL_VELOCITY_GAIN = 20.0
 #: Recurrent dropout of the cpu compact plans (the paper's table 3: 0.75 case I, 0.25 else).
 CPU_RECURRENT_DROPOUT = 0.1
+#: `RCNNConfig.tool_input_scale` of the cpu compact case III plan. With 1, the LSTM on 256
+#: video features and 11 tool inputs reached held-out pull Fx / Fy PCC of only 0.65 / 0.66
+#: (tool-lstm: 0.91 / 0.90 on the same episodes); with 4, 0.88 / 0.88 (docs/training.md).
+CPU_TOOL_INPUT_SCALE = 4.0
 
 
 def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
@@ -325,6 +329,8 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         input_size_px=112,
         feature_dim=256,
         tool_velocity_gain=TOOL_VELOCITY_GAIN,
+        # only where tool data sits beside video; case I has nothing to balance it against
+        tool_input_scale=CPU_TOOL_INPUT_SCALE if case == "III" else 1.0,
         **rec,
     )
     cnn: CNNStageConfig | None = None

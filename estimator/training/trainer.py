@@ -837,7 +837,9 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
 
         def feature_episode(p: Path) -> FeatureEpisode:
             tool = tool_inputs(
-                scaling.normalize_tool(episodes[p].x_tool), plan.model.tool_velocity_gain
+                scaling.normalize_tool(episodes[p].x_tool),
+                plan.model.tool_velocity_gain,
+                plan.model.tool_input_scale,
             )
             return FeatureEpisode(
                 video.get(p) if plan.model.uses_video else None,

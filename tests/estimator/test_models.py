@@ -234,6 +234,32 @@ def test_tool_velocity_inputs_stream_like_the_sequence() -> None:
         RCNNConfig(tool_velocity_gain=-1.0)
 
 
+def test_tool_input_scale_multiplies_phi_tool_alike_in_batch_and_stream() -> None:
+    """tool_input_scale multiplies all of phi_tool (X_tool and velocity inputs), not the
+    video features; forward, `tool_inputs` on the arrays and streaming give the same wrench."""
+    torch.manual_seed(0)
+    cfg = RCNNConfig(case="III", hidden=8, layers=1, input_size_px=32, feature_dim=16,
+                     tool_velocity_gain=20.0, tool_input_scale=4.0)  # fmt: skip
+    model = RCNN(cfg).eval()
+    frames, tool = torch.randn(1, 6, 3, 32, 32), torch.randn(1, 6, 8)
+    with torch.no_grad():
+        phi = model.encode(frames, tool)[0]
+        plain = RCNN(dataclasses.replace(cfg, tool_input_scale=1.0))
+        plain.load_state_dict(model.state_dict())
+        phi1 = plain.eval().encode(frames, tool)[0]
+        torch.testing.assert_close(phi[:, :16], phi1[:, :16])  # video untouched
+        torch.testing.assert_close(phi[:, 16:], 4.0 * phi1[:, 16:])
+        arrays = tool_inputs(tool[0].numpy(), 20.0, 4.0)
+        np.testing.assert_allclose(arrays, phi[:, 16:].numpy(), rtol=1e-6, atol=1e-6)
+        batch = model(frames, tool)[0]
+    model.reset_state()
+    streamed = torch.stack([model.step(frames[0, t], tool[0, t]) for t in range(6)])
+    torch.testing.assert_close(batch, streamed, rtol=1e-4, atol=1e-5)
+    for bad in (0.0, -1.0, True):
+        with pytest.raises(ValueError, match="tool_input_scale"):
+            RCNNConfig(tool_input_scale=bad)
+
+
 def test_compact_cnn_five_stride_two_blocks() -> None:
     """The default net has five 3x3 stride-2 convs, 16 to 256 channels."""
     convs = [m for m in CompactCNN().modules() if isinstance(m, nn.Conv2d)]

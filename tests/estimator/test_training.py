@@ -20,7 +20,12 @@ from estimator.models import RCNN
 from estimator.preprocessing import PreprocessConfig
 from estimator.training import features
 from estimator.training.features import cached_features, cached_frames, extract_features
-from estimator.training.presets import PRESETS, LSTMStageConfig, resolve_plan
+from estimator.training.presets import (
+    CPU_TOOL_INPUT_SCALE,
+    PRESETS,
+    LSTMStageConfig,
+    resolve_plan,
+)
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode, augment_clips
 from estimator.training.trainer import (
     TrainOptions,
@@ -179,8 +184,9 @@ def test_cnn_stage_loss_follows_the_plan() -> None:
         model = resolve_plan("cpu", case, "A", "compact").model
         assert model.tool_velocity_gain > 0 and model.dropout == 0.1
         assert model.recurrent_input_dim == model.feature_dim * model.uses_video + 8 + 3
+        assert model.tool_input_scale == (CPU_TOOL_INPUT_SCALE if case == "III" else 1.0)
         paper = resolve_plan("paper", case, "A", "vgg16").model
-        assert paper.tool_velocity_gain == 0
+        assert paper.tool_velocity_gain == 0 and paper.tool_input_scale == 1.0
         assert paper.recurrent_input_dim == 4096 * paper.uses_video + 8
 
 
