@@ -21,7 +21,7 @@ JAW_CLOSED_RAD = 0.05  # jaws count as closed below this opening [rad]
 #: showed the shell settling by about 0.05 mm: sub-pixel, but on a tissue edge that lies
 #: along a pixel row (no yaw, the loop scenarios' front camera) a whole row flips at once,
 #: the window tracker took it for the tool, and the RCNN read a phantom tension of up to
-#: 2.5 N in free space. Measured: the shell comes within 1 % of its sag in about 0.15 s.
+#: 2.5 N in free space. Measured: the sag is 94 % done after 0.14 s and complete after 0.22 s.
 TISSUE_SETTLE_S = 0.3
 
 
