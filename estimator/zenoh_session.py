@@ -16,6 +16,12 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 #: stay behind the observations sent before it.
 PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
 
+#: Transmission queue of PRIORITY, in batches (zenoh's default: 2). Express messages take a
+#: batch each and zenoh's congestion control drops a message that finds the queue full for
+#: 1 ms, silently: with 2, a realtime burst of 20 observations (or their 20 answers) lost
+#: up to 18 whenever the machine was loaded. 16 batches cost at most 1 MiB per link.
+TX_QUEUE_BATCHES = 16
+
 _TCP_ENDPOINT = re.compile(
     r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)(?P<rest>[?#].*)?$"
 )
@@ -74,6 +80,7 @@ def session_config(
     conf.insert_json5(
         "connect/retry", "{period_init_ms: 20, period_max_ms: 200, period_increase_factor: 1.5}"
     )
+    conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(TX_QUEUE_BATCHES))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     return conf

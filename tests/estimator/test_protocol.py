@@ -35,7 +35,7 @@ from estimator.protocol import (
     peek_header,
     peek_seq,
 )
-from estimator.zenoh_session import session_config
+from estimator.zenoh_session import PRIORITY, TX_QUEUE_BATCHES, session_config
 
 # Byte offsets in an observation (docs/protocol.md): header 12, fixed part 32, then float64s.
 X_TOOL_OFFSET = HEADER_SIZE + 32
@@ -291,3 +291,18 @@ def test_child_service_answers_and_parent_decodes_its_bytes() -> None:
         proc.terminate()
         proc.wait(timeout=10)
     assert proc.returncode == 0
+
+
+def test_session_queue_of_the_publishing_priority_holds_a_burst() -> None:
+    """Zenoh drops, silently, an express message that finds its priority's queue full for 1 ms.
+
+    With zenoh's default of 2 batches a burst of 20 observations lost up to 18 on a loaded
+    machine (the realtime burst of test_service); the queue of the priority both ends
+    publish at must hold such a burst.
+    """
+    assert PRIORITY == zenoh.Priority.INTERACTIVE_HIGH  # the queue session_config enlarges
+    sizes = json.loads(session_config().get_json("transport/link/tx/queue/size"))
+    assert sizes["interactive_high"] == TX_QUEUE_BATCHES >= 16
+    assert (
+        sizes["data"] == json.loads(zenoh.Config().get_json("transport/link/tx/queue/size"))["data"]
+    )

@@ -94,7 +94,8 @@ def test_one_wrench_per_observation_with_its_seq(clients: list[EstimatorClient])
         np.testing.assert_array_equal(wrench, np.zeros(6))
     for seq in range(10, 30):  # realtime: publish without waiting
         client.publish(make_obs(seq))
-    assert sorted(poll_until(client, 20)) == list(range(10, 30))
+    got = sorted(poll_until(client, 20))
+    assert got == list(range(10, 30)), client.stats.summary()
     assert client.ping(timeout_s=2.0) is not None  # everything sent before the pong is in
     assert client.poll() == []
     s = client.stats
