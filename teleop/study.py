@@ -178,7 +178,8 @@ def plot_study(study: dict[str, Any], out: Path) -> None:
         ax.set_xticks(x, scen)
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=8, ncol=min(len(ests), 4))
+        # Outside the axes: inside, "best" still covered bars of a six-estimator study.
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
         ax.set_title(f"closed-loop study: {label}")
         fig.tight_layout()
         fig.savefig(out / fname, dpi=110)
