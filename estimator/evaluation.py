@@ -211,13 +211,7 @@ def predict_offline(loaded: LoadedRCNN, ep: Episode, device: str = "cpu") -> Flo
             frames = preprocess_offline(ds, loaded.preprocess)  # (N, 3, S, S)
         parts.append(extract_features(model.backbone, frames, device))
     if cfg.uses_tool:
-        parts.append(
-            tool_inputs(
-                loaded.scaling.normalize_tool(ep.x_tool),
-                cfg.tool_velocity_gain,
-                cfg.tool_input_scale,
-            )
-        )
+        parts.append(tool_inputs(loaded.scaling.normalize_tool(ep.x_tool), cfg))
     phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(device)[None]  # (1, N, D)
     y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
     return loaded.scaling.denormalize_wrench(y)

@@ -102,7 +102,6 @@ class SlaveSimulation:
             mujoco.mj_step(self.model, self.data)
             self.data.qpos[held] = pose
             self.data.qvel[held_dof] = 0.0
-        self.data.qvel[held_dof] = 0.0
         self.data.qacc_warmstart[:] = 0.0
         self.data.time = 0.0
         mujoco.mj_forward(self.model, self.data)

@@ -105,9 +105,7 @@ class ModelRunner:
         if model.config.uses_video:
             parts.append(np.asarray(self.features(episode, mode), np.float32))
         if model.config.uses_tool:
-            parts.append(
-                tool_inputs(tool, model.config.tool_velocity_gain, model.config.tool_input_scale)
-            )
+            parts.append(tool_inputs(tool, model.config))
         phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(self.device)[None]  # (1, N, D)
         y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
         return self.scaling.denormalize_wrench(y)

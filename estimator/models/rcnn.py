@@ -243,18 +243,22 @@ def with_velocity(tool: Tensor, gain: float, previous: Tensor | None = None) -> 
     return torch.cat([tool, gain * (tool[..., :VELOCITY_DIM] - prev[..., :VELOCITY_DIM])], dim=-1)
 
 
-def tool_inputs(
-    tool: npt.NDArray[np.floating[Any]], gain: float, scale: float = 1.0
-) -> npt.NDArray[np.float32]:
-    """phi_tool of a whole normalized tool sequence (N, tool_dim), as `RCNN.encode` forms it:
-    itself, and with `gain` > 0 (`RCNNConfig.tool_velocity_gain`) `with_velocity` of it, all
-    times `scale` (`RCNNConfig.tool_input_scale`)."""
+def phi_tool(tool: Tensor, config: RCNNConfig, previous: Tensor | None = None) -> Tensor:
+    """phi_tool (B, T, tool_input_dim) of normalized tool data (B, T, tool_dim), the one place
+    it is formed: with `config.tool_velocity_gain` > 0 `with_velocity` of it (`previous` as
+    there), all times `config.tool_input_scale`."""
+    if config.tool_velocity_gain > 0:
+        tool = with_velocity(tool, config.tool_velocity_gain, previous)
+    return tool if config.tool_input_scale == 1.0 else tool * config.tool_input_scale
+
+
+def tool_inputs(tool: npt.NDArray[np.floating[Any]], config: RCNNConfig) -> npt.NDArray[np.float32]:
+    """`phi_tool` of a whole normalized tool sequence (N, tool_dim), as `RCNN.encode` forms it
+    (the arrays the training and offline paths feed the recurrent net)."""
     x = np.asarray(tool, np.float32)
     if x.ndim != 2:
         raise ValueError(f"tool must be (N, tool_dim), got {x.shape}")
-    if gain > 0:
-        x = with_velocity(torch.from_numpy(x)[None], gain)[0].numpy()
-    return x if scale == 1.0 else x * np.float32(scale)
+    return phi_tool(torch.from_numpy(x)[None], config)[0].numpy()
 
 
 class RCNN(nn.Module):
@@ -312,11 +316,7 @@ class RCNN(nn.Module):
                 raise ValueError(
                     f"tool data has {tool.shape[-1]} values, config says {self.config.tool_dim}"
                 )
-            if self.config.tool_velocity_gain > 0:
-                tool = with_velocity(tool, self.config.tool_velocity_gain, previous_tool)
-            if self.config.tool_input_scale != 1.0:
-                tool = tool * self.config.tool_input_scale
-            parts.append(tool)  # (B, T, tool_input_dim)
+            parts.append(phi_tool(tool, self.config, previous_tool))  # (B, T, tool_input_dim)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]  # (B, T, D)
 
     def forward(self, frames: Tensor | None, tool: Tensor | None = None) -> Tensor:

@@ -836,11 +836,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             video = {p: features(p) for p in episodes}
 
         def feature_episode(p: Path) -> FeatureEpisode:
-            tool = tool_inputs(
-                scaling.normalize_tool(episodes[p].x_tool),
-                plan.model.tool_velocity_gain,
-                plan.model.tool_input_scale,
-            )
+            tool = tool_inputs(scaling.normalize_tool(episodes[p].x_tool), plan.model)
             return FeatureEpisode(
                 video.get(p) if plan.model.uses_video else None,
                 tool if plan.model.uses_tool else None,

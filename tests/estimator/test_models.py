@@ -215,7 +215,7 @@ def test_tool_velocity_inputs_stream_like_the_sequence() -> None:
     tool = torch.randn(1, 12, 8)
     with torch.no_grad():
         batch = model(None, tool)[0]
-        phi = tool_inputs(tool[0].numpy(), 20.0)
+        phi = tool_inputs(tool[0].numpy(), cfg)
         np.testing.assert_allclose(
             phi[1:, 8:], 20.0 * np.diff(tool[0, :, :3].numpy(), axis=0), rtol=1e-5
         )
@@ -228,7 +228,7 @@ def test_tool_velocity_inputs_stream_like_the_sequence() -> None:
     model.reset_state()  # a reset forgets the last position: the first velocity is 0 again
     torch.testing.assert_close(
         model.step(None, tool[0, 5]),
-        model.recurrent(torch.from_numpy(tool_inputs(tool[0, 5:6].numpy(), 20.0))[None])[0, 0],
+        model.recurrent(torch.from_numpy(tool_inputs(tool[0, 5:6].numpy(), cfg))[None])[0, 0],
     )
     with pytest.raises(ValueError, match="tool_velocity_gain"):
         RCNNConfig(tool_velocity_gain=-1.0)
@@ -249,7 +249,7 @@ def test_tool_input_scale_multiplies_phi_tool_alike_in_batch_and_stream() -> Non
         phi1 = plain.eval().encode(frames, tool)[0]
         torch.testing.assert_close(phi[:, :16], phi1[:, :16])  # video untouched
         torch.testing.assert_close(phi[:, 16:], 4.0 * phi1[:, 16:])
-        arrays = tool_inputs(tool[0].numpy(), 20.0, 4.0)
+        arrays = tool_inputs(tool[0].numpy(), cfg)
         np.testing.assert_allclose(arrays, phi[:, 16:].numpy(), rtol=1e-6, atol=1e-6)
         batch = model(frames, tool)[0]
     model.reset_state()
