@@ -218,7 +218,9 @@ def predict_offline(loaded: LoadedRCNN, ep: Episode, device: str = "cpu") -> Flo
 
 
 def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
-    """Metrics of the concatenated samples of `preds` (physical and normalized RMSE)."""
+    """Metrics of the concatenated samples of `preds` (physical and normalized RMSE), and
+    `pcc_episode_mean`: the mean over episodes of each episode's PCC (episodes where a
+    component is constant are left out of that component's mean)."""
     if not preds:
         return {"n_episodes": 0, "n_samples": 0}
     y = np.concatenate([p.target for p in preds])
@@ -229,6 +231,14 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     norm = summary(yn, yhn)
     out["pcc"] = json_floats(pcc(y, yh))
     out["pcc_mean"] = norm["pcc_mean"]
+    # Each episode's own PCC, averaged: blind to how well the amplitude of one episode is
+    # guessed against another's (with the tissue stiffness unseen, it cannot be; docs/results.md).
+    per = np.array([pcc(p.target, p.estimate) for p in preds], np.float64)  # (E, 6), NaN: constant
+    counted = np.isfinite(per).sum(axis=0)
+    sums = np.where(np.isfinite(per), per, 0.0).sum(axis=0)
+    out["pcc_episode_mean"] = json_floats(
+        np.where(counted > 0, sums / np.maximum(counted, 1), np.nan)
+    )
     out["rmse"] = json_floats(rmse(y, yh))
     out["rmse_normalized"] = norm["rmse_normalized"]
     out["rmse_normalized_mean"] = norm["rmse_normalized_mean"]

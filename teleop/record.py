@@ -23,7 +23,7 @@ import signal
 import sys
 import time
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -50,6 +50,16 @@ _FLOOR = {
     "camera_jitter_m": 0.0,  # a distance
 }
 _SPLIT_TAG = {"train": 0, "test": 1}  # mixed into the RNG seed: test draws differ for any seed
+#: The [record] keys a test set draws outside their training ranges, in drawing order;
+#: `--inside` may bring any of them back inside.
+TEST_OUTSIDE_KEYS = (
+    "youngs_modulus_Pa",
+    "thickness_m",
+    "tissue_offset_m",
+    "tissue_yaw_rad",
+    "camera_jitter_m",
+    "tissue_height_m",
+)
 
 
 class RecordError(ValueError):
@@ -126,10 +136,33 @@ class EpisodeDraw:
     sim_seed: int  # seeds the simulation (sensor noise, arm model mismatch)
     drag_yaw_rad: float = 0.0  # [rad] turns every pull direction about the vertical axis
     tissue_height_m: float = 0.0  # [m] shift of the tissue surface in world z
+    inside: tuple[str, ...] = ()  # test set: the TEST_OUTSIDE_KEYS drawn inside their ranges
+
+
+def check_inside(keys: Iterable[str]) -> tuple[str, ...]:
+    """`keys` as a sorted tuple of TEST_OUTSIDE_KEYS, without repeats.
+
+    Raises:
+        RecordError: A key is not one the test set draws outside its range.
+    """
+    out = sorted(set(keys))
+    bad = [k for k in out if k not in TEST_OUTSIDE_KEYS]
+    if bad:
+        raise RecordError(
+            f"--inside: {', '.join(map(repr, bad))} not drawn outside by the test set; "
+            f"choose from {', '.join(TEST_OUTSIDE_KEYS)}"
+        )
+    return tuple(out)
 
 
 def draw_episode(
-    rec: RecordConfig, n_views: int, seed: int, index: int, test_set: bool, all_views: bool
+    rec: RecordConfig,
+    n_views: int,
+    seed: int,
+    index: int,
+    test_set: bool,
+    all_views: bool,
+    inside: Iterable[str] = (),
 ) -> EpisodeDraw:
     """Draw episode `index`'s parameters from an RNG seeded by (seed, index, split).
 
@@ -140,13 +173,30 @@ def draw_episode(
         index: Episode number within the recording.
         test_set: Draw tissue and camera parameters outside the ranges.
         all_views: Record every camera (else one view, chosen at random).
+        inside: Test set only: these TEST_OUTSIDE_KEYS are drawn inside their ranges, from
+            an RNG of their own, so every other value is the one the plain test set of the
+            same seed draws (a paired set that differs in these parameters alone).
+
+    Raises:
+        RecordError: `inside` names another key, or is given without `test_set`.
     """
+    keep_in = check_inside(inside)
+    if keep_in and not test_set:
+        raise RecordError("--inside applies to a test set (--test-set) only")
     split = "test" if test_set else "train"
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, _SPLIT_TAG[split]]))
+    own = {
+        k: np.random.default_rng(np.random.SeedSequence([seed, index, _SPLIT_TAG[split], 2 + j]))
+        for j, k in enumerate(TEST_OUTSIDE_KEYS)
+        if k in keep_in
+    }
 
     def tissue_or_camera(name: str) -> float:
         r: Range = getattr(rec, name)
-        return draw_out(rng, r, _FLOOR.get(name)) if test_set else draw_in(rng, r)
+        if not test_set:
+            return draw_in(rng, r)
+        value = draw_out(rng, r, _FLOOR.get(name))  # drawn either way: the stream stays paired
+        return draw_in(own[name], r) if name in own else value
 
     youngs = tissue_or_camera("youngs_modulus_Pa")
     thickness = tissue_or_camera("thickness_m")
@@ -179,6 +229,7 @@ def draw_episode(
         # drawn last, so the draws above keep their values for a given seed
         drag_yaw_rad=draw_in(rng, rec.drag_yaw_rad),
         tissue_height_m=tissue_or_camera("tissue_height_m"),
+        inside=keep_in,
     )
 
 
@@ -293,6 +344,7 @@ class RecordRequest:
     workers: int = 1  # parallel processes (each with its own simulation and renderer)
     camera_size: tuple[int, int] | None = None  # (width, height) [px]; None: the scenario's
     test_set: bool = False  # tissue and camera parameters outside the training ranges
+    inside: tuple[str, ...] = ()  # test set: these TEST_OUTSIDE_KEYS inside them after all
     all_views: bool = False  # record every camera of the scenario, not one random view
     overrides: list[str] = field(default_factory=list)  # --set applied to every scenario
     compression: str = "gzip"  # frame compression: gzip level 1 is 30 % smaller than lzf
@@ -332,12 +384,30 @@ def episode_id(task: str, seed: int, index: int, test_set: bool) -> str:
     return f"{'test_' if test_set else ''}{task}_s{seed}_e{index:04d}"
 
 
+def _draw_record(draw: EpisodeDraw) -> dict[str, Any]:
+    """The draw as stored in the header; `inside` only when set, so sets recorded before it
+    existed still match what the recorder would write (and are skipped, not refused)."""
+    out = asdict(draw)
+    if not out["inside"]:
+        del out["inside"]
+    return out
+
+
+def _split_words(req: RecordRequest) -> str:
+    if not req.test_set:
+        return "training ranges"
+    if not req.inside:
+        return "test set: tissue and cameras outside ranges"
+    keys = ", ".join(check_inside(req.inside))
+    return f"test set: tissue and cameras outside ranges, but {keys} inside"
+
+
 def _header(req: RecordRequest, index: int, draw: EpisodeDraw, source: str) -> str:
     lines = [
         f"# teleop record: episode {index} of --seed {req.seed} "
-        f"({'test set: tissue and cameras outside' if req.test_set else 'training'} ranges), "
+        f"({_split_words(req)}), "
         f"from {Path(source).name}",
-        "# draw: " + json.dumps(asdict(draw), separators=(",", ":")),
+        "# draw: " + json.dumps(_draw_record(draw), separators=(",", ":")),
     ]
     return "\n".join(lines) + "\n"
 
@@ -364,7 +434,9 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     for i in range(req.episodes):
         k = i % len(scns)
         scn = scns[k]
-        draw = draw_episode(scn.record, len(scn.cameras), req.seed, i, req.test_set, req.all_views)
+        draw = draw_episode(
+            scn.record, len(scn.cameras), req.seed, i, req.test_set, req.all_views, req.inside
+        )
         rscn = randomized_scenario(scn, draw, req.camera_size)
         eid = episode_id(labels[k], req.seed, i, req.test_set)
         plans.append(

@@ -66,6 +66,7 @@ def _row(group: str, m: dict[str, Any]) -> str:
 
     return (
         f"{group:<5} {m['n_episodes']:>3} ep  PCC {fmt(m['pcc'])}\n"
+        f"{'':<12}PCC/episode {fmt(m['pcc_episode_mean'])}\n"
         f"{'':<12}RMSE[N,Nm] {fmt(m['rmse'])}\n"
         f"{'':<12}RMSE(+/-5) {fmt(m['rmse_normalized'])}  MRE {fmt([m['mre']])}"
     )

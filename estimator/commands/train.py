@@ -78,6 +78,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         choices=sorted(CELLS),
         help="recurrent cell instead of the paper's LSTM-CIFG (cifg)",
     )
+    p.add_argument(
+        "--video-dropout",
+        type=float,
+        metavar="P",
+        help="stage 2: dropout on the video features at the LSTM input, training only "
+        "(default: the preset's)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -157,6 +164,7 @@ def _run(args: argparse.Namespace) -> int:
             init_weights=args.init_weights,
             reuse_cnn=args.reuse_cnn,
             cell=args.cell,
+            video_dropout=args.video_dropout,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

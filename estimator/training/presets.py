@@ -104,11 +104,16 @@ class LSTMStageConfig:
     # Cosine annealing of the step size from learning_rate down to learning_rate * this over
     # the stage's steps; None keeps it constant (the paper gives no schedule).
     lr_final_fraction: float | None = None
+    # Dropout on phi_video at the recurrent net's input, in training only (inverted: kept
+    # features are scaled by 1 / (1 - p)); 0 (the paper) feeds the features unchanged.
+    video_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         _check_budget(self, "lstm")
         if self.batch_windows < 1 or self.window_stride < 1:
             raise ValueError("lstm: batch_windows and window_stride must be >= 1")
+        if not 0.0 <= self.video_dropout < 1.0:
+            raise ValueError(f"lstm: video_dropout must lie in [0, 1), got {self.video_dropout}")
         if self.lr_final_fraction is not None and not 0.0 <= self.lr_final_fraction <= 1.0:
             raise ValueError(
                 f"lstm: lr_final_fraction must lie in [0, 1], got {self.lr_final_fraction}"
@@ -215,6 +220,10 @@ class TrainingPlan:
         if lstm_epochs is not None or lstm_iterations is not None:
             lstm = dataclasses.replace(lstm, epochs=lstm_epochs, iterations=lstm_iterations)
         return dataclasses.replace(self, cnn=cnn, lstm=lstm)
+
+    def with_video_dropout(self, p: float) -> TrainingPlan:
+        """This plan with stage 2's dropout on phi_video (`LSTMStageConfig.video_dropout`)."""
+        return dataclasses.replace(self, lstm=dataclasses.replace(self.lstm, video_dropout=p))
 
     def with_cell(self, cell: str) -> TrainingPlan:
         """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`)."""

@@ -92,6 +92,8 @@ class LSTMStage:
         self.windows_per_batch = config.batch_windows
         self.items_per_window = 1
         self._heldout = [_arrays(e) for e in heldout]
+        #: Width of phi_video, the leading columns of phi (0 in case I).
+        self.video_dim = int(train[0].video.shape[1]) if train and train[0].video is not None else 0
 
     def collate(self, indices: Iterable[int]) -> LSTMBatch:
         """The batch of training windows `indices`."""
@@ -103,8 +105,13 @@ class LSTMStage:
         )
 
     def loss(self, model: nn.Module, batch: LSTMBatch) -> Tensor:
-        """lstm_stage_loss over every step of every window."""
-        return lstm_stage_loss(model(batch.phi), batch.wrench, self.config.loss_alpha)
+        """lstm_stage_loss over every step of every window, phi_video dropped out by the
+        config's `video_dropout` (drawn from torch's RNG, which the trainer seeds per step)."""
+        phi, p = batch.phi, self.config.video_dropout
+        if p > 0 and self.video_dim > 0:
+            d = self.video_dim
+            phi = torch.cat([nn.functional.dropout(phi[..., :d], p, True), phi[..., d:]], -1)
+        return lstm_stage_loss(model(phi), batch.wrench, self.config.loss_alpha)
 
     @torch.no_grad()
     def evaluate(self, model: nn.Module) -> dict[str, Any]:

@@ -493,6 +493,8 @@ class TrainOptions:
         reuse_cnn: Skip stage 1 and take the trained CNN of this model (case II/III) or of a
             run's finished ``cnn`` checkpoint (`cnn_reuse`); its plan's stage 1 is recorded.
         cell: Recurrent cell instead of the preset's LSTM-CIFG ("lstm", "gru").
+        video_dropout: Stage 2's dropout on phi_video instead of the preset's
+            (`LSTMStageConfig.video_dropout`).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -522,6 +524,7 @@ class TrainOptions:
     init_weights: Path | None = None
     reuse_cnn: Path | None = None
     cell: str | None = None
+    video_dropout: float | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -752,6 +755,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     )
     if opts.cell is not None:
         plan = plan.with_cell(opts.cell)
+    if opts.video_dropout is not None:
+        plan = plan.with_video_dropout(opts.video_dropout)
     plan = plan.with_episode_limits(opts.max_train_episodes, opts.max_heldout_episodes)
     source = _cnn_source(opts, plan)
     if source is not None and source.plan.get("cnn"):

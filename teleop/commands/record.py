@@ -55,6 +55,14 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "drawn from outside the [record] ranges (docs/dataset.md)",
     )
     p.add_argument(
+        "--inside",
+        metavar="KEY[,KEY...]",
+        default="",
+        help="with --test-set: draw these [record] keys inside their training ranges after "
+        "all (e.g. youngs_modulus_Pa,thickness_m), every other value as the plain test set "
+        "of the same seed draws it",
+    )
+    p.add_argument(
         "--all-views",
         action="store_true",
         help="record every camera of the scenario in each episode (default: one "
@@ -81,6 +89,7 @@ def _run(args: argparse.Namespace) -> int:
     from teleop.record import (
         RecordError,
         RecordRequest,
+        check_inside,
         exit_on_sigterm,
         parse_size,
         record_dataset,
@@ -96,6 +105,7 @@ def _run(args: argparse.Namespace) -> int:
             workers=args.workers,
             camera_size=parse_size(args.camera_size) if args.camera_size else None,
             test_set=args.test_set,
+            inside=check_inside(k for k in args.inside.split(",") if k),
             all_views=args.all_views,
             overrides=list(args.overrides),
             compression=args.compression,

@@ -58,6 +58,27 @@ def test_metrics_refuse_mismatched_shapes_and_write_json_nulls() -> None:
     json.dumps(s, allow_nan=False)
 
 
+def test_episode_mean_pcc_ignores_the_amplitude_of_each_episode() -> None:
+    """Two episodes whose force is the estimate times 1 and times 5 (a stiffer tissue): the
+    pooled PCC falls below 1, each episode's PCC and their mean stay 1; a component constant
+    in one episode is averaged over the other episode only."""
+    from estimator.evaluation import EpisodePrediction, group_metrics
+
+    t = np.linspace(0.0, 4.0, 200)
+    shape = np.column_stack([np.sin(t), np.cos(t), -np.abs(np.sin(2 * t))] + [np.sin(3 * t)] * 3)
+    preds = []
+    for k, gain in enumerate((1.0, 5.0)):
+        est = shape.copy()
+        if k == 1:
+            est[:, 5] = 0.0  # constant: no PCC for Tz in this episode
+        preds.append(EpisodePrediction(f"e{k}", "push", t, gain * shape, est, gain * shape, est))
+    m = group_metrics(preds)
+    assert m["pcc"][2] < 0.95  # pooled: the amplitude mismatch between episodes counts
+    assert m["pcc_episode_mean"][:5] == pytest.approx([1.0] * 5)
+    assert m["pcc_episode_mean"][5] == pytest.approx(1.0)  # from episode e0 alone
+    json.dumps(m, allow_nan=False)
+
+
 # ------------------------------------------------------------------------------ evaluate
 
 

@@ -133,6 +133,52 @@ def test_cosine_schedule_runs_from_the_step_size_to_its_final_fraction() -> None
     assert resolve_plan("cpu", "I").lstm.lr_final_fraction is None
 
 
+def test_video_dropout_drops_video_features_only_and_only_in_training() -> None:
+    """Stage 2's video_dropout zeroes about p of phi_video and scales the rest by 1 / (1 - p);
+    the tool columns reach the net unchanged, held-out scoring sees every feature, and a p
+    outside [0, 1) is refused."""
+    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+
+    rng = np.random.default_rng(0)
+    eps = [
+        FeatureEpisode(
+            np.full((80, 16), 0.5, np.float32),
+            rng.normal(size=(80, 3)).astype(np.float32),
+            np.zeros((80, 6), np.float32),
+        )
+    ]
+    cfg = LSTMStageConfig(
+        learning_rate=1e-3, batch_windows=4, loss_alpha=1.0, epochs=1, video_dropout=0.4
+    )
+    stage = LSTMStage(eps, eps, cfg, time_steps=8, device=torch.device("cpu"))
+    assert stage.video_dim == 16
+    seen: list[torch.Tensor] = []
+
+    class Spy(torch.nn.Module):
+        def forward(self, phi: torch.Tensor) -> torch.Tensor:
+            seen.append(phi.detach().clone())
+            return torch.zeros(*phi.shape[:-1], 6)
+
+    batch = stage.collate(range(4))
+    torch.manual_seed(0)
+    stage.loss(Spy(), batch)
+    video, tool = seen[0][..., :16], seen[0][..., 16:]
+    values = np.unique(video.numpy())
+    assert len(values) == 2 and values[0] == 0.0 and values[1] == pytest.approx(0.5 / 0.6)
+    assert 0.3 < float((video == 0).float().mean()) < 0.5
+    assert torch.equal(tool, batch.phi[..., 16:])
+    stage.evaluate(Spy())
+    assert torch.all(seen[-1][..., :16] == 0.5)  # held-out scoring: no dropout
+    stage0 = LSTMStage(
+        eps, eps, dataclasses.replace(cfg, video_dropout=0.0), 8, torch.device("cpu")
+    )
+    stage0.loss(Spy(), batch)
+    assert torch.equal(seen[-1], batch.phi)  # p = 0: the paper's features, untouched
+    with pytest.raises(ValueError, match="video_dropout"):
+        dataclasses.replace(cfg, video_dropout=1.0)
+    assert resolve_plan("cpu", "III").with_video_dropout(0.3).lstm.video_dropout == 0.3
+
+
 def test_unknown_names_are_refused() -> None:
     """Unknown preset, case, loss or backbone raise ValueError naming the field."""
     assert set(PRESETS) == {"paper", "cpu", "quick"}

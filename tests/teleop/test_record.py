@@ -203,6 +203,36 @@ def test_test_set_draws_outside_the_ranges() -> None:
     assert outside_bands(Range(0.0, 0.02), floor=0.0) == [(pytest.approx(0.022), 0.03)]
 
 
+def test_inside_keys_come_back_in_range_and_leave_the_rest_paired() -> None:
+    """--inside: the named keys lie in their training ranges; every other value, and the
+    header of the plain test set, is exactly what the test set of the same seed draws."""
+    rec = load_scenario(RECORD_SCENARIOS[0]).record
+    keys = ("youngs_modulus_Pa", "thickness_m")
+    for i in range(20):
+        plain = draw_episode(rec, 4, seed=1, index=i, test_set=True, all_views=False)
+        paired = draw_episode(rec, 4, 1, i, test_set=True, all_views=False, inside=keys)
+        assert in_range(paired.youngs_modulus_Pa, rec.youngs_modulus_Pa)
+        assert in_range(paired.thickness_m, rec.thickness_m)
+        assert not in_range(plain.youngs_modulus_Pa, rec.youngs_modulus_Pa)
+        assert paired.inside == tuple(sorted(keys)) and plain.inside == ()
+        changed = {"youngs_modulus_Pa", "thickness_m", "inside"}
+        for name in EpisodeDraw.__dataclass_fields__:
+            if name not in changed:
+                assert getattr(paired, name) == getattr(plain, name), name
+    plans = plan_episodes(
+        RecordRequest(RECORD_SCENARIOS, Path("x"), episodes=2, seed=1, test_set=True)
+    )
+    assert '"inside"' not in plans[0].scenario_toml  # sets recorded before --inside still match
+    inside_plans = plan_episodes(
+        RecordRequest(RECORD_SCENARIOS, Path("x"), episodes=2, seed=1, test_set=True, inside=keys)
+    )
+    assert "youngs_modulus_Pa inside" in inside_plans[0].scenario_toml.splitlines()[0]
+    with pytest.raises(RecordError, match="choose from"):
+        draw_episode(rec, 4, 1, 0, test_set=True, all_views=False, inside=("light_scale",))
+    with pytest.raises(RecordError, match="--test-set"):
+        draw_episode(rec, 4, 1, 0, test_set=False, all_views=False, inside=keys)
+
+
 def test_bad_requests_are_refused(tmp_path: Path) -> None:
     """A scenario that is neither push nor pull, bad counts and camera sizes raise RecordError."""
     p = tmp_path / "palpate_me.toml"
