@@ -4,8 +4,9 @@ Both models run case III (video + tool) on the same frames, batch 1, float32, un
 `torch.inference_mode`: per frame, the CNN feature of one space-time frame plus one recurrent
 step (`RCNN.step`). When `estimator.preprocessing.RealtimePreprocessor` is importable its causal
 OpenCV chain (running mean removal, ROI, space-time frame, resize) is timed too, on synthetic
-raw camera frames; otherwise the models are timed alone and the table says so. Weights are
-random: only the time matters here.
+raw camera frames; otherwise the models are timed alone and the table says so. The compact
+model has the shipped model's architecture (the `cpu` preset's case III plan), VGG16 the
+paper's. Weights are random: only the time matters here.
 
 Usage: python bench/estimator.py [--compact-frames 500] [--vgg16-frames 5]
 
@@ -32,6 +33,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from estimator.models import RCNN, RCNNConfig  # noqa: E402
+from estimator.training.presets import resolve_plan  # noqa: E402
 
 ImageArray = npt.NDArray[np.uint8]
 #: Raw frame -> space-time frame tensor (3, S, S); holds its own causal state.
@@ -149,7 +151,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    compact = RCNN(RCNNConfig(backbone="compact", case="III")).eval()
+    # the shipped model's architecture (cpu preset, case III: velocity inputs, tool scale)
+    compact = RCNN(resolve_plan("cpu", "III", "A", "compact").model).eval()
     vgg16 = RCNN(RCNNConfig.paper("III", backbone="vgg16")).eval()
     raw = synthetic_frames(64, *args.raw_hw)
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 WRENCH_DIM = 6  # [Fx Fy Fz Tx Ty Tz]
 DEFAULT_CHANNELS = (16, 32, 64, 128, 256)
@@ -68,9 +69,37 @@ class CompactCNN(nn.Module):
         self.fc7 = nn.Linear(c_in * pool_size * pool_size, feature_dim)
         self.drop_out = nn.Dropout(dropout)
         self.head = nn.Linear(feature_dim, WRENCH_DIM)
+        # inference copy of `convs` (see `_inference_convs`) and the weight versions it is of
+        self._folded: tuple[tuple[int, ...], nn.Sequential] | None = None
+
+    def _inference_convs(self) -> nn.Sequential:
+        """`convs` for inference: each batch norm folded into its convolution (eval-mode
+        arithmetic, equal to float rounding), weights in channels-last order, both about 30 %
+        less time per frame at batch 1 on these CPUs (bench/estimator.py). Rebuilt whenever a
+        weight or running statistic of `convs` changed (in place or moved)."""
+        tensors = list(self.convs.parameters()) + list(self.convs.buffers())
+        key = tuple(t._version for t in tensors) + tuple(t.data_ptr() for t in tensors)
+        if self._folded is None or self._folded[0] != key:
+            mods, out, i = list(self.convs), [], 0
+            while i < len(mods):
+                m = mods[i]
+                if isinstance(m, nn.Conv2d) and i + 1 < len(mods):
+                    bn = mods[i + 1]
+                    if isinstance(bn, nn.BatchNorm2d):
+                        out.append(fuse_conv_bn_eval(m, bn))
+                        i += 2
+                        continue
+                out.append(m)
+                i += 1
+            folded = nn.Sequential(*out).eval().to(memory_format=torch.channels_last)
+            self._folded = (key, folded)
+        return self._folded[1]
 
     def _fc7_preactivation(self, x: Tensor) -> Tensor:
-        x = self.convs(x)  # (B, channels[-1], H/32, W/32)
+        if self.training or torch.is_grad_enabled() or self.convs.training:
+            x = self.convs(x)  # (B, channels[-1], H/32, W/32)
+        else:  # inference (eval mode, no autograd): the folded, channels-last copy
+            x = self._inference_convs()(x.contiguous(memory_format=torch.channels_last))
         x = torch.flatten(self.pool(x), 1)  # (B, channels[-1] * pool_size^2)
         return self.fc7(self.drop_in(x))  # (B, feature_dim)
 

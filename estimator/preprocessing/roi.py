@@ -257,7 +257,12 @@ class RoiTracker:
         ah, aw = mask.shape
         if not mask.any():
             return None
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        # 16-bit labels (the same labels, 2-3x faster here) whenever they cannot overflow: an
+        # 8-connected mask has at most ceil(h/2) * ceil(w/2) components
+        ltype = cv2.CV_16U if ((ah + 1) // 2) * ((aw + 1) // 2) < 65535 else cv2.CV_32S
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(
+            mask, connectivity=8, ltype=ltype
+        )
         if n <= 1:
             return None
         best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))

@@ -188,6 +188,33 @@ def test_compact_cnn_features_are_tanh_and_forward_uses_relu() -> None:
         torch.testing.assert_close(model(x), model.head(torch.relu(fc)))
 
 
+def test_compact_cnn_inference_folds_batch_norm_and_follows_weight_changes() -> None:
+    """In eval mode without autograd the convolutions run with each batch norm folded in:
+    the same features as the plain stack (non-trivial running statistics) to float rounding,
+    recomputed after the weights change in place (an optimizer step, load_state_dict), and
+    untouched by training, which keeps the real batch norm layers."""
+    torch.manual_seed(0)
+    model = CompactCNN(channels=(8, 16, 32)).eval()
+    for bn in (m for m in model.convs if isinstance(m, torch.nn.BatchNorm2d)):
+        bn.running_mean.uniform_(-1.0, 1.0)
+        bn.running_var.uniform_(0.5, 2.0)
+        torch.nn.init.uniform_(bn.weight, 0.5, 1.5)
+        torch.nn.init.uniform_(bn.bias, -0.5, 0.5)
+    x = torch.randn(2, 3, 32, 32)
+    plain = model.features(x).detach()  # autograd on: the plain stack
+    with torch.no_grad():
+        torch.testing.assert_close(model.features(x), plain, atol=1e-5, rtol=1e-5)
+        other = CompactCNN(channels=(8, 16, 32)).eval()
+        model.load_state_dict(other.state_dict())
+        torch.testing.assert_close(
+            model.features(x), other.features(x.clone()), atol=1e-5, rtol=1e-5
+        )
+        assert not torch.allclose(model.features(x), plain, atol=1e-3)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model._inference_convs())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.convs) == 3
+    assert "_folded" not in "".join(model.state_dict())  # the copy is not saved
+
+
 def test_compact_cnn_pool_size_keeps_where_things_are() -> None:
     """pool_size 4 feeds a 4x4 map to the feature layer: moving a blob changes the feature,
     which a global pool of a translation-equivariant net would not notice; it round-trips."""
