@@ -28,6 +28,7 @@ import torch
 from tqdm import tqdm
 
 from estimator.base import Estimator
+from estimator.bootstrap import episode_moments, pcc_interval
 from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
 from estimator.dataset import Episode, list_episodes, read_episode
 from estimator.estimators.armax import ARMAX_FORMAT, ArmaxEstimator, armax_file
@@ -218,9 +219,10 @@ def predict_offline(loaded: LoadedRCNN, ep: Episode, device: str = "cpu") -> Flo
 
 
 def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
-    """Metrics of the concatenated samples of `preds` (physical and normalized RMSE), and
+    """Metrics of the concatenated samples of `preds` (physical and normalized RMSE),
     `pcc_episode_mean`: the mean over episodes of each episode's PCC (episodes where a
-    component is constant are left out of that component's mean)."""
+    component is constant are left out of that component's mean), and `pcc_ci95`: per
+    component the 95 % episode-bootstrap interval of the pooled PCC (estimator.bootstrap)."""
     if not preds:
         return {"n_episodes": 0, "n_samples": 0}
     y = np.concatenate([p.target for p in preds])
@@ -239,6 +241,9 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     out["pcc_episode_mean"] = json_floats(
         np.where(counted > 0, sums / np.maximum(counted, 1), np.nan)
     )
+    # How much the pooled PCC depends on which episodes were drawn (estimator.bootstrap).
+    interval = pcc_interval([episode_moments(p.target, p.estimate) for p in preds])
+    out["pcc_ci95"] = [json_floats(row) for row in interval]
     out["rmse"] = json_floats(rmse(y, yh))
     out["rmse_normalized"] = norm["rmse_normalized"]
     out["rmse_normalized_mean"] = norm["rmse_normalized_mean"]
@@ -375,6 +380,7 @@ def evaluate(
             "rmse": json_floats(rmse(p.target, p.estimate)),
             "rmse_normalized": json_floats(rmse(p.target_norm, p.estimate_norm)),
             "mre": mre(p.target_norm, p.estimate_norm),
+            "moments": episode_moments(p.target, p.estimate).to_dict(),
         }
         for p in preds
     ]

@@ -80,7 +80,8 @@ class CompactCNN(nn.Module):
         tensors = list(self.convs.parameters()) + list(self.convs.buffers())
         key = tuple(t._version for t in tensors) + tuple(t.data_ptr() for t in tensors)
         if self._folded is None or self._folded[0] != key:
-            mods, out, i = list(self.convs), [], 0
+            mods, i = list(self.convs), 0
+            out: list[nn.Module] = []
             while i < len(mods):
                 m = mods[i]
                 if isinstance(m, nn.Conv2d) and i + 1 < len(mods):
@@ -91,7 +92,12 @@ class CompactCNN(nn.Module):
                         continue
                 out.append(m)
                 i += 1
-            folded = nn.Sequential(*out).eval().to(memory_format=torch.channels_last)
+            folded = nn.Sequential(*out).eval()
+            for conv in folded:
+                if isinstance(conv, nn.Conv2d):
+                    conv.weight.data = conv.weight.data.contiguous(
+                        memory_format=torch.channels_last
+                    )
             self._folded = (key, folded)
         return self._folded[1]
 

@@ -157,3 +157,91 @@ def test_evaluate_reports_a_bad_model(setup: tuple[Path, Path], tmp_path: Path) 
     data, _ = setup
     rc = cli("evaluate", model=tmp_path / "none", data=data, out=tmp_path / "o")
     assert rc == 2
+
+
+# ------------------------------------------------------------------------------ bootstrap
+
+
+def _episodes(rng: np.random.Generator, gains: list[float], noise: float) -> list[tuple]:
+    """(target, estimate) pairs: a shared shape times a per-episode gain, plus noise."""
+    out = []
+    for k, g in enumerate(gains):
+        t = np.linspace(0.0, 3.0, 60 + 7 * k)
+        y = g * np.column_stack([np.sin(t + j) for j in range(6)]) + k
+        out.append((y, y + noise * rng.normal(size=y.shape)))
+    return out
+
+
+def test_pooled_pcc_from_moments_equals_pcc_of_the_concatenated_samples() -> None:
+    """Moments combine exactly: pooled PCC of episodes counted w times each equals the PCC of
+    the samples repeated that often; the interval holds the point estimate and is seeded."""
+    from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
+
+    rng = np.random.default_rng(1)
+    eps = _episodes(rng, [1.0, 3.0, 0.5, 2.0, 1.5], noise=0.5)
+    moments = [episode_moments(y, h) for y, h in eps]
+    both = [np.concatenate([e[i] for e in eps]) for i in (0, 1)]
+    np.testing.assert_allclose(pooled_pcc(moments), pcc(*both), atol=1e-12)
+    w = np.array([2, 0, 1, 0, 2])
+    rep = [
+        np.concatenate([e[i] for e, k in zip(eps, w, strict=True) for _ in range(k)])
+        for i in (0, 1)
+    ]
+    np.testing.assert_allclose(pooled_pcc(moments, w), pcc(*rep), atol=1e-12)
+    np.testing.assert_allclose(pooled_pcc(moments, np.stack([w, w]))[1], pcc(*rep), atol=1e-12)
+    ci = pcc_interval(moments, resamples=500, seed=3)
+    assert ci.shape == (6, 2) and np.all(ci[:, 0] <= pooled_pcc(moments) + 1e-9)
+    assert np.all(pooled_pcc(moments) <= ci[:, 1] + 0.05)
+    np.testing.assert_array_equal(ci, pcc_interval(moments, resamples=500, seed=3))
+
+
+def test_paired_difference_of_an_estimator_with_itself_and_with_a_worse_one() -> None:
+    """A against itself: difference 0, interval [0, 0], never ahead; against a noisier copy:
+    ahead in every resample; other episodes are refused."""
+    from estimator.bootstrap import episode_moments, paired_difference
+
+    rng = np.random.default_rng(2)
+    eps = _episodes(rng, [1.0, 2.0, 1.0, 3.0, 1.0, 2.0], noise=0.1)
+    a = [episode_moments(y, h) for y, h in eps]
+    same = paired_difference(a, a, resamples=300)
+    assert np.all(same.difference == 0) and np.all(same.interval == 0)
+    assert np.all(same.share_a_better == 0)
+    worse = [episode_moments(y, h + 2.0 * rng.normal(size=h.shape)) for y, h in eps]
+    r = paired_difference(a, worse, resamples=300)
+    assert np.all(r.difference > 0) and np.all(r.interval[:, 0] > 0)
+    assert np.all(r.share_a_better == 1.0) and r.episodes == 6 and r.resamples == 300
+    with pytest.raises(ValueError, match="not the same"):
+        paired_difference(a, worse[::-1], resamples=10)
+    with pytest.raises(ValueError, match="not the same"):
+        paired_difference(a, worse[:-1], resamples=10)
+
+
+def test_compare_two_evaluations_on_the_command_line(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """evaluate stores episode moments and a pcc_ci95 per group; compare of a model with
+    itself prints a zero difference and a JSON line; a foreign or other-episode file is
+    refused with exit code 2 and its name."""
+    data, model = setup
+    for name in ("a", "b"):
+        assert (
+            cli("evaluate --no-progress --no-plots", model=model, data=data, out=tmp_path / name)
+            == 0
+        )
+    doc = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert len(doc["all"]["pcc_ci95"]) == 6 and "moments" in doc["per_episode"][0]
+    capsys.readouterr()
+    assert cli(f"compare {tmp_path / 'a'} {tmp_path / 'b' / 'metrics.json'}", resamples=200) == 0
+    out = capsys.readouterr().out
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["all"]["difference"][2] == 0.0 and res["resamples"] == 200
+    assert "A ahead" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"per_episode": []}')
+    assert cli(f"compare {tmp_path / 'a'} {bad}") == 2
+    assert "bad.json" in capsys.readouterr().err
+    other = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    other["per_episode"] = other["per_episode"][:1]
+    (tmp_path / "c.json").write_text(json.dumps(other))
+    assert cli(f"compare {tmp_path / 'a'} {tmp_path / 'c.json'}") == 2
+    assert "other episodes" in capsys.readouterr().err

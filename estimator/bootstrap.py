@@ -1,0 +1,216 @@
+"""How sure is a pooled PCC? Episode bootstrap from per-episode moments.
+
+A test set of 8 episodes per task pools a few thousand samples, but the samples of one episode
+share its tissue, view and path: the PCC pooled over them is uncertain by how much it would
+change with other episodes, not other samples. This module resamples *episodes* with
+replacement (the bootstrap over the units that were drawn at random) and recomputes the
+pooled PCC, per component, for a 95 % interval, and does the same for the difference of two
+estimators scored on the same episodes (paired: both see the same resampled episodes).
+
+Each episode is summarised by its moments per component (`EpisodeMoments`: sample count,
+means, centred second moments and co-moment), from which the pooled PCC of any weighted set
+of episodes follows exactly (the parallel-variance combination of Chan et al.), so the
+resampling needs no raw samples: `estimator evaluate` stores the moments in metrics.json and
+`estimator compare` works from two metrics files alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Episode resamples drawn by default, and the seed of their RNG (intervals are reproducible).
+DEFAULT_RESAMPLES = 2000
+DEFAULT_SEED = 0
+
+
+class EpisodeMoments(NamedTuple):
+    """One episode's moments of target y and estimate h, per component (C,).
+
+    Attributes:
+        n: Samples.
+        mean_y, mean_h: Means.
+        m2_y, m2_h: Sums of squared deviations from the episode's mean.
+        c_yh: Sum of products of the deviations of y and h.
+    """
+
+    n: int
+    mean_y: FloatArray
+    mean_h: FloatArray
+    m2_y: FloatArray
+    m2_h: FloatArray
+    c_yh: FloatArray
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (metrics.json's `per_episode[i].moments`)."""
+        return {
+            "n": int(self.n),
+            "mean_target": self.mean_y.tolist(),
+            "mean_estimate": self.mean_h.tolist(),
+            "m2_target": self.m2_y.tolist(),
+            "m2_estimate": self.m2_h.tolist(),
+            "co_moment": self.c_yh.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> EpisodeMoments:
+        """Inverse of `to_dict`.
+
+        Raises:
+            ValueError: A field is missing, of unequal lengths, or not finite.
+        """
+        try:
+            arrays = [
+                np.asarray(d[k], np.float64)
+                for k in ("mean_target", "mean_estimate", "m2_target", "m2_estimate", "co_moment")
+            ]
+            n = int(d["n"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"episode moments: missing or bad field ({e})") from None
+        shapes = {a.shape for a in arrays}
+        if len(shapes) != 1 or arrays[0].ndim != 1:
+            raise ValueError(f"episode moments: fields of unequal shapes {sorted(shapes)}")
+        if n < 1 or not all(np.isfinite(a).all() for a in arrays):
+            raise ValueError("episode moments: n < 1 or a value that is not finite")
+        return cls(n, *arrays)
+
+
+def episode_moments(y: npt.ArrayLike, y_hat: npt.ArrayLike) -> EpisodeMoments:
+    """Moments of one episode's target and estimate, (M, C) each (or (M,))."""
+    a, b = np.asarray(y, np.float64), np.asarray(y_hat, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"target {a.shape} and estimate {b.shape} differ in shape")
+    if a.ndim == 1:
+        a, b = a[:, None], b[:, None]
+    if a.ndim != 2 or len(a) < 1:
+        raise ValueError(f"expected (samples >= 1, components), got shape {a.shape}")
+    my, mh = a.mean(axis=0), b.mean(axis=0)
+    dy, dh = a - my, b - mh
+    return EpisodeMoments(
+        len(a), my, mh, (dy * dy).sum(axis=0), (dh * dh).sum(axis=0), (dy * dh).sum(axis=0)
+    )
+
+
+def _stack(moments: Sequence[EpisodeMoments]) -> tuple[FloatArray, ...]:
+    if not moments:
+        raise ValueError("no episodes")
+    n = np.array([m.n for m in moments], np.float64)  # (E,)
+    fields = [np.stack([getattr(m, f) for m in moments]) for f in EpisodeMoments._fields[1:]]
+    return (n, *fields)  # (E,), then (E, C) each
+
+
+def pooled_pcc(
+    moments: Sequence[EpisodeMoments], weights: npt.ArrayLike | None = None
+) -> FloatArray:
+    """PCC per component over the samples of the episodes, each counted `weights` times.
+
+    Args:
+        moments: E episodes.
+        weights: (E,) or (R, E) multiplicities (a bootstrap draw per row); None: once each.
+
+    Returns:
+        (C,) or (R, C); NaN where the pooled target or estimate is constant.
+    """
+    n, my, mh, m2y, m2h, cyh = _stack(moments)
+    w = np.ones(len(n)) if weights is None else np.asarray(weights, np.float64)
+    single = w.ndim == 1
+    w = np.atleast_2d(w)  # (R, E)
+    wn = w * n  # (R, E) samples of each episode in the draw
+    total = wn.sum(axis=1, keepdims=True)  # (R, 1)
+    gy = (wn @ my) / total  # (R, C) pooled means
+    gh = (wn @ mh) / total
+    # squared / cross deviations of each episode's mean from the pooled mean: (R, E, C)
+    ey, eh = my[None] - gy[:, None], mh[None] - gh[:, None]
+    syy = w @ m2y + np.einsum("re,rec->rc", wn, ey * ey)
+    shh = w @ m2h + np.einsum("re,rec->rc", wn, eh * eh)
+    syh = w @ cyh + np.einsum("re,rec->rc", wn, ey * eh)
+    den = np.sqrt(syy * shh)
+    r = np.full_like(den, np.nan)
+    np.divide(syh, den, out=r, where=den > 0.0)
+    r = np.clip(r, -1.0, 1.0)
+    return r[0] if single else r
+
+
+def _draws(n_episodes: int, resamples: int, seed: int) -> FloatArray:
+    """(resamples, E) multiplicities of episodes drawn with replacement."""
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    rng = np.random.default_rng(seed)
+    draws = rng.multinomial(n_episodes, np.full(n_episodes, 1.0 / n_episodes), size=resamples)
+    return draws.astype(np.float64)
+
+
+def _interval(samples: FloatArray, level: float) -> FloatArray:
+    """(C, 2) percentile interval of (R, C) samples, ignoring NaN; NaN where all are."""
+    lo, hi = 50.0 * (1.0 - level), 50.0 * (1.0 + level)
+    out = np.full((samples.shape[1], 2), np.nan)
+    for c in range(samples.shape[1]):
+        s = samples[:, c][np.isfinite(samples[:, c])]
+        if len(s):
+            out[c] = np.percentile(s, [lo, hi])
+    return out
+
+
+def pcc_interval(
+    moments: Sequence[EpisodeMoments],
+    resamples: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+    level: float = 0.95,
+) -> FloatArray:
+    """(C, 2) episode-bootstrap percentile interval of the pooled PCC."""
+    return _interval(pooled_pcc(moments, _draws(len(moments), resamples, seed)), level)
+
+
+class PairedDifference(NamedTuple):
+    """PCC of A minus PCC of B on the same episodes, per component (C,).
+
+    Attributes:
+        pcc_a, pcc_b: Pooled PCC of each.
+        difference: pcc_a - pcc_b.
+        interval: (C, 2) episode-bootstrap interval of the difference.
+        share_a_better: Share of the resamples in which A's PCC exceeds B's.
+        episodes: E.
+        resamples: R.
+    """
+
+    pcc_a: FloatArray
+    pcc_b: FloatArray
+    difference: FloatArray
+    interval: FloatArray
+    share_a_better: FloatArray
+    episodes: int
+    resamples: int
+
+
+def paired_difference(
+    a: Sequence[EpisodeMoments],
+    b: Sequence[EpisodeMoments],
+    resamples: int = DEFAULT_RESAMPLES,
+    seed: int = DEFAULT_SEED,
+    level: float = 0.95,
+) -> PairedDifference:
+    """Compare two estimators scored on the same episodes (in the same order).
+
+    Raises:
+        ValueError: The episode lists differ in length or in their targets.
+    """
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} and {len(b)} episodes: not the same episodes")
+    for k, (ma, mb) in enumerate(zip(a, b, strict=True)):
+        same = ma.n == mb.n and np.allclose(ma.mean_y, mb.mean_y, rtol=1e-9, atol=1e-9)
+        if not same or not np.allclose(ma.m2_y, mb.m2_y, rtol=1e-9, atol=1e-9):
+            raise ValueError(f"episode {k}: the targets differ, not the same episode")
+    draws = _draws(len(a), resamples, seed)
+    ra, rb = pooled_pcc(a, draws), pooled_pcc(b, draws)
+    d = ra - rb
+    finite = np.isfinite(d)
+    counted = finite.sum(axis=0)
+    better = np.full(d.shape[1], np.nan)
+    np.divide((finite & (d > 0)).sum(axis=0), counted, out=better, where=counted > 0)
+    pa, pb = pooled_pcc(a), pooled_pcc(b)
+    return PairedDifference(pa, pb, pa - pb, _interval(d, level), better, len(a), resamples)

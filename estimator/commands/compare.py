@@ -1,0 +1,111 @@
+"""`estimator compare A B`: is estimator A's pooled PCC really above B's on the same episodes?
+
+A and B are metrics.json files of `estimator evaluate` (or the directories holding them) on
+the same episodes. Per group (push, pull, all) and component the command prints both PCCs,
+their difference, its 95 % episode-bootstrap interval (paired: every resample draws the same
+episodes for both) and the share of resamples in which A comes out ahead
+(estimator.bootstrap). The last line is one JSON object with the same numbers. Exit code 2,
+naming the file, for a missing or foreign file or episodes that differ between A and B.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+
+GROUPS = ("push", "pull", "all")
+COMPONENTS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+
+
+def _add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("a", metavar="A", type=Path, help="metrics.json (or its directory) of A")
+    p.add_argument("b", metavar="B", type=Path, help="metrics.json (or its directory) of B")
+    p.add_argument(
+        "--resamples", type=int, default=2000, help="episode resamples (default %(default)s)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="resampling seed (default %(default)s)")
+
+
+def _load(path: Path) -> dict[str, Any]:
+    f = path / "metrics.json" if path.is_dir() else path
+    try:
+        doc = json.loads(f.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{f}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{f}: not a readable metrics.json ({e})") from None
+    eps = doc.get("per_episode") if isinstance(doc, dict) else None
+    if not isinstance(eps, list) or not eps or not all(isinstance(e, dict) for e in eps):
+        raise ValueError(f"{f}: no per_episode list (not written by estimator evaluate?)")
+    if not all("moments" in e for e in eps):
+        raise ValueError(f"{f}: no episode moments; evaluate again with this version")
+    doc["_file"] = str(f)
+    return doc
+
+
+def _fmt(v: float) -> str:
+    return "   n/a" if not math.isfinite(v) else f"{v:+6.3f}"
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _run(args: argparse.Namespace) -> int:
+    from estimator.bootstrap import EpisodeMoments, paired_difference
+
+    try:
+        a, b = _load(args.a), _load(args.b)
+        ids_a = [e["episode_id"] for e in a["per_episode"]]
+        ids_b = {e["episode_id"]: e for e in b["per_episode"]}
+        missing = [i for i in ids_a if i not in ids_b]
+        if missing or len(ids_b) != len(ids_a):
+            raise ValueError(
+                f"{a['_file']} and {b['_file']} score other episodes "
+                f"(only in one of them: {sorted(set(ids_a) ^ set(ids_b))[:4]})"
+            )
+        results: dict[str, Any] = {}
+        for group in GROUPS:
+            rows = [e for e in a["per_episode"] if group == "all" or e.get("task") == group]
+            if not rows:
+                continue
+            ma = [EpisodeMoments.from_dict(e["moments"]) for e in rows]
+            mb = [EpisodeMoments.from_dict(ids_b[e["episode_id"]]["moments"]) for e in rows]
+            results[group] = paired_difference(ma, mb, args.resamples, args.seed)
+    except ValueError as e:
+        print(f"estimator compare: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    name_a, name_b = a.get("estimator", "A"), b.get("estimator", "B")
+    print(f"A = {name_a} ({a['_file']}), B = {name_b} ({b['_file']})")
+    print(f"pooled PCC, A - B with its 95 % episode-bootstrap interval, {args.resamples} resamples")
+    doc: dict[str, Any] = {"a": a["_file"], "b": b["_file"], "resamples": args.resamples}
+    for group, r in results.items():
+        print(f"{group} ({r.episodes} episodes)")
+        print("      PCC A   PCC B   A - B   interval          A ahead")
+        for c, comp in enumerate(COMPONENTS):
+            lo, hi = r.interval[c]
+            print(
+                f"  {comp}  {_fmt(r.pcc_a[c])}  {_fmt(r.pcc_b[c])}  {_fmt(r.difference[c])}"
+                f"  [{_fmt(lo)}, {_fmt(hi)}]  {100 * r.share_a_better[c]:5.1f} %"
+            )
+        doc[group] = {
+            "episodes": r.episodes,
+            "pcc_a": [_num(v) for v in r.pcc_a],
+            "pcc_b": [_num(v) for v in r.pcc_b],
+            "difference": [_num(v) for v in r.difference],
+            "interval95": [[_num(lo), _num(hi)] for lo, hi in r.interval],
+            "share_a_better": [_num(v) for v in r.share_a_better],
+        }
+    print(json.dumps(doc))
+    return EXIT_OK
+
+
+register_command(
+    "compare", _add_args, _run, "is A's pooled PCC above B's? episode bootstrap of two evaluations"
+)
