@@ -4,8 +4,9 @@ A test set of 8 episodes per task pools a few thousand samples, but the samples 
 share its tissue, view and path: the PCC pooled over them is uncertain by how much it would
 change with other episodes, not other samples. This module resamples *episodes* with
 replacement (the bootstrap over the units that were drawn at random) and recomputes the
-pooled PCC, per component, for a 95 % interval, and does the same for the difference of two
-estimators scored on the same episodes (paired: both see the same resampled episodes).
+pooled PCC, per component, for a 95 % bias-corrected and accelerated (BCa) interval, and
+does the same for the difference of two estimators scored on the same episodes (paired:
+both see the same resampled episodes).
 
 Each episode is summarised by its moments per component (`EpisodeMoments`: sample count,
 means, centred second moments and co-moment), from which the pooled PCC of any weighted set
@@ -17,6 +18,7 @@ resampling needs no raw samples: `estimator evaluate` stores the moments in metr
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from statistics import NormalDist
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -122,8 +124,9 @@ def pooled_pcc(
     w = np.atleast_2d(w)  # (R, E)
     wn = w * n  # (R, E) samples of each episode in the draw
     total = wn.sum(axis=1, keepdims=True)  # (R, 1)
-    gy = (wn @ my) / total  # (R, C) pooled means
-    gh = (wn @ mh) / total
+    safe = np.where(total > 0, total, 1.0)  # a draw of no samples gives NaN below
+    gy = (wn @ my) / safe  # (R, C) pooled means
+    gh = (wn @ mh) / safe
     # squared / cross deviations of each episode's mean from the pooled mean: (R, E, C)
     ey, eh = my[None] - gy[:, None], mh[None] - gh[:, None]
     syy = w @ m2y + np.einsum("re,rec->rc", wn, ey * ey)
@@ -131,7 +134,7 @@ def pooled_pcc(
     syh = w @ cyh + np.einsum("re,rec->rc", wn, ey * eh)
     den = np.sqrt(syy * shh)
     r = np.full_like(den, np.nan)
-    np.divide(syh, den, out=r, where=den > 0.0)
+    np.divide(syh, den, out=r, where=(den > 0.0) & (total > 0))
     r = np.clip(r, -1.0, 1.0)
     return r[0] if single else r
 
@@ -145,14 +148,43 @@ def _draws(n_episodes: int, resamples: int, seed: int) -> FloatArray:
     return draws.astype(np.float64)
 
 
-def _interval(samples: FloatArray, level: float) -> FloatArray:
-    """(C, 2) percentile interval of (R, C) samples, ignoring NaN; NaN where all are."""
-    lo, hi = 50.0 * (1.0 - level), 50.0 * (1.0 + level)
-    out = np.full((samples.shape[1], 2), np.nan)
-    for c in range(samples.shape[1]):
-        s = samples[:, c][np.isfinite(samples[:, c])]
-        if len(s):
-            out[c] = np.percentile(s, [lo, hi])
+def _jackknife_weights(n_episodes: int) -> FloatArray:
+    """(E, E) multiplicities leaving out one episode per row."""
+    return 1.0 - np.eye(n_episodes)
+
+
+def _bca(point: FloatArray, boot: FloatArray, jack: FloatArray, level: float) -> FloatArray:
+    """(C, 2) bias-corrected and accelerated percentile interval (Efron 1987).
+
+    Args:
+        point: (C,) estimate on the episodes drawn.
+        boot: (R, C) estimates on the resamples.
+        jack: (E, C) estimates with one episode left out each.
+        level: Coverage, e.g. 0.95.
+
+    The plain percentile interval of a pooled PCC is biased here: a resample repeats some
+    episodes and misses others (about 5 distinct of 8), so it pools fewer tissues and its PCC
+    comes out higher than the one of the episodes drawn. BCa shifts the percentiles by that
+    bias (z0) and by how the estimate's spread changes with its value (the acceleration a,
+    from the jackknife). NaN where a component has no finite resample.
+    """
+    nd = NormalDist()
+    out = np.full((boot.shape[1], 2), np.nan)
+    for c in range(boot.shape[1]):
+        b = boot[:, c][np.isfinite(boot[:, c])]
+        if not len(b) or not np.isfinite(point[c]):
+            continue
+        below = (np.count_nonzero(b < point[c]) + 0.5 * np.count_nonzero(b == point[c])) / len(b)
+        z0 = nd.inv_cdf(min(max(below, 0.5 / len(b)), 1.0 - 0.5 / len(b)))
+        j = jack[:, c][np.isfinite(jack[:, c])]
+        dev = j.mean() - j if len(j) else np.zeros(1)
+        den = 6.0 * float((dev * dev).sum()) ** 1.5
+        a = float((dev**3).sum()) / den if den > 0 else 0.0
+        qs = []
+        for z in (nd.inv_cdf(0.5 * (1.0 - level)), nd.inv_cdf(0.5 * (1.0 + level))):
+            shifted = z0 + (z0 + z) / (1.0 - a * (z0 + z))
+            qs.append(100.0 * nd.cdf(shifted))
+        out[c] = np.percentile(b, qs)
     return out
 
 
@@ -162,8 +194,10 @@ def pcc_interval(
     seed: int = DEFAULT_SEED,
     level: float = 0.95,
 ) -> FloatArray:
-    """(C, 2) episode-bootstrap percentile interval of the pooled PCC."""
-    return _interval(pooled_pcc(moments, _draws(len(moments), resamples, seed)), level)
+    """(C, 2) episode-bootstrap interval (BCa) of the pooled PCC."""
+    boot = pooled_pcc(moments, _draws(len(moments), resamples, seed))
+    jack = pooled_pcc(moments, _jackknife_weights(len(moments)))
+    return _bca(pooled_pcc(moments), boot, jack, level)
 
 
 class PairedDifference(NamedTuple):
@@ -172,7 +206,7 @@ class PairedDifference(NamedTuple):
     Attributes:
         pcc_a, pcc_b: Pooled PCC of each.
         difference: pcc_a - pcc_b.
-        interval: (C, 2) episode-bootstrap interval of the difference.
+        interval: (C, 2) episode-bootstrap interval (BCa) of the difference.
         share_a_better: Share of the resamples in which A's PCC exceeds B's.
         episodes: E.
         resamples: R.
@@ -213,4 +247,7 @@ def paired_difference(
     better = np.full(d.shape[1], np.nan)
     np.divide((finite & (d > 0)).sum(axis=0), counted, out=better, where=counted > 0)
     pa, pb = pooled_pcc(a), pooled_pcc(b)
-    return PairedDifference(pa, pb, pa - pb, _interval(d, level), better, len(a), resamples)
+    jw = _jackknife_weights(len(a))
+    jack = pooled_pcc(a, jw) - pooled_pcc(b, jw)
+    interval = _bca(pa - pb, d, jack, level)
+    return PairedDifference(pa, pb, pa - pb, interval, better, len(a), resamples)

@@ -174,7 +174,8 @@ def _episodes(rng: np.random.Generator, gains: list[float], noise: float) -> lis
 
 def test_pooled_pcc_from_moments_equals_pcc_of_the_concatenated_samples() -> None:
     """Moments combine exactly: pooled PCC of episodes counted w times each equals the PCC of
-    the samples repeated that often; the interval holds the point estimate and is seeded."""
+    the samples repeated that often; the BCa interval holds the point estimate and is
+    seeded."""
     from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
 
     rng = np.random.default_rng(1)
@@ -190,8 +191,8 @@ def test_pooled_pcc_from_moments_equals_pcc_of_the_concatenated_samples() -> Non
     np.testing.assert_allclose(pooled_pcc(moments, w), pcc(*rep), atol=1e-12)
     np.testing.assert_allclose(pooled_pcc(moments, np.stack([w, w]))[1], pcc(*rep), atol=1e-12)
     ci = pcc_interval(moments, resamples=500, seed=3)
-    assert ci.shape == (6, 2) and np.all(ci[:, 0] <= pooled_pcc(moments) + 1e-9)
-    assert np.all(pooled_pcc(moments) <= ci[:, 1] + 0.05)
+    point = pooled_pcc(moments)
+    assert ci.shape == (6, 2) and np.all(ci[:, 0] < point) and np.all(point < ci[:, 1])
     np.testing.assert_array_equal(ci, pcc_interval(moments, resamples=500, seed=3))
 
 
