@@ -72,13 +72,25 @@ class CompactCNN(nn.Module):
         # inference copy of `convs` (see `_inference_convs`) and the weight versions it is of
         self._folded: tuple[tuple[int, ...], nn.Sequential] | None = None
 
+    def _fold_key(self) -> tuple[int, ...]:
+        """Version and storage of every weight and statistic of `convs` (cheap: `parameters()`
+        walks the module tree and cost more than the folded convolutions saved)."""
+        key: list[int] = []
+        for m in self.convs:
+            if isinstance(m, nn.Conv2d | nn.BatchNorm2d):
+                for t in (m.weight, m.bias, getattr(m, "running_mean", None)):
+                    if t is not None:
+                        key += (t._version, t.data_ptr())
+                if isinstance(m, nn.BatchNorm2d) and m.running_var is not None:
+                    key += (m.running_var._version, m.running_var.data_ptr())
+        return tuple(key)
+
     def _inference_convs(self) -> nn.Sequential:
         """`convs` for inference: each batch norm folded into its convolution (eval-mode
         arithmetic, equal to float rounding), weights in channels-last order, both about 30 %
         less time per frame at batch 1 on these CPUs (bench/estimator.py). Rebuilt whenever a
         weight or running statistic of `convs` changed (in place or moved)."""
-        tensors = list(self.convs.parameters()) + list(self.convs.buffers())
-        key = tuple(t._version for t in tensors) + tuple(t.data_ptr() for t in tensors)
+        key = self._fold_key()
         if self._folded is None or self._folded[0] != key:
             mods, i = list(self.convs), 0
             out: list[nn.Module] = []
