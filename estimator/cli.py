@@ -254,7 +254,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     _load_command_modules()
     args = build_parser(_selected_command(words)).parse_args(words)
-    return int(args._run(args))
+    try:
+        return int(args._run(args))
+    except BrokenPipeError:  # `estimator ... | head`: the reader left; stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
+        return 141  # 128 + SIGPIPE, as a shell reports it
 
 
 if __name__ == "__main__":
