@@ -87,9 +87,10 @@ class CompactCNN(nn.Module):
 
     def _inference_convs(self) -> nn.Sequential:
         """`convs` for inference: each batch norm folded into its convolution (eval-mode
-        arithmetic, equal to float rounding), weights in channels-last order, both about 30 %
-        less time per frame at batch 1 on these CPUs (bench/estimator.py). Rebuilt whenever a
-        weight or running statistic of `convs` changed (in place or moved)."""
+        arithmetic, equal to float rounding), weights in channels-last order: 0.69 instead of
+        0.79 ms per frame at batch 1 on one core here, the check of the weights included.
+        Rebuilt whenever a weight or running statistic of `convs` changed (in place or
+        moved)."""
         key = self._fold_key()
         if self._folded is None or self._folded[0] != key:
             mods, i = list(self.convs), 0
