@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from estimator.base import Estimator
-from estimator.bootstrap import episode_moments, pcc_interval
+from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
 from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
 from estimator.dataset import Episode, list_episodes, read_episode
 from estimator.estimators.armax import ARMAX_FORMAT, ArmaxEstimator, armax_file
@@ -235,15 +235,15 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     out["pcc_mean"] = norm["pcc_mean"]
     # Each episode's own PCC, averaged: blind to how well the amplitude of one episode is
     # guessed against another's (with the tissue stiffness unseen, it cannot be; docs/results.md).
-    per = np.array([pcc(p.target, p.estimate) for p in preds], np.float64)  # (E, 6), NaN: constant
+    moments = [episode_moments(p.target, p.estimate) for p in preds]
+    per = pooled_pcc(moments, np.eye(len(moments)))  # (E, 6): each episode alone; NaN: constant
     counted = np.isfinite(per).sum(axis=0)
     sums = np.where(np.isfinite(per), per, 0.0).sum(axis=0)
     out["pcc_episode_mean"] = json_floats(
         np.where(counted > 0, sums / np.maximum(counted, 1), np.nan)
     )
     # How much the pooled PCC depends on which episodes were drawn (estimator.bootstrap).
-    interval = pcc_interval([episode_moments(p.target, p.estimate) for p in preds])
-    out["pcc_ci95"] = [json_floats(row) for row in interval]
+    out["pcc_ci95"] = [json_floats(row) for row in pcc_interval(moments)]
     out["rmse"] = json_floats(rmse(y, yh))
     out["rmse_normalized"] = norm["rmse_normalized"]
     out["rmse_normalized_mean"] = norm["rmse_normalized_mean"]

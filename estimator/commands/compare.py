@@ -53,12 +53,9 @@ def _fmt(v: float) -> str:
     return "   n/a" if not math.isfinite(v) else f"{v:+6.3f}"
 
 
-def _num(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
 def _run(args: argparse.Namespace) -> int:
     from estimator.bootstrap import EpisodeMoments, paired_difference
+    from estimator.signal_metrics import json_floats
 
     try:
         a, b = _load(args.a), _load(args.b)
@@ -96,11 +93,11 @@ def _run(args: argparse.Namespace) -> int:
             )
         doc[group] = {
             "episodes": r.episodes,
-            "pcc_a": [_num(v) for v in r.pcc_a],
-            "pcc_b": [_num(v) for v in r.pcc_b],
-            "difference": [_num(v) for v in r.difference],
-            "interval95": [[_num(lo), _num(hi)] for lo, hi in r.interval],
-            "share_a_better": [_num(v) for v in r.share_a_better],
+            "pcc_a": json_floats(r.pcc_a),
+            "pcc_b": json_floats(r.pcc_b),
+            "difference": json_floats(r.difference),
+            "interval95": [json_floats(row) for row in r.interval],
+            "share_a_better": json_floats(r.share_a_better),
         }
     print(json.dumps(doc))
     return EXIT_OK
