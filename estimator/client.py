@@ -85,6 +85,7 @@ class ClientStats:
     received: int = 0  # estimates accepted and handed out
     rejected: int = 0  # messages refused: malformed, other version, non-finite, unknown seq
     late: int = 0  # valid estimates that came after wait_for gave up on them (dropped)
+    skipped: int = 0  # observations left unanswered when a later one was answered (lost)
     timeouts: int = 0  # wait_for calls that ran out of time with the service alive
     lost: int = 0  # wait_for calls answered None early: outage, service refusal or error
     outages: int = 0  # times the service went from alive to gone
@@ -546,6 +547,7 @@ class EstimatorClient:
             return
         seq = msg.estimate.seq
         if seq in self._pending:
+            self._skip_before(seq)
             self.stats.latencies_s.append(t_perf - self._pending.pop(seq))
             self.stats.compute_times_s.append(msg.compute_time_s)
             self.stats.received += 1
@@ -572,6 +574,22 @@ class EstimatorClient:
             if msg.token != UNKNOWN_SEQ and msg.token in self._pending:
                 self._pending.pop(msg.token)
                 self._mark_failed(msg.token)
+
+    def _skip_before(self, seq: int) -> None:
+        """Give up on the observations published before `seq` that are still unanswered.
+
+        The service answers in arrival order and both ends publish at one priority, so once
+        `seq` is answered no earlier one will be: zenoh's `drop` congestion control lost the
+        observation or its answer (docs/protocol.md). Counted in `skipped`; `wait_for` on one
+        returns None at once.
+        """
+        while self._pending:
+            first = next(iter(self._pending))
+            if first == seq:
+                return
+            del self._pending[first]
+            self.stats.skipped += 1
+            self._mark_failed(first)
 
     def _refuse(self, reason: str) -> None:
         self.stats.rejected += 1

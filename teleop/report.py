@@ -117,6 +117,7 @@ def build_report(
         + int(log.feedback_stats.get("rejected", 0)),
         "rejected_by_feedback": log.feedback_stats.get("rejected", 0),
         "estimate_timeouts": sup.get("timeouts", 0),
+        "lost_in_transit": log.link_stats.get("skipped", 0),
         "outage_times_s": sup.get("outage_times_s", []),
         "resume_times_s": sup.get("resume_times_s", []),
         "last_error": sup.get("last_error", ""),

@@ -30,6 +30,7 @@ from estimator.protocol import (
     StatusMessage,
     decode_status,
     encode_observation,
+    peek_seq,
 )
 from estimator.zenoh_session import free_loopback_port, session_config
 from tests.plugin_env import listening_sockets
@@ -202,6 +203,37 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
     assert "x_tool" in rejected[2].text and rejected[2].token == 0
     assert client.stats.received == 0  # nothing was answered
     lockstep(client, range(1))  # and the service still works
+
+
+class _LosingPublisher:
+    """Stands in for zenoh's `drop` congestion control: the put of observation `lose` is lost."""
+
+    def __init__(self, publisher: zenoh.Publisher, lose: int) -> None:
+        self.publisher, self.lose = publisher, lose
+
+    def put(self, payload: bytes) -> None:
+        if peek_seq(payload) != self.lose:
+            self.publisher.put(payload)
+
+
+def test_an_observation_lost_in_transit_is_counted_as_skipped(
+    clients: list[EstimatorClient],
+) -> None:
+    """A lost observation is given up once a later one is answered: `skipped`, not silence."""
+    client = spawn(clients, "zero")
+    client._obs_pub = _LosingPublisher(client._obs_pub, lose=3)  # type: ignore[arg-type,assignment]
+    for seq in range(8):  # realtime: publish without waiting
+        client.publish(make_obs(seq))
+    got = sorted(poll_until(client, 7))
+    assert got == [0, 1, 2, 4, 5, 6, 7], client.stats.summary()
+    s = client.stats
+    assert (s.published, s.received, s.skipped, s.rejected, s.late) == (8, 7, 1, 0, 0)
+    t0 = time.monotonic()
+    assert client.wait_for(3, timeout_s=5.0) is None  # known lost: no waiting out the timeout
+    assert time.monotonic() - t0 < 1.0 and s.lost == 1 and s.timeouts == 0
+    for wrench in lockstep(client, range(8, 11)):  # nothing else is given up afterwards
+        np.testing.assert_array_equal(wrench, np.zeros(6))
+    assert (s.received, s.skipped) == (10, 1)
 
 
 def test_nan_wrench_from_service_is_refused_by_client(

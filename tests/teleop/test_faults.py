@@ -342,6 +342,7 @@ def test_two_runs_at_once_do_not_hear_each_other(tmp_path: Path, plugins: None) 
         link = r["link"]
         assert link["received"] == link["published"] == 30, (r["faults"], link)
         assert link["rejected"] == link["late"] == link["service_rejections"] == 0, link
+        assert r["faults"]["lost_in_transit"] == link["skipped"] == 0, r["faults"]
     assert b["safety"]["max_display_force_N"] == 0.0
     assert a["safety"]["max_display_force_N"] >= 2.9  # the counter saturates the display
 
