@@ -314,8 +314,10 @@ def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
 #: `RCNNConfig.tool_velocity_gain` of the cpu compact plans: a tip moving 7.5 mm/s (a drag)
 #: gives velocity inputs of ~0.15 at 50 fps with positions normalized to +/-1 over ~4 cm.
 TOOL_VELOCITY_GAIN = 20.0
-#: Recurrent dropout of the cpu compact plans (the paper's table 3: 0.75 case I, 0.25 else).
-CPU_RECURRENT_DROPOUT = 0.1
+#: Recurrent dropout of the cpu compact case I plan (the paper's table 3: 0.75). The video
+#: cases (II, III) keep table 3's 0.25: on 80 out-of-range test episodes it followed the
+#: lateral forces better than 0.1 did (docs/training.md, "Recurrent dropout").
+CPU_TOOL_ONLY_DROPOUT = 0.1
 #: `RCNNConfig.tool_input_scale` of the cpu compact case III plan. With 1, the LSTM on 256
 #: video features and 11 tool inputs reached held-out pull Fx / Fy PCC of only 0.65 / 0.66
 #: (tool-lstm: 0.91 / 0.90 on the same episodes); with 4, 0.88 / 0.88 (docs/training.md).
@@ -329,9 +331,10 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     rec = _recurrent_table3(case)
     # Velocity inputs (departure from the paper's phi_tool, docs/training.md): the LSTM did not
     # learn the drag forces from positions that move ~0.01 normalized units per step.
-    # Recurrent dropout 0.1 instead of table 3's 0.75 (I) / 0.25 (II, III): with 0.75 the
-    # tool-only LSTM's held-out mean PCC stayed at 0.20 (0.54 with 0.1), docs/training.md.
-    rec["dropout"] = CPU_RECURRENT_DROPOUT
+    # Case I: recurrent dropout 0.1 instead of table 3's 0.75, with which the tool-only
+    # LSTM's held-out mean PCC stayed at 0.20 (0.54 with 0.1), docs/training.md.
+    if not uses_video:
+        rec["dropout"] = CPU_TOOL_ONLY_DROPOUT
     model = RCNNConfig(
         backbone="compact",
         case=case,

@@ -17,11 +17,13 @@ from estimator.cli import main
 from estimator.estimators.rcnn import load_rcnn
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.models import RCNN
+from estimator.models.recurrent import PAPER_TABLE3
 from estimator.preprocessing import PreprocessConfig
 from estimator.training import features
 from estimator.training.features import cached_features, cached_frames, extract_features
 from estimator.training.presets import (
     CPU_TOOL_INPUT_SCALE,
+    CPU_TOOL_ONLY_DROPOUT,
     PRESETS,
     LSTMStageConfig,
     resolve_plan,
@@ -220,7 +222,8 @@ def test_augmentation_shifts_and_scales_each_clip_as_one() -> None:
 
 def test_cnn_stage_loss_follows_the_plan() -> None:
     """The cpu compact plan trains stage 1 with rho(x) = x and augmentation and gives the LSTM
-    velocity inputs and dropout 0.1; the paper plan keeps ln, no augmentation, X_tool only."""
+    velocity inputs, and dropout 0.1 for tool data alone (table 3's 0.25 beside video); the
+    paper plan keeps ln, no augmentation, X_tool only."""
     cpu = resolve_plan("cpu", "III", "A", "compact").cnn
     assert cpu is not None and not cpu.loss_log_rho
     assert cpu.augment_shift_px > 0 and cpu.augment_gain > 0
@@ -228,7 +231,10 @@ def test_cnn_stage_loss_follows_the_plan() -> None:
         dataclasses.replace(cpu, augment_gain=1.5)
     for case in ("I", "III"):  # the same recurrent departures for rcnn and its tool baseline
         model = resolve_plan("cpu", case, "A", "compact").model
-        assert model.tool_velocity_gain > 0 and model.dropout == 0.1
+        assert model.tool_velocity_gain > 0
+        assert model.dropout == (
+            CPU_TOOL_ONLY_DROPOUT if case == "I" else PAPER_TABLE3[case].dropout
+        )
         assert model.recurrent_input_dim == model.feature_dim * model.uses_video + 8 + 3
         assert model.tool_input_scale == (CPU_TOOL_INPUT_SCALE if case == "III" else 1.0)
         paper = resolve_plan("paper", case, "A", "vgg16").model
