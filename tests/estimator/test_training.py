@@ -229,7 +229,7 @@ def test_cnn_stage_loss_follows_the_plan() -> None:
     assert cpu.augment_shift_px > 0 and cpu.augment_gain > 0
     with pytest.raises(ValueError, match="augment"):
         dataclasses.replace(cpu, augment_gain=1.5)
-    for case in ("I", "III"):  # the same recurrent departures for rcnn and its tool baseline
+    for case in ("I", "III"):  # velocity inputs for rcnn and its tool baseline alike
         model = resolve_plan("cpu", case, "A", "compact").model
         assert model.tool_velocity_gain > 0
         assert model.dropout == (
