@@ -115,10 +115,11 @@ def summary_text(report: dict[str, Any]) -> str:
         f"estimate latency p50 {f(tm['estimate_latency_p50_ms'], '.2f')} ms",
     ]
     fa = report.get("faults", {})
-    if fa.get("estimator_outages") or fa.get("rejected_messages"):
+    if fa.get("estimator_outages") or fa.get("rejected_messages") or fa.get("lost_in_transit"):
         lines.append(
             f"  faults:       outages {fa['estimator_outages']}, restarts "
-            f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}"
+            f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}, "
+            f"lost in transit {fa.get('lost_in_transit', 0)}"
         )
     return "\n".join(lines)
 

@@ -116,6 +116,15 @@ def test_summary_prints_undefined_values_as_na():
     assert "NRMSE n/a" in text and "lag n/a" in text and "position RMSE n/a" in text
     assert "real-time factor n/a" in text
     assert "outages 1" in text  # faults get their own line when there were any
+    report["faults"] = {
+        "estimator_outages": 0,
+        "estimator_restarts": 0,
+        "rejected_messages": 0,
+        "lost_in_transit": 2,
+    }
+    assert "lost in transit 2" in summary_text(report)  # a loss alone gets the line too
+    report["faults"]["lost_in_transit"] = 0
+    assert "faults:" not in summary_text(report)
 
 
 def test_learned_estimator_without_model_uses_the_shipped_one(tmp_path: Path) -> None:
