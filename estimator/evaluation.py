@@ -90,7 +90,13 @@ def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
     candidates = [checkpoint_files(Path(path)).config, armax_file(path)]
     json_path = next((p for p in candidates if p.is_file()), None)
     if json_path is None:
-        raise ModelFileError(f"{path}: no model file ({candidates[0]} or {candidates[1]})")
+        tried = " or ".join(dict.fromkeys(str(c) for c in candidates))
+        if Path(path).is_file():
+            raise ModelFileError(
+                f"{path}: not a model file; give MODEL.json (with MODEL.safetensors beside it "
+                f"for an RCNN) or its stem (looked for {tried})"
+            )
+        raise ModelFileError(f"{path}: no model file (looked for {tried})")
     try:
         data = json.loads(json_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -152,11 +152,22 @@ def test_episode_selection(setup: tuple[Path, Path]) -> None:
     assert len(paths) == 4 and "all" in reason
 
 
-def test_evaluate_reports_a_bad_model(setup: tuple[Path, Path], tmp_path: Path) -> None:
-    """A missing model ends with exit code 2 and a message naming the file."""
+def test_evaluate_reports_a_bad_model(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A missing model, or a file that is not one, ends with exit code 2 and a message naming
+    the file; nothing is written."""
     data, _ = setup
     rc = cli("evaluate", model=tmp_path / "none", data=data, out=tmp_path / "o")
-    assert rc == 2
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{tmp_path / 'none'}: no model file" in err
+    assert err.count(str(tmp_path / "none.json")) == 1  # one candidate, named once
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a model")
+    rc = cli("evaluate", model=notes, data=data, out=tmp_path / "o")
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{notes}: not a model file" in err
+    assert not (tmp_path / "o").exists()
 
 
 # ------------------------------------------------------------------------------ bootstrap
