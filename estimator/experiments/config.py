@@ -1,7 +1,8 @@
 """Budgets of `estimator experiments`: what every experiment trains, and for how long.
 
-`BUDGETS["full"]` fits the whole paper study (six cases, three cells, ARMAX, a REDUCED VGG16)
-into about an hour on 2 shared CPU cores for ~40 episodes of ~440 samples; `BUDGETS["quick"]`
+`BUDGETS["full"]` runs the whole paper study (six cases, three cells, ARMAX, a REDUCED VGG16)
+in about 107 min on 2 CPU cores for recipe v3's 120 episodes of ~470 samples with the CNN
+reused (docs/results/README.md; about 35 min for recipe v1's 40 episodes); `BUDGETS["quick"]`
 runs it all on tiny synthetic episodes in well under a minute (CI). Every number here is
 written into the report beside the paper's.
 """
@@ -90,7 +91,7 @@ BUDGETS: dict[str, ExperimentBudget] = {
     "full": ExperimentBudget(
         name="full",
         preset="cpu",
-        cnn_epochs=10,  # the cpu preset's 20 would take half of the hour on busy cores
+        cnn_epochs=None,  # the cpu preset's 8 epochs, as `make model` trains the shipped CNN
         lstm_epochs=30,
         vgg16_cnn_iterations=100,
         vgg16_lstm_epochs=20,
