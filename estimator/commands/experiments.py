@@ -4,7 +4,7 @@ Examples::
 
     estimator experiments --quick --out /tmp/report             # synthetic data, < 1 min
     estimator experiments --data data/train --test-data data/test --out docs/results \\
-        --reuse-cnn models/rcnn_compact_IIIA --threads 1
+        --reuse-cnn models/rcnn_compact_IIIA --work out/exp_v3_work --threads 2   # 107 min
 
 Writes OUT/report.md (every table with the paper's figure beside ours), OUT/results.json and
 the PNG figures; models and caches go to --work (default runs/experiments, resumable).
@@ -23,6 +23,11 @@ from estimator.exceptions import EstimatorError
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
+    p.epilog = (
+        "The full run on recipe v3 (120 training episodes) with --reuse-cnn took 107 min on "
+        "2 CPU cores; --quick takes about a minute. A rerun with the same --work resumes from "
+        "the models finished there. See docs/results/README.md."
+    )
     p.add_argument(
         "--data",
         type=Path,
