@@ -4,7 +4,7 @@ Examples::
 
     estimator experiments --quick --out /tmp/report             # synthetic data, < 1 min
     estimator experiments --data data/train --test-data data/test --out docs/results \\
-        --reuse-cnn models/rcnn_compact_IIIA --work out/exp_v3_work --threads 2   # 107 min
+        --reuse-cnn models/rcnn_compact_IIIA --work out/exp_v3_work --threads 2
 
 Writes OUT/report.md (every table with the paper's figure beside ours), OUT/results.json and
 the PNG figures; models and caches go to --work (default runs/experiments, resumable).

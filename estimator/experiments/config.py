@@ -1,8 +1,7 @@
 """Budgets of `estimator experiments`: what every experiment trains, and for how long.
 
 `BUDGETS["full"]` runs the whole paper study (six cases, three cells, ARMAX, a REDUCED VGG16)
-in about 107 min on 2 CPU cores for recipe v3's 120 episodes of ~470 samples with the CNN
-reused (docs/results/README.md; about 35 min for recipe v1's 40 episodes); `BUDGETS["quick"]`
+on the recorded dataset (its measured wall time: docs/results/README.md); `BUDGETS["quick"]`
 runs it all on tiny synthetic episodes in well under a minute (CI). Every number here is
 written into the report beside the paper's.
 """
