@@ -1,9 +1,12 @@
 """`estimator ceiling DATA [--fit-data DIR]`: Fz PCC from the true geometry, a reference.
 
 Prints, per task, the PCC of Fz against its least-squares fit on the tip's true depth below
-the tissue surface and the lift of a grasp (cubic polynomials), without and with the true
-stiffness (estimator.ceiling). With `--fit-data` the fit comes from other episodes (e.g. the
-training set); otherwise from DATA itself (optimistic). The last line is one JSON object.
+the tissue surface and the lift of a grasp (polynomials of degree 1, 2 or 3: the best is kept
+and named, each degree's PCC follows), without and with the true stiffness, and below the
+nominal surface instead of the true one: where the scenario put the tissue before the recorder
+moved it up or down, i.e. the depth that tool data alone can tell (estimator.ceiling). With
+`--fit-data` the fit comes from other episodes (e.g. the training set); otherwise from DATA
+itself (optimistic). The last line is one JSON object.
 Exit code 2, naming the file, for a missing or empty directory or a damaged episode file.
 """
 
@@ -28,8 +31,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _fmt(v: float | None) -> str:
-    return "  n/a" if v is None else f"{v:5.3f}"
+def _fmt(v: object) -> str:
+    return "  n/a" if not isinstance(v, float) else f"{v:5.3f}"
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -45,12 +48,20 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     where = f"fit on {args.fit_data}" if fit is not None else "fit on the scored data"
     print(f"Fz PCC of a least-squares fit on the true geometry ({where}), {args.data}:")
-    print("task  episodes  geometry  geometry+stiffness")
+    head = ["task", "episodes", "geometry", "degree", "nominal surface", "degree"]
+    head += ["geometry+stiffness", "degree"]
+    print("  ".join(head) + "  geometry at degree 1 / 2 / 3")
     for task, row in table.items():
-        print(
-            f"{task:<5} {int(row['episodes'] or 0):8d}     {_fmt(row['geometry'])}"
-            f"             {_fmt(row['geometry_and_stiffness'])}"
+        by_degree = row["geometry_by_degree"]
+        assert isinstance(by_degree, dict)
+        cells = [task, str(row["episodes"]), _fmt(row["geometry"]), str(row["geometry_degree"])]
+        cells += [_fmt(row["nominal_surface"]), str(row["nominal_surface_degree"])]
+        cells += [_fmt(row["geometry_and_stiffness"]), str(row["geometry_and_stiffness_degree"])]
+        line = "  ".join(
+            c.rjust(len(h)) if i else c.ljust(len(h))
+            for i, (c, h) in enumerate(zip(cells, head, strict=True))
         )
+        print(line + "  " + " / ".join(_fmt(v).strip() for v in by_degree.values()))
     doc: dict[str, object] = {
         "data": str(args.data),
         "fit_data": None if fit is None else str(args.fit_data),

@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.ceiling import EpisodeGeometry, geometry_of, reference_pcc
+from estimator.ceiling import (
+    EpisodeGeometry,
+    best_reference,
+    geometry_of,
+    reference_pcc,
+    reference_table,
+    surface_shift_m,
+)
 from estimator.cli import main
 
 SURFACE = 0.1
@@ -55,3 +62,65 @@ def test_unknown_stiffness_caps_the_geometric_pcc() -> None:
 def test_cli_refuses_an_empty_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["ceiling", str(tmp_path)]) == 2
     assert "no episode files" in capsys.readouterr().err
+
+
+def strain_stiffening(stiffness: float, depth_mm: float, a_per_m: float) -> EpisodeGeometry:
+    """A press `depth_mm` deep into Fz = -stiffness * d * (1 + a d)."""
+    n = 200
+    z = SURFACE + 0.002 - (0.002 + depth_mm / 1000.0) * np.sin(np.linspace(0, np.pi, n))
+    d = np.maximum(SURFACE - z, 0.0)
+    fz = -stiffness * d * (1.0 + a_per_m * d)
+    return geometry_of(x_tool(z, np.zeros(n)), SURFACE, stiffness, fz, "push")
+
+
+def test_the_reference_keeps_the_degree_that_does_not_swing_away_outside_the_fit() -> None:
+    """A cubic fitted on shallow presses of mixed tissues bends away at twice their depth; the
+    linear fit does not, and the reference is the better of them, naming its degree."""
+    fit = [
+        strain_stiffening(100, 3, 300),
+        strain_stiffening(300, 4, -100),
+        strain_stiffening(200, 2, 0),
+    ]
+    scored = [strain_stiffening(100, 8, 0), strain_stiffening(150, 8, 0)]
+    cubic = reference_pcc(scored, fit, degree=3)
+    linear = reference_pcc(scored, fit, degree=1)
+    assert cubic is not None and linear is not None and linear > cubic + 0.1
+    best, degree, by_degree = best_reference(scored, fit)
+    assert best == max(v for v in by_degree.values() if v is not None) and best >= linear
+    assert by_degree[degree] == best and set(by_degree) == {1, 2, 3}
+    row = reference_table(scored, fit)["push"]
+    assert row["geometry"] == best and row["geometry_degree"] == degree
+    assert row["geometry_by_degree"] == {str(d): v for d, v in by_degree.items()}
+    with pytest.raises(ValueError, match="degree"):
+        reference_pcc(scored, fit, degree=0)
+
+
+def test_the_nominal_surface_is_what_tool_data_tells_of_a_moved_tissue() -> None:
+    """The same press into one tissue whose surface the recorder moved by -2, 0 and +2 mm: from
+    the true surface the geometry explains Fz exactly, from the nominal one (where tool data
+    believes the tissue is) it cannot."""
+    n, k = 200, 300.0
+    z = SURFACE + 0.005 - 0.013 * np.sin(np.linspace(0, np.pi, n))
+    episodes = []
+    for shift in (-0.002, 0.0, 0.002):
+        fz = -k * np.maximum(SURFACE + shift - z, 0.0)
+        x = x_tool(z, np.ones(n))
+        episodes.append(geometry_of(x, SURFACE + shift, k, fz, "push", SURFACE))
+    assert reference_pcc(episodes) == pytest.approx(1.0, abs=1e-9)
+    assert reference_pcc(episodes, nominal=True) < 0.97
+    row = reference_table(episodes)["push"]
+    assert row["geometry"] == pytest.approx(1.0) and row["nominal_surface"] < 0.97
+    # without a nominal surface the two are the same geometry
+    g = geometry_of(x_tool(z, np.ones(n)), SURFACE, k, -k * np.maximum(SURFACE - z, 0.0), "push")
+    np.testing.assert_array_equal(g.nominal_depth_m, g.depth_m)
+
+
+def test_the_surface_shift_comes_from_the_recorders_draw_line() -> None:
+    head = '# teleop record: episode 3\n# draw: {"split":"test","tissue_height_m":-0.0031}\n'
+    assert surface_shift_m(head + 'name = "x"\n') == pytest.approx(-0.0031)
+    assert surface_shift_m('name = "x"\n') == 0.0  # a scenario not made by the recorder
+    assert surface_shift_m('# draw: {"split":"train"}\n') == 0.0  # recorded before the key
+    with pytest.raises(ValueError):
+        surface_shift_m("# draw: {not json\n")
+    with pytest.raises(ValueError, match="not a JSON object"):
+        surface_shift_m("# draw: [1, 2]\n")
