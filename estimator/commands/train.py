@@ -85,6 +85,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="stage 2: dropout on the video features at the LSTM input, training only "
         "(default: the preset's)",
     )
+    p.add_argument(
+        "--stored-state",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="stage 2: start each training window from the state the net reaches there over "
+        "the whole episode (refreshed every epoch) instead of from zeros (default: the preset's)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -165,6 +172,7 @@ def _run(args: argparse.Namespace) -> int:
             reuse_cnn=args.reuse_cnn,
             cell=args.cell,
             video_dropout=args.video_dropout,
+            stored_state=args.stored_state,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

@@ -107,6 +107,10 @@ class LSTMStageConfig:
     # Dropout on phi_video at the recurrent net's input, in training only (inverted: kept
     # features are scaled by 1 / (1 - p)); 0 (the paper) feeds the features unchanged.
     video_dropout: float = 0.0
+    # Stored state: each training window starts from the state the net (as of the start of the
+    # epoch, in eval mode) reaches at that step when run over the whole episode, instead of
+    # from zeros, so the net learns to use a state carried over many windows, as it runs.
+    stored_state: bool = False
 
     def __post_init__(self) -> None:
         _check_budget(self, "lstm")
@@ -220,6 +224,10 @@ class TrainingPlan:
         if lstm_epochs is not None or lstm_iterations is not None:
             lstm = dataclasses.replace(lstm, epochs=lstm_epochs, iterations=lstm_iterations)
         return dataclasses.replace(self, cnn=cnn, lstm=lstm)
+
+    def with_stored_state(self, on: bool) -> TrainingPlan:
+        """This plan with stage 2's stored state on or off (`LSTMStageConfig.stored_state`)."""
+        return dataclasses.replace(self, lstm=dataclasses.replace(self.lstm, stored_state=on))
 
     def with_video_dropout(self, p: float) -> TrainingPlan:
         """This plan with stage 2's dropout on phi_video (`LSTMStageConfig.video_dropout`)."""

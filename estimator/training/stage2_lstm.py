@@ -10,8 +10,8 @@ from the first step to the last, as the streaming estimator does.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from estimator.dataset import SequenceDataset
 from estimator.losses import lstm_stage_loss
+from estimator.models.recurrent import RecurrentRegressor, RecurrentState
 from estimator.signal_metrics import summary
 from estimator.training.presets import LSTMStageConfig
 
@@ -39,10 +40,11 @@ class FeatureEpisode(NamedTuple):
 
 
 class LSTMBatch(NamedTuple):
-    """Windows: phi (B, T, D), wrench (B, T, 6)."""
+    """Windows: phi (B, T, D), wrench (B, T, 6), and the state they start from (None: zeros)."""
 
     phi: Tensor
     wrench: Tensor
+    state: RecurrentState | None = None
 
 
 def _arrays(e: FeatureEpisode) -> dict[str, npt.NDArray[Any]]:
@@ -54,7 +56,7 @@ def _arrays(e: FeatureEpisode) -> dict[str, npt.NDArray[Any]]:
     return out
 
 
-def _phi(arrays: dict[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
+def _phi(arrays: Mapping[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
     """[phi_video, phi_tool] along the last axis, in `RCNN.encode`'s order."""
     parts = [np.asarray(arrays[k], np.float32) for k in ("video", "tool") if k in arrays]
     # A copy either way: a single part may be a read-only memory map of the feature cache.
@@ -94,14 +96,56 @@ class LSTMStage:
         self._heldout = [_arrays(e) for e in heldout]
         #: Width of phi_video, the leading columns of phi (0 in case I).
         self.video_dim = int(train[0].video.shape[1]) if train and train[0].video is not None else 0
+        #: With `config.stored_state`: per training episode, the state before every step,
+        #: (N, 2, layers, hidden) float32 (h then c), from the last `refresh`.
+        self._stored: list[npt.NDArray[np.float32]] | None = None
+
+    @torch.no_grad()
+    def refresh(self, model: nn.Module) -> None:
+        """Run `model` (eval mode) over every whole training episode and keep the state before
+        each step, the start states of the windows (`config.stored_state`; else nothing).
+
+        The episodes run side by side as one batch, the shorter ones padded at their end: the
+        net is causal, so a padded step never changes the state at an earlier one.
+        """
+        if not self.config.stored_state:
+            return
+        net = cast(RecurrentRegressor, getattr(model, "module", model))  # a DDP wrapper's net
+        was_training = net.training
+        net.eval()
+        phis = [_phi(src.load()) for src in self.windows.sources]
+        lengths = [len(p) for p in phis]
+        phi = np.zeros((len(phis), max(lengths), phis[0].shape[1]), np.float32)
+        for i, p in enumerate(phis):
+            phi[i, : len(p)] = p
+        x = torch.from_numpy(phi).to(self.device)
+        h = np.zeros((x.shape[1], 2, net.layers, len(phis), net.hidden), np.float32)
+        state: RecurrentState | None = None
+        for t in range(x.shape[1]):
+            if state is not None:
+                h[t, 0], h[t, 1] = state.h.cpu().numpy(), state.c.cpu().numpy()
+            _, state = net.step(x[:, t], state)
+        net.train(was_training)
+        # per episode (N, 2, layers, hidden)
+        self._stored = [np.ascontiguousarray(h[:n, :, :, i]) for i, n in enumerate(lengths)]
 
     def collate(self, indices: Iterable[int]) -> LSTMBatch:
         """The batch of training windows `indices`."""
-        items = [self.windows[int(i)] for i in indices]
+        idx = [int(i) for i in indices]
+        items = [self.windows[i] for i in idx]
         phi = np.stack([_phi(it) for it in items])  # (B, T, D)
         wrench = np.stack([it["wrench"] for it in items]).astype(np.float32)  # (B, T, 6)
+        state = None
+        if self.config.stored_state:
+            if self._stored is None:
+                raise RuntimeError("lstm: stored_state needs refresh(model) before collate")
+            starts = [self.windows.window_index(i) for i in idx]
+            rows = np.stack([self._stored[e][t] for e, t in starts])  # (B, 2, layers, H)
+            hc = torch.from_numpy(np.ascontiguousarray(rows.transpose(1, 2, 0, 3)))
+            hc = hc.to(self.device)  # (2, layers, B, H)
+            state = RecurrentState(h=hc[0], c=hc[1])
         return LSTMBatch(
-            torch.from_numpy(phi).to(self.device), torch.from_numpy(wrench).to(self.device)
+            torch.from_numpy(phi).to(self.device), torch.from_numpy(wrench).to(self.device), state
         )
 
     def loss(self, model: nn.Module, batch: LSTMBatch) -> Tensor:
@@ -111,7 +155,7 @@ class LSTMStage:
         if p > 0 and self.video_dim > 0:
             d = self.video_dim
             phi = torch.cat([nn.functional.dropout(phi[..., :d], p, True), phi[..., d:]], -1)
-        return lstm_stage_loss(model(phi), batch.wrench, self.config.loss_alpha)
+        return lstm_stage_loss(model(phi, batch.state), batch.wrench, self.config.loss_alpha)
 
     @torch.no_grad()
     def evaluate(self, model: nn.Module) -> dict[str, Any]:

@@ -31,6 +31,7 @@ epoch takes 1/WORLD_SIZE of the steps. Rank 0 scores the held-out set and writes
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -167,6 +168,8 @@ class Stage(Protocol):
 
     def collate(self, indices: Iterable[int]) -> Any: ...
 
+    def refresh(self, model: nn.Module) -> None: ...  # at every epoch start (stored states)
+
     def loss(self, model: nn.Module, batch: Any) -> Tensor: ...
 
     def evaluate(self, model: nn.Module) -> dict[str, Any]: ...
@@ -247,23 +250,29 @@ def _step_seed(seed: int, stage: str, step: int, rank: int) -> int:
 
 
 class StageFiles(NamedTuple):
-    """The checkpoint pair and optimizer-state pair of one stage."""
+    """The checkpoint pair and optimizer-state pair of one stage, and the weights its stored
+    states were last computed from (`LSTMStageConfig.stored_state` only)."""
 
     model: CheckpointFiles
     state: CheckpointFiles
+    refresh: CheckpointFiles
 
     @classmethod
     def in_dir(cls, run_dir: Path, name: str) -> StageFiles:
-        """``<run_dir>/<name>.*`` and ``<run_dir>/<name>_state.*``."""
-        return cls(checkpoint_files(run_dir / name), checkpoint_files(run_dir / f"{name}_state"))
+        """``<run_dir>/<name>.*``, ``<run_dir>/<name>_state.*``, ``<run_dir>/<name>_refresh.*``."""
+        return cls(
+            checkpoint_files(run_dir / name),
+            checkpoint_files(run_dir / f"{name}_state"),
+            checkpoint_files(run_dir / f"{name}_refresh"),
+        )
 
     def exist(self) -> bool:
         """Whether a complete checkpoint is there."""
         return all(f.is_file() for f in (*self.model, *self.state))
 
     def remove(self) -> None:
-        """Delete both pairs."""
-        for f in (*self.model, *self.state):
+        """Delete every pair."""
+        for f in (*self.model, *self.state, *self.refresh):
             f.unlink(missing_ok=True)
 
 
@@ -334,6 +343,9 @@ def run_stage(
             return StageResult(history, step)
     if budget.exhausted:  # the previous stage used it up and saved its checkpoint
         raise TrainingInterrupted(f"{stage.name}: not started, the step budget is used up")
+    stored_state = bool(getattr(config, "stored_state", False))
+    refreshed_from: nn.Module | None = None
+    epoch = step // ipe
     net: nn.Module = module
     if ctx.distributed:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
@@ -351,9 +363,31 @@ def run_stage(
                 "finished": int(finished),
             }
             meta = {"stage": stage.name, "iteration": step}
+            if refreshed_from is not None:  # before the pair that marks the checkpoint whole
+                save_model(files.refresh.config, refreshed_from, extra_meta={"epoch": epoch})
             save_model(files.model.config, module, extra_meta=meta)
             save_training_state(files.state.config, optimizer, counters, {"history": history})
         ctx.barrier()
+
+    def refresh(epoch: int, first: int) -> nn.Module | None:
+        """The stage's per-epoch refresh (stored states) from the weights the epoch started
+        with: the module's at the epoch's first step, else (resumed inside an epoch) the
+        copy saved with the checkpoint."""
+        if not stored_state:
+            return None
+        if first == 0:
+            source = copy.deepcopy(module)
+        else:
+            saved = read_model_header(files.refresh.config).get("meta", {}).get("epoch")
+            if saved != epoch:
+                raise ModelFileError(
+                    f"{files.refresh.config}: stored-state weights of epoch {saved}, the "
+                    f"checkpoint is in epoch {epoch}; delete {files.model.config.name} to "
+                    "restart the stage"
+                )
+            source = load_model(files.refresh.tensors).model.to(ctx.device)
+        stage.refresh(source)
+        return source
 
     bar = tqdm(
         total=total,
@@ -368,6 +402,7 @@ def run_stage(
         while step < total:
             epoch, first = divmod(step, ipe)
             batches = epoch_batches(stage, epoch, seed, ctx.rank, ctx.world_size)
+            refreshed_from = refresh(epoch, first)
             t0 = time.perf_counter()
             for b in range(first, ipe):
                 torch.manual_seed(_step_seed(seed, stage.name, step, ctx.rank))
@@ -495,6 +530,8 @@ class TrainOptions:
         cell: Recurrent cell instead of the preset's LSTM-CIFG ("lstm", "gru").
         video_dropout: Stage 2's dropout on phi_video instead of the preset's
             (`LSTMStageConfig.video_dropout`).
+        stored_state: Stage 2's windows start from stored states instead of zeros, or not
+            (`LSTMStageConfig.stored_state`; None: the preset's).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -525,6 +562,7 @@ class TrainOptions:
     reuse_cnn: Path | None = None
     cell: str | None = None
     video_dropout: float | None = None
+    stored_state: bool | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -757,6 +795,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan = plan.with_cell(opts.cell)
     if opts.video_dropout is not None:
         plan = plan.with_video_dropout(opts.video_dropout)
+    if opts.stored_state is not None:
+        plan = plan.with_stored_state(opts.stored_state)
     plan = plan.with_episode_limits(opts.max_train_episodes, opts.max_heldout_episodes)
     source = _cnn_source(opts, plan)
     if source is not None and source.plan.get("cnn"):

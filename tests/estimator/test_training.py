@@ -382,3 +382,69 @@ def test_rank_file_records_the_process(trained: Path) -> None:
     info = json.loads((run_dir_of(trained) / "ranks" / "rank0.json").read_text())
     assert info["world_size"] == 1 and info["pid"] == os.getpid()
     assert info["steps"]["cnn"] > 0 and info["steps"]["lstm"] > 0
+
+
+# ------------------------------------------------------------------------- stored state
+
+
+def test_stored_states_are_where_the_net_is_when_it_runs_the_whole_episode() -> None:
+    """With stored_state, a window starting at step t of an episode starts from the state the
+    net reaches after steps 0 .. t-1 of it (zeros at t = 0), for episodes of unequal length
+    run side by side; without it, windows start from zeros (state None)."""
+    from estimator.models.recurrent import RecurrentRegressor
+    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+
+    rng = np.random.default_rng(1)
+    eps = [
+        FeatureEpisode(
+            None, rng.normal(size=(n, 5)).astype(np.float32), np.zeros((n, 6), np.float32)
+        )
+        for n in (30, 47)
+    ]
+    cfg = LSTMStageConfig(learning_rate=1e-3, batch_windows=4, loss_alpha=1.0, epochs=1)
+    net = RecurrentRegressor(5, hidden=8, layers=2, cell="cifg", dropout=0.5)
+    plain = LSTMStage(eps, eps, cfg, time_steps=8, device=torch.device("cpu"))
+    plain.refresh(net)  # stored_state off: nothing to do
+    assert plain.collate([0, 1]).state is None
+    stage = LSTMStage(eps, eps, dataclasses.replace(cfg, stored_state=True), 8, torch.device("cpu"))
+    with pytest.raises(RuntimeError, match="refresh"):
+        stage.collate([0])
+    net.train()
+    stage.refresh(net)
+    assert net.training  # the refresh ran in eval mode and put the mode back
+    picks = [0, 5, 22, len(stage.windows) - 1]  # episode 0 at 0, 5, 22; episode 1 at its end
+    batch = stage.collate(picks)
+    assert batch.state is not None
+    net.eval()
+    for b, i in enumerate(picks):
+        e, t = stage.windows.window_index(i)
+        state = net.initial_state(1)
+        with torch.no_grad():
+            for k in range(t):
+                _, state = net.step(torch.from_numpy(eps[e].tool[k : k + 1]), state)
+        torch.testing.assert_close(batch.state.h[:, b], state.h[:, 0], rtol=0, atol=1e-6)
+        torch.testing.assert_close(batch.state.c[:, b], state.c[:, 0], rtol=0, atol=1e-6)
+    assert stage.windows.window_index(picks[0])[1] == 0 and not batch.state.h[:, 0].any()
+    assert stage.windows.window_index(picks[-1])[0] == 1
+
+
+def test_resume_with_stored_state_ends_with_the_same_weights(dataset: Path, tmp_path: Path) -> None:
+    """Stored states are refreshed from the weights each epoch started with, also when a run
+    resumes inside an epoch, so the resumed run ends bit-identical to an uninterrupted one;
+    and the option changes what is learned."""
+    kw: dict[str, object] = {"case": "I", "stored_state": True}
+    whole = train(_options(dataset, tmp_path / "a" / "m", **kw))
+    part = train(_options(dataset, tmp_path / "b" / "m", stop_after=3, **kw))
+    assert not part.completed
+    saved = read_model_header(part.run_dir / "lstm_refresh.json")["meta"]
+    assert saved["epoch"] == 1  # interrupted inside epoch 1 (2 steps per epoch), at step 3
+    assert read_model_header(part.run_dir / "lstm.json")["meta"]["iteration"] == 3
+    done = train(_options(dataset, tmp_path / "b" / "m", resume=True, **kw))
+    wa = load_model(whole.model.tensors).model.state_dict()
+    wb = load_model(done.model.tensors).model.state_dict()
+    for name, ta in wa.items():
+        assert torch.equal(ta, wb[name]), name
+    assert done.plan.lstm.stored_state
+    zeros = train(_options(dataset, tmp_path / "c" / "m", case="I"))
+    wz = load_model(zeros.model.tensors).model.state_dict()
+    assert any(not torch.equal(ta, wz[name]) for name, ta in wa.items())
