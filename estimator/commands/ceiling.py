@@ -21,6 +21,18 @@ from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = (
+        "columns, per task:\n"
+        "  geometry            Fz fitted on the tip's depth below the true tissue surface and\n"
+        "                      the lift of a grasp (the best of degrees 1, 2, 3; degree given)\n"
+        "  nominal surface     the same below the surface the scenario put before the\n"
+        "                      recorder moved it: what tool data alone tells of the depth\n"
+        "  geometry+stiffness  the true geometry with the true E / thickness, which no\n"
+        "                      estimator sees\n"
+        "Scoring data/test with --fit-data data/train is a stiffness-blind static estimator\n"
+        "with an oracle for the surface; without it the fit is on DATA itself (optimistic)."
+    )
     p.add_argument("data", metavar="DATA", type=Path, help="directory of episode files to score")
     p.add_argument(
         "--fit-data",

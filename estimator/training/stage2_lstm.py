@@ -155,7 +155,8 @@ class LSTMStage:
         if p > 0 and self.video_dim > 0:
             d = self.video_dim
             phi = torch.cat([nn.functional.dropout(phi[..., :d], p, True), phi[..., d:]], -1)
-        return lstm_stage_loss(model(phi, batch.state), batch.wrench, self.config.loss_alpha)
+        out = model(phi) if batch.state is None else model(phi, batch.state)
+        return lstm_stage_loss(out, batch.wrench, self.config.loss_alpha)
 
     @torch.no_grad()
     def evaluate(self, model: nn.Module) -> dict[str, Any]:
