@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
 
@@ -41,6 +42,16 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="fit on these episodes instead of DATA (e.g. data/train when DATA is data/test)",
     )
+    p.add_argument(
+        "--metrics",
+        type=Path,
+        metavar="PATH",
+        action="append",
+        default=[],
+        help="metrics.json (or its directory) of `estimator evaluate` on DATA: prints the "
+        "model's Fz PCC and how much of the way from the nominal-surface fit to the "
+        "geometry fit it covers (repeatable)",
+    )
 
 
 def _fmt(v: object) -> str:
@@ -55,6 +66,7 @@ def _run(args: argparse.Namespace) -> int:
         scored = read_directory(args.data)
         fit = read_directory(args.fit_data) if args.fit_data is not None else None
         table = reference_table(scored, fit)
+        models = [_model_fz(m, args.data, table) for m in args.metrics]
     except (DatasetError, ValueError) as e:
         print(f"estimator ceiling: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -74,13 +86,52 @@ def _run(args: argparse.Namespace) -> int:
             for i, (c, h) in enumerate(zip(cells, head, strict=True))
         )
         print(line + "  " + " / ".join(_fmt(v).strip() for v in by_degree.values()))
+    if models:
+        print("model Fz PCC, and its share of the way from the nominal-surface fit to the")
+        print("geometry fit (0 %: what tool data alone tells; 100 %: the true depth):")
+        for m in models:
+            for task, v in m["tasks"].items():
+                share = v["share_of_geometry_gap"]
+                pct = "  n/a" if share is None else f"{100 * share:4.0f} %"
+                print(f"  {m['metrics']}  {task:<4}  {_fmt(v['fz_pcc'])}  {pct}")
     doc: dict[str, object] = {
         "data": str(args.data),
         "fit_data": None if fit is None else str(args.fit_data),
     }
     doc.update(table)
+    if models:
+        doc["models"] = models
     print(json.dumps(doc))
     return EXIT_OK
+
+
+def _model_fz(path: Path, data: Path, table: dict[str, dict[str, object]]) -> dict[str, Any]:
+    """A model's Fz PCC per task from its metrics.json on `data`, and the share of the way from
+    the nominal-surface reference to the geometry reference it covers (None when they tie).
+
+    Raises:
+        ValueError: Not a metrics.json, or scored on other episodes than `data` holds.
+    """
+    from estimator.dataset import episode_info, list_episodes
+    from estimator.metrics_file import read_metrics
+
+    doc = read_metrics(path)
+    mine = sorted(episode_info(p).meta.episode_id for p in list_episodes(data))
+    ids = doc.get("episodes", {}).get("ids") if isinstance(doc.get("episodes"), dict) else None
+    if not isinstance(ids, list) or sorted(ids) != mine:
+        raise ValueError(f"{doc['_file']}: not scored on the episodes of {data}")
+    tasks: dict[str, dict[str, float | None]] = {}
+    for task, row in table.items():
+        try:
+            fz = float(doc[task]["pcc"][2])
+        except (KeyError, IndexError, TypeError, ValueError):
+            raise ValueError(f"{doc['_file']}: no {task} Fz PCC") from None
+        geo, nom = row["geometry"], row["nominal_surface"]
+        share = None
+        if isinstance(geo, float) and isinstance(nom, float) and abs(geo - nom) > 1e-9:
+            share = (fz - nom) / (geo - nom)
+        tasks[task] = {"fz_pcc": fz, "share_of_geometry_gap": share}
+    return {"metrics": doc["_file"], "tasks": tasks}
 
 
 register_command(

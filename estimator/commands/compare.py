@@ -33,19 +33,11 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(path: Path) -> dict[str, Any]:
-    f = path / "metrics.json" if path.is_dir() else path
-    try:
-        doc = json.loads(f.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{f}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{f}: not a readable metrics.json ({e})") from None
-    eps = doc.get("per_episode") if isinstance(doc, dict) else None
-    if not isinstance(eps, list) or not eps or not all(isinstance(e, dict) for e in eps):
-        raise ValueError(f"{f}: no per_episode list (not written by estimator evaluate?)")
-    if not all("moments" in e for e in eps):
-        raise ValueError(f"{f}: no episode moments; evaluate again with this version")
-    doc["_file"] = str(f)
+    from estimator.metrics_file import read_metrics
+
+    doc = read_metrics(path)
+    if not all("moments" in e for e in doc["per_episode"]):
+        raise ValueError(f"{doc['_file']}: no episode moments; evaluate again with this version")
     return doc
 
 

@@ -124,3 +124,72 @@ def test_the_surface_shift_comes_from_the_recorders_draw_line() -> None:
         surface_shift_m("# draw: {not json\n")
     with pytest.raises(ValueError, match="not a JSON object"):
         surface_shift_m("# draw: [1, 2]\n")
+
+
+def _write_pressing_episodes(directory: Path) -> list[str]:
+    """Four recorded-like pushing episodes: one press each into tissues whose surface the
+    "recorder" moved by -3 .. +3 mm (its draw line says so) and whose stiffness differs."""
+    from estimator.dataset import EpisodeMeta, EpisodeWriter
+
+    n, ids = 120, []
+    z = SURFACE + 0.006 - 0.012 * np.sin(np.linspace(0, np.pi, n))
+    for i, (shift, k) in enumerate(
+        [(-0.003, 200.0), (-0.001, 300.0), (0.001, 250.0), (0.003, 350.0)]
+    ):
+        surface = SURFACE + shift
+        scenario = (
+            f'# draw: {{"split":"test","tissue_height_m":{shift}}}\n'
+            f"[tissue]\npos_m = [0.5, 0.0, {surface}]\nyoungs_modulus_Pa = {k * 20}\n"
+            "thickness_m = 0.02\n"
+        )
+        meta = EpisodeMeta("push", f"push_{i}", i, 50.0, ("cam0",), scenario_toml=scenario)
+        frame = np.zeros((8, 8, 3), np.uint8)
+        with EpisodeWriter(directory / f"push_{i}.h5", meta) as w:
+            for t in range(n):
+                fz = -k * max(surface - z[t], 0.0)
+                x = [0.5, 0.0, z[t], 0.0, 0.0, -1.0, 0.0, 1.0]
+                w.append(
+                    [frame],
+                    x,
+                    np.zeros(7),
+                    np.zeros(7),
+                    np.zeros(7),
+                    [0, 0, fz, 0, 0, 0],
+                    t / 50,
+                    t / 50,
+                )
+        ids.append(meta.episode_id)
+    return ids
+
+
+def test_cli_places_a_model_between_the_nominal_surface_and_the_true_geometry(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--metrics reads an `estimator evaluate` metrics.json on the same episodes and reports
+    its Fz PCC and the share (fz - nominal) / (geometry - nominal); metrics of other episodes
+    or a file that is not one are refused, exit code 2, naming the file."""
+    import json
+
+    data = tmp_path / "data"
+    data.mkdir()
+    ids = _write_pressing_episodes(data)
+    metrics = tmp_path / "m" / "metrics.json"
+    metrics.parent.mkdir()
+    doc = {"episodes": {"ids": ids}, "per_episode": [{"episode_id": i} for i in ids]}
+    doc["push"] = {"pcc": [0.0, 0.0, 0.9, 0.0, 0.0, 0.0]}
+    metrics.write_text(json.dumps(doc))
+    assert main(["ceiling", str(data), "--metrics", str(metrics.parent)]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    push = out["push"]
+    assert push["geometry"] > push["nominal_surface"]  # the moved surfaces hide the depth
+    (model,) = out["models"]
+    got = model["tasks"]["push"]
+    assert got["fz_pcc"] == 0.9
+    want = (0.9 - push["nominal_surface"]) / (push["geometry"] - push["nominal_surface"])
+    assert got["share_of_geometry_gap"] == pytest.approx(want)
+    doc["episodes"]["ids"] = ids[:3]
+    metrics.write_text(json.dumps(doc))
+    assert main(["ceiling", str(data), "--metrics", str(metrics)]) == 2
+    assert "not scored on the episodes of" in capsys.readouterr().err
+    assert main(["ceiling", str(data), "--metrics", str(data / "push_0.h5")]) == 2
+    assert "push_0.h5: not a readable metrics.json" in capsys.readouterr().err
