@@ -813,8 +813,11 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     run_dir = run_dir_of(opts.out)
     cache_dir = Path(opts.cache_dir) if opts.cache_dir else run_dir / "cache"
     data = prep.describe(opts)
+    plan_record = plan.to_dict()
+    if not plan.lstm.stored_state:  # absent when off, so runs from before the option resume
+        plan_record["lstm"].pop("stored_state", None)
     record = {
-        "plan": plan.to_dict(),
+        "plan": plan_record,
         "seed": opts.seed,
         "data": data,
         "preprocessing": preprocess.to_dict(),

@@ -448,3 +448,6 @@ def test_resume_with_stored_state_ends_with_the_same_weights(dataset: Path, tmp_
     zeros = train(_options(dataset, tmp_path / "c" / "m", case="I"))
     wz = load_model(zeros.model.tensors).model.state_dict()
     assert any(not torch.equal(ta, wz[name]) for name, ta in wa.items())
+    # plan.json names the option only when on, so runs begun before it existed still resume
+    plan_of = lambda r: json.loads((r.run_dir / "plan.json").read_text())["plan"]["lstm"]  # noqa: E731
+    assert plan_of(part)["stored_state"] is True and "stored_state" not in plan_of(zeros)
