@@ -92,6 +92,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="stage 2: start each training window from the state the net reaches there over "
         "the whole episode (refreshed every epoch) instead of from zeros (default: the preset's)",
     )
+    p.add_argument(
+        "--stored-state-share",
+        type=float,
+        metavar="F",
+        help="with --stored-state: the share of windows that start from their stored state, "
+        "the others from zeros (default: the preset's, 1)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -173,6 +180,7 @@ def _run(args: argparse.Namespace) -> int:
             cell=args.cell,
             video_dropout=args.video_dropout,
             stored_state=args.stored_state,
+            stored_state_share=args.stored_state_share,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

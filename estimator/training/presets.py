@@ -111,11 +111,18 @@ class LSTMStageConfig:
     # epoch, in eval mode) reaches at that step when run over the whole episode, instead of
     # from zeros, so the net learns to use a state carried over many windows, as it runs.
     stored_state: bool = False
+    # With stored_state: the share of windows that start from their stored state (the others
+    # from zeros, as without it), chosen by window index, the same in every run.
+    stored_state_share: float = 1.0
 
     def __post_init__(self) -> None:
         _check_budget(self, "lstm")
         if self.batch_windows < 1 or self.window_stride < 1:
             raise ValueError("lstm: batch_windows and window_stride must be >= 1")
+        if not 0.0 <= self.stored_state_share <= 1.0:
+            raise ValueError(
+                f"lstm: stored_state_share must lie in [0, 1], got {self.stored_state_share}"
+            )
         if not 0.0 <= self.video_dropout < 1.0:
             raise ValueError(f"lstm: video_dropout must lie in [0, 1), got {self.video_dropout}")
         if self.lr_final_fraction is not None and not 0.0 <= self.lr_final_fraction <= 1.0:
@@ -225,9 +232,13 @@ class TrainingPlan:
             lstm = dataclasses.replace(lstm, epochs=lstm_epochs, iterations=lstm_iterations)
         return dataclasses.replace(self, cnn=cnn, lstm=lstm)
 
-    def with_stored_state(self, on: bool) -> TrainingPlan:
-        """This plan with stage 2's stored state on or off (`LSTMStageConfig.stored_state`)."""
-        return dataclasses.replace(self, lstm=dataclasses.replace(self.lstm, stored_state=on))
+    def with_stored_state(self, on: bool, share: float | None = None) -> TrainingPlan:
+        """This plan with stage 2's stored state on or off (`LSTMStageConfig.stored_state`),
+        and the share of windows using it (None: unchanged)."""
+        lstm = dataclasses.replace(self.lstm, stored_state=on)
+        if share is not None:
+            lstm = dataclasses.replace(lstm, stored_state_share=share)
+        return dataclasses.replace(self, lstm=lstm)
 
     def with_video_dropout(self, p: float) -> TrainingPlan:
         """This plan with stage 2's dropout on phi_video (`LSTMStageConfig.video_dropout`)."""

@@ -141,6 +141,7 @@ class LSTMStage:
                 raise RuntimeError("lstm: stored_state needs refresh(model) before collate")
             starts = [self.windows.window_index(i) for i in idx]
             rows = np.stack([self._stored[e][t] for e, t in starts])  # (B, 2, layers, H)
+            rows[~stored_share_mask(idx, self.config.stored_state_share)] = 0.0
             hc = torch.from_numpy(np.ascontiguousarray(rows.transpose(1, 2, 0, 3)))
             hc = hc.to(self.device)  # (2, layers, B, H)
             state = RecurrentState(h=hc[0], c=hc[1])
@@ -172,3 +173,12 @@ class LSTMStage:
             targets.append(np.asarray(arrays["wrench"], np.float32))
         model.train(was_training)
         return summary(np.concatenate(targets), np.concatenate(preds))
+
+
+def stored_share_mask(indices: Sequence[int], share: float) -> npt.NDArray[np.bool_]:
+    """Which of the windows `indices` start from their stored state: a fixed pseudo-random
+    `share` of all window indices (Knuth's multiplicative hash), the same in every run."""
+    if share >= 1.0:
+        return np.ones(len(indices), bool)
+    h = (np.asarray(indices, np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)
+    return h < np.uint64(int(share * 2**32))

@@ -532,6 +532,8 @@ class TrainOptions:
             (`LSTMStageConfig.video_dropout`).
         stored_state: Stage 2's windows start from stored states instead of zeros, or not
             (`LSTMStageConfig.stored_state`; None: the preset's).
+        stored_state_share: The share of those windows that do (`LSTMStageConfig.
+            stored_state_share`; None: the preset's).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -563,6 +565,7 @@ class TrainOptions:
     cell: str | None = None
     video_dropout: float | None = None
     stored_state: bool | None = None
+    stored_state_share: float | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -795,8 +798,13 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan = plan.with_cell(opts.cell)
     if opts.video_dropout is not None:
         plan = plan.with_video_dropout(opts.video_dropout)
-    if opts.stored_state is not None:
-        plan = plan.with_stored_state(opts.stored_state)
+    if opts.stored_state is not None or opts.stored_state_share is not None:
+        plan = plan.with_stored_state(
+            plan.lstm.stored_state if opts.stored_state is None else opts.stored_state,
+            opts.stored_state_share,
+        )
+        if opts.stored_state_share is not None and not plan.lstm.stored_state:
+            raise ValueError("--stored-state-share needs --stored-state (the preset has it off)")
     plan = plan.with_episode_limits(opts.max_train_episodes, opts.max_heldout_episodes)
     source = _cnn_source(opts, plan)
     if source is not None and source.plan.get("cnn"):
@@ -816,6 +824,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     plan_record = plan.to_dict()
     if not plan.lstm.stored_state:  # absent when off, so runs from before the option resume
         plan_record["lstm"].pop("stored_state", None)
+        plan_record["lstm"].pop("stored_state_share", None)
     record = {
         "plan": plan_record,
         "seed": opts.seed,

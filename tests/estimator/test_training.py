@@ -392,7 +392,7 @@ def test_stored_states_are_where_the_net_is_when_it_runs_the_whole_episode() -> 
     net reaches after steps 0 .. t-1 of it (zeros at t = 0), for episodes of unequal length
     run side by side; without it, windows start from zeros (state None)."""
     from estimator.models.recurrent import RecurrentRegressor
-    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage, stored_share_mask
 
     rng = np.random.default_rng(1)
     eps = [
@@ -426,6 +426,26 @@ def test_stored_states_are_where_the_net_is_when_it_runs_the_whole_episode() -> 
         torch.testing.assert_close(batch.state.c[:, b], state.c[:, 0], rtol=0, atol=1e-6)
     assert stage.windows.window_index(picks[0])[1] == 0 and not batch.state.h[:, 0].any()
     assert stage.windows.window_index(picks[-1])[0] == 1
+    # a share of the windows keeps zeros instead: none with share 0, a fixed half with 0.5
+    for share in (0.0, 0.5):
+        part = LSTMStage(
+            eps,
+            eps,
+            dataclasses.replace(cfg, stored_state=True, stored_state_share=share),
+            8,
+            torch.device("cpu"),
+        )
+        part.refresh(net)
+        every = list(range(len(part.windows)))
+        got = part.collate(every).state
+        assert got is not None
+        kept = got.h.abs().sum(dim=(0, 2)) > 0  # per window: a non-zero start state
+        starts_later = torch.tensor([part.windows.window_index(i)[1] > 0 for i in every])
+        want = torch.from_numpy(stored_share_mask(every, share)) & starts_later
+        assert torch.equal(kept, want)
+        assert abs(float(want.float().mean()) - share) < 0.15
+    with pytest.raises(ValueError, match="stored_state_share"):
+        dataclasses.replace(cfg, stored_state_share=1.5)
 
 
 def test_resume_with_stored_state_ends_with_the_same_weights(dataset: Path, tmp_path: Path) -> None:
