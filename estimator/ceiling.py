@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from estimator.dataset import DatasetError, list_episodes, read_episode
+from estimator.dataset import DatasetError, list_episodes, read_episode, stored_draw
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -165,10 +165,6 @@ def reference_pcc(
     return _pcc(a_score @ coef, np.concatenate([g.fz for g in scored]))
 
 
-#: The recorder's comment line that holds an episode's randomized draw as JSON (docs/dataset.md).
-DRAW_PREFIX = "# draw: "
-
-
 def surface_shift_m(scenario_toml: str) -> float:
     """How far the recorder moved the tissue surface up from its nominal height [m]: the draw's
     `tissue_height_m`, 0 for a scenario without a draw line (not recorded by `teleop record`).
@@ -176,13 +172,8 @@ def surface_shift_m(scenario_toml: str) -> float:
     Raises:
         ValueError: The draw line is not a JSON object or its `tissue_height_m` not a number.
     """
-    for line in scenario_toml.splitlines():
-        if line.startswith(DRAW_PREFIX):
-            draw = json.loads(line[len(DRAW_PREFIX) :])
-            if not isinstance(draw, dict):
-                raise ValueError("the draw line is not a JSON object")
-            return float(draw.get("tissue_height_m", 0.0))
-    return 0.0
+    draw = stored_draw(scenario_toml)
+    return 0.0 if draw is None else float(draw.get("tissue_height_m", 0.0))
 
 
 def read_geometry(path: str | Path) -> EpisodeGeometry:

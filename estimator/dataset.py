@@ -81,6 +81,26 @@ _DEFAULT_PACKAGES = (
 )
 
 
+#: The comment line of a recorded episode's `scenario_toml` that holds its randomized draw as
+#: JSON (`teleop record` writes it; docs/dataset.md).
+DRAW_PREFIX = "# draw: "
+
+
+def stored_draw(scenario_toml: str) -> dict[str, Any] | None:
+    """The draw recorded in a scenario's `DRAW_PREFIX` line, None without one.
+
+    Raises:
+        ValueError: The line's JSON is damaged or not an object.
+    """
+    for line in scenario_toml.splitlines():
+        if line.startswith(DRAW_PREFIX):
+            draw = json.loads(line[len(DRAW_PREFIX) :])
+            if not isinstance(draw, dict):
+                raise ValueError("the draw line is not a JSON object")
+            return draw
+    return None
+
+
 def software_versions(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, str]:
     """Python and package versions, for the ``software_versions`` attribute."""
     out = {"python": platform.python_version()}

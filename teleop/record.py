@@ -32,7 +32,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from estimator.dataset import TASKS, EpisodeMeta, EpisodeWriter, episode_info, software_versions
+from estimator.dataset import (
+    DRAW_PREFIX,
+    TASKS,
+    EpisodeMeta,
+    EpisodeWriter,
+    episode_info,
+    software_versions,
+)
 from estimator.exceptions import DatasetError
 from robots.config import to_dict
 from teleop.scenario import Range, RecordConfig, Scenario, load_scenario, scenario_from_dict
@@ -407,7 +414,7 @@ def _header(req: RecordRequest, index: int, draw: EpisodeDraw, source: str) -> s
         f"# teleop record: episode {index} of --seed {req.seed} "
         f"({_split_words(req)}), "
         f"from {Path(source).name}",
-        "# draw: " + json.dumps(_draw_record(draw), separators=(",", ":")),
+        DRAW_PREFIX + json.dumps(_draw_record(draw), separators=(",", ":")),
     ]
     return "\n".join(lines) + "\n"
 
