@@ -99,6 +99,9 @@ class LSTMStage:
         #: With `config.stored_state`: per training episode, the state before every step,
         #: (N, 2, layers, hidden) float32 (h then c), from the last `refresh`.
         self._stored: list[npt.NDArray[np.float32]] | None = None
+        #: The training episodes' phi side by side, zero-padded at the end (B, N_max, D), and
+        #: their lengths: `refresh`'s input, built at its first call.
+        self._padded: tuple[Tensor, list[int]] | None = None
 
     @torch.no_grad()
     def refresh(self, model: nn.Module) -> None:
@@ -113,13 +116,15 @@ class LSTMStage:
         net = cast(RecurrentRegressor, getattr(model, "module", model))  # a DDP wrapper's net
         was_training = net.training
         net.eval()
-        phis = [_phi(src.load()) for src in self.windows.sources]
-        lengths = [len(p) for p in phis]
-        phi = np.zeros((len(phis), max(lengths), phis[0].shape[1]), np.float32)
-        for i, p in enumerate(phis):
-            phi[i, : len(p)] = p
-        x = torch.from_numpy(phi).to(self.device)
-        h = np.zeros((x.shape[1], 2, net.layers, len(phis), net.hidden), np.float32)
+        if self._padded is None:  # the inputs never change: pad them once
+            phis = [_phi(src.load()) for src in self.windows.sources]
+            lengths = [len(p) for p in phis]
+            phi = np.zeros((len(phis), max(lengths), phis[0].shape[1]), np.float32)
+            for i, p in enumerate(phis):
+                phi[i, : len(p)] = p
+            self._padded = (torch.from_numpy(phi).to(self.device), lengths)
+        x, lengths = self._padded
+        h = np.zeros((x.shape[1], 2, net.layers, len(lengths), net.hidden), np.float32)
         state: RecurrentState | None = None
         for t in range(x.shape[1]):
             if state is not None:
