@@ -68,6 +68,8 @@ class ModelInfo:
         case: "I", "II", "III" or "armax".
         loss: "A", "B" or "".
         heldout: Episode ids held out in training ([] if unknown).
+        trained_on: The space-time frames its CNN learned from, "offline" or "realtime"
+            ("" when unknown or the model reads no video).
     """
 
     path: str
@@ -79,6 +81,7 @@ class ModelInfo:
     case: str
     loss: str
     heldout: tuple[str, ...]
+    trained_on: str = ""
 
 
 def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
@@ -124,6 +127,7 @@ def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
         case=case,
         loss=str(training.get("loss", "")),
         heldout=heldout,
+        trained_on=str(training.get("preprocessing") or "") if case in ("II", "III") else "",
     )
 
 
@@ -303,6 +307,19 @@ def default_paper_tables() -> Path | None:
     return next((p for p in paper_tables_candidates() if p.is_file()), None)
 
 
+def preprocessing_mismatch(info: ModelInfo, mode: str) -> str | None:
+    """Why the scores of `info`'s model evaluated in `mode` are not its own, or None: a CNN
+    that learned from one kind of space-time frames and is shown the other (their means and
+    frame offsets differ, and the scores measure that difference too)."""
+    if not info.uses_video or info.trained_on not in EVAL_MODES or info.trained_on == mode:
+        return None
+    other = "--realtime" if info.trained_on == "realtime" else "--offline"
+    return (
+        f"the model learned from {info.trained_on} space-time frames and is evaluated on "
+        f"{mode} ones: its scores include that mismatch ({other} shows it what it learned from)"
+    )
+
+
 def evaluate(
     model: str | os.PathLike[str],
     data_dir: str | os.PathLike[str],
@@ -361,6 +378,7 @@ def evaluate(
         preprocessing = "offline: mean of the whole sequence, space-time frames (t-k, t, t+k)"
     else:
         preprocessing = "realtime: causal, running mean of past frames, frames (t-2k, t-k, t)"
+    mode_name = "offline" if offline else "realtime"
     doc: dict[str, Any] = {
         "model": str(model),
         "estimator": info.estimator,
@@ -368,12 +386,15 @@ def evaluate(
         "loss": info.loss,
         "label": info.label,
         "fidelity": info.fidelity,
-        "mode": "offline" if offline else "realtime",
+        "mode": mode_name,
         "preprocessing": preprocessing,
         "episodes": {"selection": reason, "ids": [p.episode_id for p in preds]},
         "components": list(WRENCH_COMPONENTS),
         "units": {"rmse": list(WRENCH_UNITS), "rmse_normalized": "paper's +/-5 scale"},
         "mre_delta": PAPER_MRE_DELTA,
+        "preprocessing_mismatch": preprocessing_mismatch(
+            info, "offline" if offline else "realtime"
+        ),
     }
     for group in GROUPS:
         doc[group] = group_metrics([p for p in preds if group == "all" or p.task == group])

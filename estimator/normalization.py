@@ -126,6 +126,12 @@ class Normalizer:
         x[..., 6] = x[..., 6] / math.pi
         return x
 
+    @property
+    def tool_position_per_m(self) -> tuple[float, float, float]:
+        """How far the normalized tool position moves per metre, per axis."""
+        x, y, z = (TOOL_RANGE / h for h in self.tool_half_range_m)
+        return x, y, z
+
     def denormalize_tool(self, x_norm: npt.ArrayLike) -> FloatArray:
         """Inverse of `normalize_tool`."""
         x = np.array(x_norm, np.float64)

@@ -95,6 +95,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"estimator evaluate: {e}", file=sys.stderr)
         return EXIT_USAGE
     print(f"{doc['estimator']}: {doc['label']}  [{doc['mode']} preprocessing]")
+    if doc.get("preprocessing_mismatch"):
+        print(f"estimator evaluate: note: {doc['preprocessing_mismatch']}", file=sys.stderr)
     print("components: Fx Fy Fz Tx Ty Tz")
     for group in ("push", "pull", "all"):
         print(_row(group, doc[group]))

@@ -99,6 +99,15 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="with --stored-state: the share of windows that start from their stored state, "
         "the others from zeros (default: the preset's, 1)",
     )
+    p.add_argument(
+        "--tool-position-jitter",
+        type=float,
+        metavar="M",
+        dest="tool_position_jitter_m",
+        help="stage 2: move each training window's tool position by one offset, uniform in "
+        "+/- M metres per axis, as if tool and tissue had moved together (default: the "
+        "preset's, 0)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -181,6 +190,7 @@ def _run(args: argparse.Namespace) -> int:
             video_dropout=args.video_dropout,
             stored_state=args.stored_state,
             stored_state_share=args.stored_state_share,
+            tool_position_jitter_m=args.tool_position_jitter_m,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

@@ -114,6 +114,12 @@ class LSTMStageConfig:
     # With stored_state: the share of windows that start from their stored state (the others
     # from zeros, as without it), chosen by window index, the same in every run.
     stored_state_share: float = 1.0
+    # Translation augmentation: each training window's tool position (the three position
+    # columns of phi_tool; the velocity columns are differences and do not move) gets one
+    # constant offset, uniform in +/- this per axis [m], drawn from torch's RNG, as if tool and
+    # tissue had moved together (the wrench does not change). It tells the net that where the
+    # tool is does not say where the tissue is. 0 (the paper) leaves the positions as recorded.
+    tool_position_jitter_m: float = 0.0
 
     def __post_init__(self) -> None:
         _check_budget(self, "lstm")
@@ -125,6 +131,11 @@ class LSTMStageConfig:
             )
         if not 0.0 <= self.video_dropout < 1.0:
             raise ValueError(f"lstm: video_dropout must lie in [0, 1), got {self.video_dropout}")
+        if not (0.0 <= self.tool_position_jitter_m < 1.0):  # also rejects NaN
+            raise ValueError(
+                "lstm: tool_position_jitter_m must lie in [0, 1) m, "
+                f"got {self.tool_position_jitter_m}"
+            )
         if self.lr_final_fraction is not None and not 0.0 <= self.lr_final_fraction <= 1.0:
             raise ValueError(
                 f"lstm: lr_final_fraction must lie in [0, 1], got {self.lr_final_fraction}"
@@ -238,6 +249,12 @@ class TrainingPlan:
         lstm = dataclasses.replace(self.lstm, stored_state=on)
         if share is not None:
             lstm = dataclasses.replace(lstm, stored_state_share=share)
+        return dataclasses.replace(self, lstm=lstm)
+
+    def with_tool_position_jitter(self, metres: float) -> TrainingPlan:
+        """This plan with stage 2's translation augmentation (`LSTMStageConfig.
+        tool_position_jitter_m`)."""
+        lstm = dataclasses.replace(self.lstm, tool_position_jitter_m=metres)
         return dataclasses.replace(self, lstm=lstm)
 
     def with_video_dropout(self, p: float) -> TrainingPlan:

@@ -20,7 +20,9 @@ from torch import Tensor, nn
 
 from estimator.dataset import SequenceDataset
 from estimator.losses import lstm_stage_loss
+from estimator.models.rcnn import RCNNConfig
 from estimator.models.recurrent import RecurrentRegressor, RecurrentState
+from estimator.normalization import Normalizer
 from estimator.signal_metrics import summary
 from estimator.training.presets import LSTMStageConfig
 
@@ -72,6 +74,9 @@ class LSTMStage:
         config: Stage hyper-parameters.
         time_steps: Window length T.
         device: Where batches go.
+        position_scale: phi units per metre of the three tool position columns (the
+            normalizer's scale times the model's tool input scale); needed by
+            `config.tool_position_jitter_m`.
     """
 
     name = "lstm"
@@ -84,7 +89,13 @@ class LSTMStage:
         config: LSTMStageConfig,
         time_steps: int,
         device: torch.device,
+        position_scale: Sequence[float] | None = None,
     ) -> None:
+        if config.tool_position_jitter_m > 0:
+            if position_scale is None or len(position_scale) != 3:
+                raise ValueError("lstm: tool_position_jitter_m needs phi_tool's 3 position scales")
+            if train and train[0].tool is None:
+                raise ValueError("lstm: tool_position_jitter_m needs tool data (case I or III)")
         self.config = config
         self.device = device
         self.windows = SequenceDataset.from_arrays(
@@ -96,6 +107,11 @@ class LSTMStage:
         self._heldout = [_arrays(e) for e in heldout]
         #: Width of phi_video, the leading columns of phi (0 in case I).
         self.video_dim = int(train[0].video.shape[1]) if train and train[0].video is not None else 0
+        #: Per axis, the position jitter's half-width in phi units (None: no jitter).
+        self._jitter: Tensor | None = None
+        if config.tool_position_jitter_m > 0 and position_scale is not None:
+            half = config.tool_position_jitter_m * np.asarray(position_scale, np.float32)
+            self._jitter = torch.from_numpy(half).to(device)
         #: With `config.stored_state`: per training episode, the state before every step,
         #: (N, 2, layers, hidden) float32 (h then c), from the last `refresh`.
         self._stored: list[npt.NDArray[np.float32]] | None = None
@@ -156,11 +172,13 @@ class LSTMStage:
 
     def loss(self, model: nn.Module, batch: LSTMBatch) -> Tensor:
         """lstm_stage_loss over every step of every window, phi_video dropped out by the
-        config's `video_dropout` (drawn from torch's RNG, which the trainer seeds per step)."""
-        phi, p = batch.phi, self.config.video_dropout
-        if p > 0 and self.video_dim > 0:
-            d = self.video_dim
+        config's `video_dropout` and the tool positions moved by `tool_position_jitter_m`
+        (both drawn from torch's RNG, which the trainer seeds per step)."""
+        phi, p, d = batch.phi, self.config.video_dropout, self.video_dim
+        if p > 0 and d > 0:
             phi = torch.cat([nn.functional.dropout(phi[..., :d], p, True), phi[..., d:]], -1)
+        if self._jitter is not None:
+            phi = jitter_positions(phi, d, self._jitter)
         out = model(phi) if batch.state is None else model(phi, batch.state)
         return lstm_stage_loss(out, batch.wrench, self.config.loss_alpha)
 
@@ -178,6 +196,23 @@ class LSTMStage:
             targets.append(np.asarray(arrays["wrench"], np.float32))
         model.train(was_training)
         return summary(np.concatenate(targets), np.concatenate(preds))
+
+
+def phi_position_per_m(normalizer: Normalizer, model: RCNNConfig) -> list[float]:
+    """How far the three tool position columns of phi_tool move per metre the tool moves
+    (`LSTMStage`'s `position_scale`): the normalizer's scale times the model's tool input
+    scale."""
+    return [v * model.tool_input_scale for v in normalizer.tool_position_per_m]
+
+
+def jitter_positions(phi: Tensor, column: int, half_width: Tensor) -> Tensor:
+    """`phi` (B, T, D) with columns `column` .. `column` + 2 (the tool position) moved by one
+    offset per window, uniform in +/- `half_width` (3,) per axis: the same at every step, so
+    the velocity columns, differences of positions, stay true."""
+    b = phi.shape[0]
+    offset = (torch.rand(b, 1, 3, device=phi.device) * 2.0 - 1.0) * half_width
+    pad = (column, phi.shape[-1] - column - 3)
+    return phi + nn.functional.pad(offset, pad)
 
 
 def stored_share_mask(indices: Sequence[int], share: float) -> npt.NDArray[np.bool_]:

@@ -85,7 +85,7 @@ from estimator.training.presets import (
     total_iterations,
 )
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode
-from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage, phi_position_per_m
 
 #: The paper's space-time spacing is 15 frames at this rate; other rates keep its 0.3 s.
 PAPER_FPS = 50.0
@@ -534,6 +534,8 @@ class TrainOptions:
             (`LSTMStageConfig.stored_state`; None: the preset's).
         stored_state_share: The share of those windows that do (`LSTMStageConfig.
             stored_state_share`; None: the preset's).
+        tool_position_jitter_m: Stage 2's translation augmentation of the tool positions
+            (`LSTMStageConfig.tool_position_jitter_m`; None: the preset's).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -566,6 +568,7 @@ class TrainOptions:
     video_dropout: float | None = None
     stored_state: bool | None = None
     stored_state_share: float | None = None
+    tool_position_jitter_m: float | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -798,6 +801,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan = plan.with_cell(opts.cell)
     if opts.video_dropout is not None:
         plan = plan.with_video_dropout(opts.video_dropout)
+    if opts.tool_position_jitter_m is not None:
+        plan = plan.with_tool_position_jitter(opts.tool_position_jitter_m)
     if opts.stored_state is not None or opts.stored_state_share is not None:
         plan = plan.with_stored_state(
             plan.lstm.stored_state if opts.stored_state is None else opts.stored_state,
@@ -825,6 +830,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     if not plan.lstm.stored_state:  # absent when off, so runs from before the option resume
         plan_record["lstm"].pop("stored_state", None)
         plan_record["lstm"].pop("stored_state_share", None)
+    if not plan.lstm.tool_position_jitter_m:  # the same: absent when off
+        plan_record["lstm"].pop("tool_position_jitter_m", None)
     record = {
         "plan": plan_record,
         "seed": opts.seed,
@@ -906,6 +913,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
             plan.lstm,
             plan.model.time_steps,
             ctx.device,
+            phi_position_per_m(normalizer, plan.model),
         )
         files = StageFiles.in_dir(run_dir, "lstm")
         result = run_stage(

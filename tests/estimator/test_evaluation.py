@@ -129,8 +129,13 @@ def test_evaluate_writes_metrics_for_push_pull_and_all(
         assert (out / name).stat().st_size > 20_000  # a drawn figure, not an empty canvas
 
 
-def test_evaluate_offline(setup: tuple[Path, Path], tmp_path: Path) -> None:
-    """--offline uses the whole-sequence preprocessing and says so in metrics.json."""
+def test_evaluate_offline(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--offline uses the whole-sequence preprocessing and says so in metrics.json; a model
+    evaluated on other space-time frames than it learned from (this one learned from offline
+    frames, the default of `estimator train`) gets a note saying so, in metrics.json and on
+    stderr, and one evaluated on its own frames none."""
     data, model = setup
     out = tmp_path / "offline"
     rc = cli("evaluate --offline --no-progress --no-plots", model=model, data=data, out=out)
@@ -138,6 +143,12 @@ def test_evaluate_offline(setup: tuple[Path, Path], tmp_path: Path) -> None:
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["mode"] == "offline" and doc["preprocessing"].startswith("offline")
     assert doc["all"]["n_episodes"] == 2 and len(doc["all"]["pcc"]) == 6
+    assert doc["preprocessing_mismatch"] is None and "note:" not in capsys.readouterr().err
+    out = tmp_path / "realtime"
+    assert cli("evaluate --no-progress --no-plots", model=model, data=data, out=out) == 0
+    note = json.loads((out / "metrics.json").read_text())["preprocessing_mismatch"]
+    assert "learned from offline" in note and "--offline" in note
+    assert note in capsys.readouterr().err
 
 
 def test_episode_selection(setup: tuple[Path, Path]) -> None:

@@ -181,6 +181,79 @@ def test_video_dropout_drops_video_features_only_and_only_in_training() -> None:
     assert resolve_plan("cpu", "III").with_video_dropout(0.3).lstm.video_dropout == 0.3
 
 
+def test_tool_position_jitter_moves_whole_windows_by_metres_within_the_bound() -> None:
+    """Stage 2's tool_position_jitter_m adds one offset per window to the three tool position
+    columns of phi, the same at every step (the velocity columns and phi_video untouched),
+    within +/- the jitter in metres once converted back through the normalizer and the tool
+    input scale; different windows get different offsets; held-out scoring and a jitter of 0
+    see the recorded positions; a negative or NaN jitter, or one without tool data, is refused."""
+    from estimator.models.rcnn import RCNNConfig, tool_inputs
+    from estimator.normalization import Normalizer
+    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage, phi_position_per_m
+
+    rng = np.random.default_rng(1)
+    x_tool = np.zeros((80, 8))
+    x_tool[:, :3] = [0.5, 0.0, 0.1] + rng.normal(scale=0.005, size=(80, 3)).cumsum(0) * 0.1
+    norm = Normalizer.fit(x_tool, rng.normal(size=(80, 6)))
+    model = RCNNConfig(case="III", tool_velocity_gain=20.0, tool_input_scale=4.0)
+    # the scale the stage is given: phi_tool moves by exactly this per metre of tool motion
+    per_m = phi_position_per_m(norm, model)
+    moved = x_tool.copy()
+    moved[:, :3] += [0.001, -0.002, 0.003]
+    delta = tool_inputs(norm.normalize_tool(moved), model) - tool_inputs(
+        norm.normalize_tool(x_tool), model
+    )
+    want = np.broadcast_to(np.array([0.001, -0.002, 0.003]) * per_m, (80, 3))
+    np.testing.assert_allclose(delta[:, :3], want, rtol=1e-4)
+    np.testing.assert_allclose(delta[:, 3:], 0.0, atol=1e-4)  # velocities: differences
+
+    tool = tool_inputs(norm.normalize_tool(x_tool), model)  # (80, 11)
+    eps = [FeatureEpisode(np.full((80, 16), 0.5, np.float32), tool, np.zeros((80, 6), np.float32))]
+    jitter = 0.004
+    cfg = LSTMStageConfig(
+        learning_rate=1e-3,
+        batch_windows=8,
+        loss_alpha=1.0,
+        epochs=1,
+        tool_position_jitter_m=jitter,
+    )
+    stage = LSTMStage(eps, eps, cfg, 8, torch.device("cpu"), per_m)
+    seen: list[torch.Tensor] = []
+
+    class Spy(torch.nn.Module):
+        def forward(self, phi: torch.Tensor) -> torch.Tensor:
+            seen.append(phi.detach().clone())
+            return torch.zeros(*phi.shape[:-1], 6)
+
+    batch = stage.collate(range(0, 64, 8))
+    torch.manual_seed(0)
+    stage.loss(Spy(), batch)
+    diff = (seen[0] - batch.phi).numpy()  # (B, T, 16 + 11)
+    assert np.all(diff[..., :16] == 0.0) and np.all(diff[..., 16 + 3 :] == 0.0)
+    offsets = diff[:, :, 16:19]
+    np.testing.assert_allclose(offsets, offsets[:, :1].repeat(8, axis=1), atol=1e-6)
+    metres = offsets[:, 0] / np.asarray(per_m)  # (B, 3)
+    assert np.all(np.abs(metres) <= jitter * (1 + 1e-5))
+    assert np.abs(metres).max() > 0.5 * jitter  # it does move, by millimetres
+    assert len(np.unique(metres[:, 2].round(7))) == len(metres)  # one offset per window
+    stage.evaluate(Spy())
+    assert torch.equal(seen[-1][0], torch.from_numpy(np.concatenate([eps[0].video, tool], 1)))
+    off = LSTMStage(
+        eps, eps, dataclasses.replace(cfg, tool_position_jitter_m=0.0), 8, torch.device("cpu")
+    )
+    off.loss(Spy(), batch)
+    assert torch.equal(seen[-1], batch.phi)
+    for bad in (-0.001, float("nan"), 1.5):
+        with pytest.raises(ValueError, match="tool_position_jitter_m"):
+            dataclasses.replace(cfg, tool_position_jitter_m=bad)
+    video_only = [FeatureEpisode(eps[0].video, None, eps[0].wrench)]
+    with pytest.raises(ValueError, match="needs tool data"):
+        LSTMStage(video_only, video_only, cfg, 8, torch.device("cpu"), per_m)
+    with pytest.raises(ValueError, match="position scales"):
+        LSTMStage(eps, eps, cfg, 8, torch.device("cpu"))
+    assert resolve_plan("cpu", "III").with_tool_position_jitter(0.004).lstm.tool_position_jitter_m
+
+
 def test_unknown_names_are_refused() -> None:
     """Unknown preset, case, loss or backbone raise ValueError naming the field."""
     assert set(PRESETS) == {"paper", "cpu", "quick"}
@@ -471,3 +544,29 @@ def test_resume_with_stored_state_ends_with_the_same_weights(dataset: Path, tmp_
     # plan.json names the option only when on, so runs begun before it existed still resume
     plan_of = lambda r: json.loads((r.run_dir / "plan.json").read_text())["plan"]["lstm"]  # noqa: E731
     assert plan_of(part)["stored_state"] is True and "stored_state" not in plan_of(zeros)
+
+
+def test_tool_position_jitter_trains_differently_and_is_recorded(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--tool-position-jitter reaches stage 2 (another net than without it, the same net again
+    for the same seed) and plan.json names it only when on; a negative value is refused by the
+    CLI with exit 2, naming the option's field, before anything is written."""
+    kw: dict[str, object] = {"case": "I", "tool_position_jitter_m": 0.005}
+    a = train(_options(dataset, tmp_path / "a" / "m", **kw))
+    b = train(_options(dataset, tmp_path / "b" / "m", **kw))
+    plain = train(_options(dataset, tmp_path / "c" / "m", case="I"))
+    wa, wb, wp = (load_model(r.model.tensors).model.state_dict() for r in (a, b, plain))
+    assert all(torch.equal(t, wb[n]) for n, t in wa.items())  # seeded: reproducible
+    assert any(not torch.equal(t, wp[n]) for n, t in wa.items())
+    plan_of = lambda r: json.loads((r.run_dir / "plan.json").read_text())["plan"]["lstm"]  # noqa: E731
+    assert plan_of(a)["tool_position_jitter_m"] == 0.005
+    assert "tool_position_jitter_m" not in plan_of(plain)
+    out = tmp_path / "bad" / "m"
+    rc = cli(
+        "train --case I --preset quick --no-progress --tool-position-jitter -0.001",
+        data=dataset,
+        out=out,
+    )
+    assert rc == 2 and "tool_position_jitter_m" in capsys.readouterr().err
+    assert not out.parent.exists() or not any(out.parent.iterdir())
