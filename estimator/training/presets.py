@@ -114,11 +114,12 @@ class LSTMStageConfig:
     # With stored_state: the share of windows that start from their stored state (the others
     # from zeros, as without it), chosen by window index, the same in every run.
     stored_state_share: float = 1.0
-    # Translation augmentation: each training window's tool position (the three position
-    # columns of phi_tool; the velocity columns are differences and do not move) gets one
-    # constant offset, uniform in +/- this per axis [m], drawn from torch's RNG, as if tool and
-    # tissue had moved together (the wrench does not change). It tells the net that where the
-    # tool is does not say where the tissue is. 0 (the paper) leaves the positions as recorded.
+    # Translation augmentation: in every epoch each training episode's tool position (the
+    # three position columns of phi_tool; the velocity columns are differences and do not
+    # move) gets one constant offset, uniform in +/- this per axis [m], as if tool and tissue
+    # had moved together (the wrench does not change): where the tool is then does not say
+    # where the tissue is. Its windows and stored states see the same moved episode. 0 (the
+    # paper) leaves the positions as recorded.
     tool_position_jitter_m: float = 0.0
 
     def __post_init__(self) -> None:

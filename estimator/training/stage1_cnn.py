@@ -113,6 +113,9 @@ class CNNStage:
         picks = np.unique(np.linspace(0, len(held) - 1, n_clips).round().astype(int))
         self._heldout = [held[int(i)] for i in picks] if len(held) else []
 
+    def begin_epoch(self, epoch: int, seed: int) -> None:
+        """Nothing to draw per epoch (the `trainer.Stage` protocol)."""
+
     def refresh(self, model: nn.Module) -> None:
         """Nothing to refresh: frames carry no state (the `trainer.Stage` protocol)."""
 

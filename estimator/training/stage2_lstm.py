@@ -26,6 +26,10 @@ from estimator.normalization import Normalizer
 from estimator.signal_metrics import summary
 from estimator.training.presets import LSTMStageConfig
 
+#: The stream of `numpy.random.default_rng` the position jitter draws from, beside the
+#: seed and epoch (any constant; distinct from other uses of the same seed).
+_JITTER_STREAM = 0x6A17
+
 
 class FeatureEpisode(NamedTuple):
     """One episode's stage-2 data.
@@ -108,16 +112,34 @@ class LSTMStage:
         #: Width of phi_video, the leading columns of phi (0 in case I).
         self.video_dim = int(train[0].video.shape[1]) if train and train[0].video is not None else 0
         #: Per axis, the position jitter's half-width in phi units (None: no jitter).
-        self._jitter: Tensor | None = None
+        self._jitter: npt.NDArray[np.float32] | None = None
         if config.tool_position_jitter_m > 0 and position_scale is not None:
-            half = config.tool_position_jitter_m * np.asarray(position_scale, np.float32)
-            self._jitter = torch.from_numpy(half).to(device)
+            self._jitter = config.tool_position_jitter_m * np.asarray(position_scale, np.float32)
+        #: With the jitter: this epoch's offset of each training episode, (E, 3) phi units.
+        self._moved: npt.NDArray[np.float32] | None = None
         #: With `config.stored_state`: per training episode, the state before every step,
         #: (N, 2, layers, hidden) float32 (h then c), from the last `refresh`.
         self._stored: list[npt.NDArray[np.float32]] | None = None
         #: The training episodes' phi side by side, zero-padded at the end (B, N_max, D), and
         #: their lengths: `refresh`'s input, built at its first call.
         self._padded: tuple[Tensor, list[int]] | None = None
+
+    def begin_epoch(self, epoch: int, seed: int) -> None:
+        """Draw epoch `epoch`'s translation of every training episode (`config.
+        tool_position_jitter_m`; else nothing): one offset per episode and axis, uniform in
+        +/- the jitter, a pure function of (seed, epoch), so every rank and a resumed run draw
+        the same. Its windows and its stored states (`refresh`) see the moved positions."""
+        if self._jitter is None:
+            return
+        rng = np.random.default_rng([seed, epoch, _JITTER_STREAM])
+        n = len(self.windows.sources)
+        self._moved = (rng.uniform(-1.0, 1.0, (n, 3)) * self._jitter).astype(np.float32)
+
+    def _position_offsets(self, episodes: Sequence[int]) -> npt.NDArray[np.float32]:
+        """This epoch's offsets of `episodes`, (len, 3) phi units."""
+        if self._moved is None:
+            raise RuntimeError("lstm: tool_position_jitter_m needs begin_epoch() before use")
+        return self._moved[np.asarray(episodes, np.int64)]
 
     @torch.no_grad()
     def refresh(self, model: nn.Module) -> None:
@@ -140,6 +162,11 @@ class LSTMStage:
                 phi[i, : len(p)] = p
             self._padded = (torch.from_numpy(phi).to(self.device), lengths)
         x, lengths = self._padded
+        if self._jitter is not None:  # the episodes as moved this epoch
+            c = self.video_dim
+            x = x.clone()
+            moved = torch.from_numpy(self._position_offsets(range(len(lengths)))).to(x.device)
+            x[:, :, c : c + 3] += moved[:, None, :]
         h = np.zeros((x.shape[1], 2, net.layers, len(lengths), net.hidden), np.float32)
         state: RecurrentState | None = None
         for t in range(x.shape[1]):
@@ -156,11 +183,14 @@ class LSTMStage:
         items = [self.windows[i] for i in idx]
         phi = np.stack([_phi(it) for it in items])  # (B, T, D)
         wrench = np.stack([it["wrench"] for it in items]).astype(np.float32)  # (B, T, 6)
+        starts = [self.windows.window_index(i) for i in idx]
+        if self._jitter is not None:  # each window as its episode was moved this epoch
+            c = self.video_dim
+            phi[:, :, c : c + 3] += self._position_offsets([e for e, _ in starts])[:, None, :]
         state = None
         if self.config.stored_state:
             if self._stored is None:
                 raise RuntimeError("lstm: stored_state needs refresh(model) before collate")
-            starts = [self.windows.window_index(i) for i in idx]
             rows = np.stack([self._stored[e][t] for e, t in starts])  # (B, 2, layers, H)
             rows[~stored_share_mask(idx, self.config.stored_state_share)] = 0.0
             hc = torch.from_numpy(np.ascontiguousarray(rows.transpose(1, 2, 0, 3)))
@@ -172,13 +202,11 @@ class LSTMStage:
 
     def loss(self, model: nn.Module, batch: LSTMBatch) -> Tensor:
         """lstm_stage_loss over every step of every window, phi_video dropped out by the
-        config's `video_dropout` and the tool positions moved by `tool_position_jitter_m`
-        (both drawn from torch's RNG, which the trainer seeds per step)."""
-        phi, p, d = batch.phi, self.config.video_dropout, self.video_dim
-        if p > 0 and d > 0:
+        config's `video_dropout` (drawn from torch's RNG, which the trainer seeds per step)."""
+        phi, p = batch.phi, self.config.video_dropout
+        if p > 0 and self.video_dim > 0:
+            d = self.video_dim
             phi = torch.cat([nn.functional.dropout(phi[..., :d], p, True), phi[..., d:]], -1)
-        if self._jitter is not None:
-            phi = jitter_positions(phi, d, self._jitter)
         out = model(phi) if batch.state is None else model(phi, batch.state)
         return lstm_stage_loss(out, batch.wrench, self.config.loss_alpha)
 
@@ -203,16 +231,6 @@ def phi_position_per_m(normalizer: Normalizer, model: RCNNConfig) -> list[float]
     (`LSTMStage`'s `position_scale`): the normalizer's scale times the model's tool input
     scale."""
     return [v * model.tool_input_scale for v in normalizer.tool_position_per_m]
-
-
-def jitter_positions(phi: Tensor, column: int, half_width: Tensor) -> Tensor:
-    """`phi` (B, T, D) with columns `column` .. `column` + 2 (the tool position) moved by one
-    offset per window, uniform in +/- `half_width` (3,) per axis: the same at every step, so
-    the velocity columns, differences of positions, stay true."""
-    b = phi.shape[0]
-    offset = (torch.rand(b, 1, 3, device=phi.device) * 2.0 - 1.0) * half_width
-    pad = (column, phi.shape[-1] - column - 3)
-    return phi + nn.functional.pad(offset, pad)
 
 
 def stored_share_mask(indices: Sequence[int], share: float) -> npt.NDArray[np.bool_]:

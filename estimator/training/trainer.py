@@ -168,6 +168,8 @@ class Stage(Protocol):
 
     def collate(self, indices: Iterable[int]) -> Any: ...
 
+    def begin_epoch(self, epoch: int, seed: int) -> None: ...  # before the epoch's refresh
+
     def refresh(self, model: nn.Module) -> None: ...  # at every epoch start (stored states)
 
     def loss(self, model: nn.Module, batch: Any) -> Tensor: ...
@@ -402,6 +404,7 @@ def run_stage(
         while step < total:
             epoch, first = divmod(step, ipe)
             batches = epoch_batches(stage, epoch, seed, ctx.rank, ctx.world_size)
+            stage.begin_epoch(epoch, seed)
             refreshed_from = refresh(epoch, first)
             t0 = time.perf_counter()
             for b in range(first, ipe):

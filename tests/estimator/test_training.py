@@ -37,6 +37,8 @@ from estimator.training.trainer import (
     train,
 )
 
+CPU = torch.device("cpu")
+
 
 def cli(words: str, **options: object) -> int:
     """`estimator WORDS --key value ...` in process; option names take - for _."""
@@ -181,12 +183,13 @@ def test_video_dropout_drops_video_features_only_and_only_in_training() -> None:
     assert resolve_plan("cpu", "III").with_video_dropout(0.3).lstm.video_dropout == 0.3
 
 
-def test_tool_position_jitter_moves_whole_windows_by_metres_within_the_bound() -> None:
-    """Stage 2's tool_position_jitter_m adds one offset per window to the three tool position
-    columns of phi, the same at every step (the velocity columns and phi_video untouched),
-    within +/- the jitter in metres once converted back through the normalizer and the tool
-    input scale; different windows get different offsets; held-out scoring and a jitter of 0
-    see the recorded positions; a negative or NaN jitter, or one without tool data, is refused."""
+def test_tool_position_jitter_moves_whole_episodes_by_metres_within_the_bound() -> None:
+    """Stage 2's tool_position_jitter_m moves the three tool position columns of phi by one
+    offset per episode and epoch, the same at every step and in every window of that episode
+    (the velocity columns and phi_video untouched), within +/- the jitter in metres once
+    converted back through the normalizer and the tool input scale; another epoch draws other
+    offsets, the same epoch and seed the same ones; held-out scoring and a jitter of 0 see the
+    recorded positions; a negative or NaN jitter, or one without tool data, is refused."""
     from estimator.models.rcnn import RCNNConfig, tool_inputs
     from estimator.normalization import Normalizer
     from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage, phi_position_per_m
@@ -208,16 +211,39 @@ def test_tool_position_jitter_moves_whole_windows_by_metres_within_the_bound() -
     np.testing.assert_allclose(delta[:, 3:], 0.0, atol=1e-4)  # velocities: differences
 
     tool = tool_inputs(norm.normalize_tool(x_tool), model)  # (80, 11)
-    eps = [FeatureEpisode(np.full((80, 16), 0.5, np.float32), tool, np.zeros((80, 6), np.float32))]
+    video = np.full((80, 16), 0.5, np.float32)
+    eps = [FeatureEpisode(video, tool + k, np.zeros((80, 6), np.float32)) for k in range(3)]
     jitter = 0.004
     cfg = LSTMStageConfig(
-        learning_rate=1e-3,
-        batch_windows=8,
-        loss_alpha=1.0,
-        epochs=1,
-        tool_position_jitter_m=jitter,
+        learning_rate=1e-3, batch_windows=8, loss_alpha=1.0, epochs=1, tool_position_jitter_m=jitter
     )
-    stage = LSTMStage(eps, eps, cfg, 8, torch.device("cpu"), per_m)
+    plain = LSTMStage(eps, eps, dataclasses.replace(cfg, tool_position_jitter_m=0.0), 8, CPU)
+    stage = LSTMStage(eps, eps, cfg, 8, CPU, per_m)
+    picks = [0, 9, 30, 73, 80, 150, 200]  # windows of all three episodes
+    with pytest.raises(RuntimeError, match="begin_epoch"):
+        stage.collate(picks)
+    plain.begin_epoch(0, 0)  # no jitter: nothing to draw
+    recorded = plain.collate(picks).phi
+
+    def offsets_in_metres(epoch: int, seed: int = 0) -> np.ndarray:
+        stage.begin_epoch(epoch, seed)
+        diff = (stage.collate(picks).phi - recorded).numpy()  # (B, T, 16 + 11)
+        assert np.all(diff[..., :16] == 0.0) and np.all(diff[..., 16 + 3 :] == 0.0)
+        offsets = diff[:, :, 16:19]
+        np.testing.assert_allclose(offsets, offsets[:, :1].repeat(8, axis=1), atol=1e-6)
+        return offsets[:, 0] / np.asarray(per_m)  # (B, 3)
+
+    metres = offsets_in_metres(0)
+    assert np.all(np.abs(metres) <= jitter * (1 + 1e-5))
+    assert np.abs(metres).max() > 0.5 * jitter  # it does move, by millimetres
+    episode = [stage.windows.window_index(i)[0] for i in picks]
+    for e in range(3):  # one offset per episode, another for each episode
+        rows = metres[[b for b, x in enumerate(episode) if x == e]]
+        np.testing.assert_allclose(rows, rows[:1].repeat(len(rows), 0), atol=1e-7)
+    assert len(np.unique(metres[:, 2].round(7))) == 3
+    assert not np.allclose(offsets_in_metres(1), metres, atol=1e-5)  # the next epoch moves
+    np.testing.assert_allclose(offsets_in_metres(0), metres, atol=1e-7)  # a pure function
+    assert not np.allclose(offsets_in_metres(0, seed=5), metres, atol=1e-5)
     seen: list[torch.Tensor] = []
 
     class Spy(torch.nn.Module):
@@ -225,33 +251,58 @@ def test_tool_position_jitter_moves_whole_windows_by_metres_within_the_bound() -
             seen.append(phi.detach().clone())
             return torch.zeros(*phi.shape[:-1], 6)
 
-    batch = stage.collate(range(0, 64, 8))
-    torch.manual_seed(0)
-    stage.loss(Spy(), batch)
-    diff = (seen[0] - batch.phi).numpy()  # (B, T, 16 + 11)
-    assert np.all(diff[..., :16] == 0.0) and np.all(diff[..., 16 + 3 :] == 0.0)
-    offsets = diff[:, :, 16:19]
-    np.testing.assert_allclose(offsets, offsets[:, :1].repeat(8, axis=1), atol=1e-6)
-    metres = offsets[:, 0] / np.asarray(per_m)  # (B, 3)
-    assert np.all(np.abs(metres) <= jitter * (1 + 1e-5))
-    assert np.abs(metres).max() > 0.5 * jitter  # it does move, by millimetres
-    assert len(np.unique(metres[:, 2].round(7))) == len(metres)  # one offset per window
     stage.evaluate(Spy())
-    assert torch.equal(seen[-1][0], torch.from_numpy(np.concatenate([eps[0].video, tool], 1)))
-    off = LSTMStage(
-        eps, eps, dataclasses.replace(cfg, tool_position_jitter_m=0.0), 8, torch.device("cpu")
-    )
-    off.loss(Spy(), batch)
-    assert torch.equal(seen[-1], batch.phi)
+    assert torch.equal(seen[0][0], torch.from_numpy(np.concatenate([video, tool], 1)))
     for bad in (-0.001, float("nan"), 1.5):
         with pytest.raises(ValueError, match="tool_position_jitter_m"):
             dataclasses.replace(cfg, tool_position_jitter_m=bad)
-    video_only = [FeatureEpisode(eps[0].video, None, eps[0].wrench)]
+    video_only = [FeatureEpisode(video, None, eps[0].wrench)]
     with pytest.raises(ValueError, match="needs tool data"):
-        LSTMStage(video_only, video_only, cfg, 8, torch.device("cpu"), per_m)
+        LSTMStage(video_only, video_only, cfg, 8, CPU, per_m)
     with pytest.raises(ValueError, match="position scales"):
-        LSTMStage(eps, eps, cfg, 8, torch.device("cpu"))
+        LSTMStage(eps, eps, cfg, 8, CPU)
     assert resolve_plan("cpu", "III").with_tool_position_jitter(0.004).lstm.tool_position_jitter_m
+
+
+def test_stored_states_see_the_episode_as_moved_this_epoch() -> None:
+    """With stored_state and tool_position_jitter_m, a window starts from the state the net
+    reaches over its episode moved by this epoch's offset, the offset its own steps carry:
+    the carried state and the window agree on where the tool is."""
+    from estimator.models.recurrent import RecurrentRegressor
+    from estimator.training.stage2_lstm import FeatureEpisode, LSTMStage
+
+    rng = np.random.default_rng(2)
+    eps = [
+        FeatureEpisode(
+            None, rng.normal(size=(n, 5)).astype(np.float32), np.zeros((n, 6), np.float32)
+        )
+        for n in (30, 41)
+    ]
+    cfg = LSTMStageConfig(
+        learning_rate=1e-3,
+        batch_windows=4,
+        loss_alpha=1.0,
+        epochs=1,
+        stored_state=True,
+        tool_position_jitter_m=0.01,
+    )
+    stage = LSTMStage(eps, eps, cfg, 8, CPU, [40.0, 40.0, 60.0])
+    net = RecurrentRegressor(5, hidden=8, layers=2, cell="cifg", dropout=0.0).eval()
+    stage.begin_epoch(3, 0)
+    stage.refresh(net)
+    picks = [7, 20, 30, len(stage.windows) - 1]
+    batch = stage.collate(picks)
+    assert batch.state is not None
+    for b, i in enumerate(picks):
+        e, t = stage.windows.window_index(i)
+        moved = eps[e].tool.copy()
+        moved[:, :3] = batch.phi[b, 0, :3].numpy() - eps[e].tool[t, :3] + eps[e].tool[:, :3]
+        state = net.initial_state(1)
+        with torch.no_grad():
+            for k in range(t):
+                _, state = net.step(torch.from_numpy(moved[k : k + 1]), state)
+        torch.testing.assert_close(batch.state.h[:, b], state.h[:, 0], rtol=0, atol=1e-5)
+        torch.testing.assert_close(batch.state.c[:, b], state.c[:, 0], rtol=0, atol=1e-5)
 
 
 def test_unknown_names_are_refused() -> None:
