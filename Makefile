@@ -48,8 +48,8 @@ data: setup
 # The shipped models (docs/training.md): compact RCNN III-A, and the baselines it is compared to.
 model: setup
 	$(VENV)/bin/estimator train --data data/train --case III --loss A --backbone compact \
-	  --preset cpu --train-preprocessing realtime --seed 0 --threads 2 \
-	  --out models/rcnn_compact_IIIA
+	  --preset cpu --train-preprocessing realtime --tool-position-jitter 0.004 --seed 0 \
+	  --threads 2 --out models/rcnn_compact_IIIA
 	$(VENV)/bin/estimator train --data data/train --case I --loss A --preset cpu \
 	  --train-preprocessing realtime --seed 0 --threads 2 --out models/tool_lstm_IA
 	$(VENV)/bin/estimator train --data data/train --case armax --seed 0 --out models/armax

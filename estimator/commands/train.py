@@ -104,9 +104,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         type=float,
         metavar="M",
         dest="tool_position_jitter_m",
-        help="stage 2: move each training window's tool position by one offset, uniform in "
-        "+/- M metres per axis, as if tool and tissue had moved together (default: the "
-        "preset's, 0)",
+        help="stage 2: in every epoch move each training episode's tool position by one "
+        "offset, uniform in +/- M metres per axis, as if tool and tissue had moved together "
+        "(default: the preset's, 0; `make model` uses 0.004 for the RCNN)",
     )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
