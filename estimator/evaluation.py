@@ -392,9 +392,7 @@ def evaluate(
         "components": list(WRENCH_COMPONENTS),
         "units": {"rmse": list(WRENCH_UNITS), "rmse_normalized": "paper's +/-5 scale"},
         "mre_delta": PAPER_MRE_DELTA,
-        "preprocessing_mismatch": preprocessing_mismatch(
-            info, "offline" if offline else "realtime"
-        ),
+        "preprocessing_mismatch": preprocessing_mismatch(info, mode_name),
     }
     for group in GROUPS:
         doc[group] = group_metrics([p for p in preds if group == "all" or p.task == group])
