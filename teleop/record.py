@@ -353,7 +353,7 @@ class RecordRequest:
     test_set: bool = False  # tissue and camera parameters outside the training ranges
     inside: tuple[str, ...] = ()  # test set: these TEST_OUTSIDE_KEYS inside them after all
     all_views: bool = False  # record every camera of the scenario, not one random view
-    overrides: list[str] = field(default_factory=list)  # --set applied to every scenario
+    overrides: list[str] = field(default_factory=list)  # --set: every scenario, or STEM:KEY=V
     compression: str = "gzip"  # frame compression: gzip level 1 is 30 % smaller than lzf
     compression_level: int = 1  # gzip level; at 1 it costs about as much time as lzf
     progress: bool = True  # progress bar over episodes on stderr
@@ -419,6 +419,31 @@ def _header(req: RecordRequest, index: int, draw: EpisodeDraw, source: str) -> s
     return "\n".join(lines) + "\n"
 
 
+def overrides_for(overrides: list[str], scenario: Path, scenarios: list[Path]) -> list[str]:
+    """The `--set` overrides that apply to `scenario`: ``KEY=VALUE`` to every scenario,
+    ``STEM:KEY=VALUE`` only to the one whose file name (without .toml) is STEM.
+
+    Raises:
+        RecordError: A STEM names none of `scenarios`.
+    """
+    stems = {Path(p).stem for p in scenarios}
+    out = []
+    for text in overrides:
+        key = text.split("=", 1)[0]
+        if ":" not in key:
+            out.append(text)
+            continue
+        stem, rest = text.split(":", 1)
+        if stem not in stems:
+            raise RecordError(
+                f"--set {text!r}: no scenario named {stem!r}; "
+                f"the scenarios are {', '.join(sorted(stems))}"
+            )
+        if stem == Path(scenario).stem:
+            out.append(rest)
+    return out
+
+
 def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     """The episodes `req` asks for, in order; nothing is simulated or written.
 
@@ -434,7 +459,7 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
         raise RecordError(f"--workers must be at least 1, got {req.workers}")
     if not req.scenarios:
         raise RecordError("no scenario given")
-    scns = [load_scenario(p, req.overrides) for p in req.scenarios]
+    scns = [load_scenario(p, overrides_for(req.overrides, p, req.scenarios)) for p in req.scenarios]
     labels = [task_label(s) for s in scns]
     versions = software_versions()
     plans = []

@@ -73,8 +73,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         dest="overrides",
         action="append",
         default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario field before randomizing (repeatable)",
+        metavar="[STEM:]KEY=VALUE",
+        help="override a scenario field before randomizing (repeatable); STEM: only in the "
+        "scenario of that file name, e.g. record_push:record.depth_scale.hi=1.6",
     )
     p.add_argument(
         "--compression",

@@ -233,6 +233,51 @@ def test_inside_keys_come_back_in_range_and_leave_the_rest_paired() -> None:
         draw_episode(rec, 4, 1, 0, test_set=False, all_views=False, inside=keys)
 
 
+def test_wider_push_depth_range_keeps_every_other_draw() -> None:
+    """Deeper training presses (`--set record_push:record.depth_scale.hi=1.6`, the probe of
+    docs/training.md): a push episode then draws the same tissue, view, path and seed and a
+    depth scale at the same place in the wider range; pull episodes are untouched, so the two
+    training sets are paired episode by episode."""
+    narrow = plan_episodes(RecordRequest(RECORD_SCENARIOS, Path("d"), episodes=12))
+    wide = plan_episodes(
+        RecordRequest(
+            RECORD_SCENARIOS,
+            Path("d"),
+            episodes=12,
+            overrides=["record_push:record.depth_scale.hi=1.6"],
+        )
+    )
+    r = load_scenario(RECORD_SCENARIOS[0]).record.depth_scale
+    for a, b in zip(narrow, wide, strict=True):
+        assert a.episode_id == b.episode_id
+        if a.task == "pull":
+            assert a.scenario_toml == b.scenario_toml
+            continue
+        for name in EpisodeDraw.__dataclass_fields__:
+            if name != "depth_scale":
+                assert getattr(a.draw, name) == getattr(b.draw, name), name
+        u = (a.draw.depth_scale - r.lo) / (r.hi - r.lo)
+        assert (b.draw.depth_scale - r.lo) / (1.6 - r.lo) == pytest.approx(u)
+        assert b.draw.depth_scale >= a.draw.depth_scale
+    assert max(p.draw.depth_scale for p in wide) > r.hi  # the wider range is used
+    # the test set keeps the scenario's range: its depths lie inside the wider training range
+    test = plan_episodes(
+        RecordRequest(RECORD_SCENARIOS, Path("t"), episodes=12, seed=1, test_set=True)
+    )
+    assert all(r.lo <= p.draw.depth_scale <= r.hi for p in test)
+    # a plain KEY=VALUE applies to every scenario; an unknown STEM is refused, named
+    both = plan_episodes(
+        RecordRequest(
+            RECORD_SCENARIOS, Path("d"), episodes=2, overrides=["record.depth_scale.hi=1.6"]
+        )
+    )
+    assert both[1].scenario_toml != narrow[1].scenario_toml
+    with pytest.raises(RecordError, match="record_pus"):
+        plan_episodes(
+            RecordRequest(RECORD_SCENARIOS, Path("d"), episodes=2, overrides=["record_pus:seed=1"])
+        )
+
+
 def test_bad_requests_are_refused(tmp_path: Path) -> None:
     """A scenario that is neither push nor pull, bad counts and camera sizes raise RecordError."""
     p = tmp_path / "palpate_me.toml"
