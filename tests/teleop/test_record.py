@@ -93,6 +93,13 @@ def in_range(v: float, r: Range) -> bool:
     return r.lo <= v <= r.hi
 
 
+def assert_same_draw_but(a: EpisodeDraw, b: EpisodeDraw, changed: set[str]) -> None:
+    """Every field of the two draws but those in `changed` is equal (a paired draw)."""
+    for name in EpisodeDraw.__dataclass_fields__:
+        if name not in changed:
+            assert getattr(a, name) == getattr(b, name), name
+
+
 # --- planning (no simulation) ---------------------------------------------------------------
 
 
@@ -215,10 +222,7 @@ def test_inside_keys_come_back_in_range_and_leave_the_rest_paired() -> None:
         assert in_range(paired.thickness_m, rec.thickness_m)
         assert not in_range(plain.youngs_modulus_Pa, rec.youngs_modulus_Pa)
         assert paired.inside == tuple(sorted(keys)) and plain.inside == ()
-        changed = {"youngs_modulus_Pa", "thickness_m", "inside"}
-        for name in EpisodeDraw.__dataclass_fields__:
-            if name not in changed:
-                assert getattr(paired, name) == getattr(plain, name), name
+        assert_same_draw_but(paired, plain, {"youngs_modulus_Pa", "thickness_m", "inside"})
     plans = plan_episodes(
         RecordRequest(RECORD_SCENARIOS, Path("x"), episodes=2, seed=1, test_set=True)
     )
@@ -253,9 +257,7 @@ def test_wider_push_depth_range_keeps_every_other_draw() -> None:
         if a.task == "pull":
             assert a.scenario_toml == b.scenario_toml
             continue
-        for name in EpisodeDraw.__dataclass_fields__:
-            if name != "depth_scale":
-                assert getattr(a.draw, name) == getattr(b.draw, name), name
+        assert_same_draw_but(a.draw, b.draw, {"depth_scale"})
         u = (a.draw.depth_scale - r.lo) / (r.hi - r.lo)
         assert (b.draw.depth_scale - r.lo) / (1.6 - r.lo) == pytest.approx(u)
         assert b.draw.depth_scale >= a.draw.depth_scale
