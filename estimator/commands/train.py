@@ -108,6 +108,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "offset, uniform in +/- M metres per axis, as if tool and tissue had moved together "
         "(default: the preset's, 0; `make model` uses 0.004 for the RCNN)",
     )
+    p.add_argument(
+        "--time-steps",
+        type=int,
+        metavar="T",
+        help="stage 2: window length T of the training sequences (default: the preset's, "
+        "the paper's 64); the trained model runs over whole episodes whatever T",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -191,6 +198,7 @@ def _run(args: argparse.Namespace) -> int:
             stored_state=args.stored_state,
             stored_state_share=args.stored_state_share,
             tool_position_jitter_m=args.tool_position_jitter_m,
+            time_steps=args.time_steps,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

@@ -262,6 +262,13 @@ class TrainingPlan:
         """This plan with stage 2's dropout on phi_video (`LSTMStageConfig.video_dropout`)."""
         return dataclasses.replace(self, lstm=dataclasses.replace(self.lstm, video_dropout=p))
 
+    def with_time_steps(self, steps: int) -> TrainingPlan:
+        """This plan with stage 2's window length T (`RCNNConfig.time_steps`; the paper's 64).
+        Only training sees it: the model runs any length and the estimator a whole episode."""
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 2:
+            raise ValueError(f"time steps: must be an integer of at least 2, got {steps!r}")
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, time_steps=steps))
+
     def with_cell(self, cell: str) -> TrainingPlan:
         """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`)."""
         return dataclasses.replace(self, model=dataclasses.replace(self.model, cell=cell))

@@ -539,6 +539,7 @@ class TrainOptions:
             stored_state_share`; None: the preset's).
         tool_position_jitter_m: Stage 2's translation augmentation of the tool positions
             (`LSTMStageConfig.tool_position_jitter_m`; None: the preset's).
+        time_steps: Stage 2's window length T (`RCNNConfig.time_steps`; None: the preset's).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -572,6 +573,7 @@ class TrainOptions:
     stored_state: bool | None = None
     stored_state_share: float | None = None
     tool_position_jitter_m: float | None = None
+    time_steps: int | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -806,6 +808,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan = plan.with_video_dropout(opts.video_dropout)
     if opts.tool_position_jitter_m is not None:
         plan = plan.with_tool_position_jitter(opts.tool_position_jitter_m)
+    if opts.time_steps is not None:
+        plan = plan.with_time_steps(opts.time_steps)
     if opts.stored_state is not None or opts.stored_state_share is not None:
         plan = plan.with_stored_state(
             plan.lstm.stored_state if opts.stored_state is None else opts.stored_state,

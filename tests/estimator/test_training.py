@@ -264,6 +264,34 @@ def test_tool_position_jitter_moves_whole_episodes_by_metres_within_the_bound() 
     assert resolve_plan("cpu", "III").with_tool_position_jitter(0.004).lstm.tool_position_jitter_m
 
 
+def test_time_steps_set_the_training_window_and_are_checked(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--time-steps T trains stage 2 on windows of T steps (recorded in the model, another net
+    than the preset's T) and the model still runs whole episodes; a T under 2 and a T longer
+    than every training episode are refused with exit 2 before a model is written."""
+    rc = cli("train --case I --preset quick --no-progress --time-steps 16", data=dataset,
+             out=tmp_path / "t16" / "m")  # fmt: skip
+    assert rc == 0
+    header = read_model_header(tmp_path / "t16" / "m.json")
+    assert header["config"]["time_steps"] == 16
+    plain = train(_options(dataset, tmp_path / "plain" / "m", case="I"))
+    assert plain.plan.model.time_steps == 32  # the quick preset's
+    w16 = load_model(tmp_path / "t16" / "m.safetensors").model.state_dict()
+    wp = load_model(plain.model.tensors).model.state_dict()
+    assert any(not torch.equal(t, wp[n]) for n, t in w16.items())
+    model = load_rcnn(tmp_path / "t16" / "m.json").model
+    with torch.no_grad():  # a sequence far longer than T
+        assert model(None, torch.zeros(1, 200, model.config.tool_dim)).shape == (1, 200, 6)
+    assert resolve_plan("cpu", "III").with_time_steps(128).model.time_steps == 128
+    for bad, says in (("1", "time steps"), ("100000", "training windows of 100000 steps")):
+        out = tmp_path / f"bad{bad}" / "m"
+        rc = cli(f"train --case I --preset quick --no-progress --time-steps {bad}",
+                 data=dataset, out=out)  # fmt: skip
+        assert rc == 2 and says in capsys.readouterr().err
+        assert not (out.parent / "m.safetensors").exists()
+
+
 def test_stored_states_see_the_episode_as_moved_this_epoch() -> None:
     """With stored_state and tool_position_jitter_m, a window starts from the state the net
     reaches over its episode moved by this epoch's offset, the offset its own steps carry:
