@@ -210,15 +210,45 @@ def iterations_per_epoch(stage: Stage, world_size: int = 1) -> int:
     Raises:
         ValueError: The training set holds fewer windows than one step needs.
     """
-    n = sum(w // stage.window_stride for w in windows_per_episode(stage.windows))
-    steps = n // stage.windows_per_batch // world_size
+    return _steps_per_epoch(
+        stage.name,
+        windows_per_episode(stage.windows),
+        stage.windows.window,
+        stage.window_stride,
+        stage.windows_per_batch,
+        world_size,
+    )
+
+
+def _steps_per_epoch(
+    name: str, windows: Sequence[int], window: int, stride: int, batch: int, world_size: int
+) -> int:
+    """Optimizer steps per epoch from each episode's stride-1 window count (see
+    `iterations_per_epoch`)."""
+    n = sum(w // stride for w in windows)
+    steps = n // batch // world_size
     if steps < 1:
         raise ValueError(
-            f"{stage.name}: {n} training windows of {stage.windows.window} steps (stride "
-            f"{stage.window_stride}) cannot fill one batch of {stage.windows_per_batch} on "
-            f"{world_size} process(es); use more or longer episodes or a smaller batch"
+            f"{name}: {n} training windows of {window} steps (stride {stride}) cannot fill "
+            f"one batch of {batch} on {world_size} process(es); use more or longer episodes "
+            "or a smaller batch"
         )
     return steps
+
+
+def check_lstm_fits(
+    lengths: Sequence[int], time_steps: int, config: LSTMStageConfig, world_size: int = 1
+) -> None:
+    """Refuse, before any training, a stage 2 whose training episodes (of `lengths` steps)
+    cannot fill one batch of windows (what `iterations_per_epoch` would find after stage 1).
+
+    Raises:
+        ValueError: Too few windows, naming the counts.
+    """
+    windows = [max(0, n - time_steps + 1) for n in lengths]
+    _steps_per_epoch(
+        "lstm", windows, time_steps, config.window_stride, config.batch_windows, world_size
+    )
 
 
 def epoch_batches(
@@ -826,6 +856,13 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     train_paths, held_paths, episodes = prep.train, prep.heldout, prep.episodes
     normalizer, scaling = prep.normalizer, prep.scaling
     preprocess = PreprocessConfig(k=_space_time_k(prep.fps), out_size=plan.model.input_size_px)
+    # stage 2's windows are known from the episode lengths: refuse too few before stage 1
+    check_lstm_fits(
+        [len(episodes[p].x_tool) for p in train_paths],
+        plan.model.time_steps,
+        plan.lstm,
+        ctx.world_size,
+    )
     if source is not None:
         check_reusable(source, plan.model, preprocess, opts.preprocessing, prep.describe(opts))
 

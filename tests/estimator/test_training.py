@@ -269,7 +269,8 @@ def test_time_steps_set_the_training_window_and_are_checked(
 ) -> None:
     """--time-steps T trains stage 2 on windows of T steps (recorded in the model, another net
     than the preset's T) and the model still runs whole episodes; a T under 2 and a T longer
-    than every training episode are refused with exit 2 before a model is written."""
+    than every training episode are refused with exit 2 before anything is written (the
+    latter before stage 1, from the episode lengths)."""
     rc = cli("train --case I --preset quick --no-progress --time-steps 16", data=dataset,
              out=tmp_path / "t16" / "m")  # fmt: skip
     assert rc == 0
@@ -289,7 +290,7 @@ def test_time_steps_set_the_training_window_and_are_checked(
         rc = cli(f"train --case I --preset quick --no-progress --time-steps {bad}",
                  data=dataset, out=out)  # fmt: skip
         assert rc == 2 and says in capsys.readouterr().err
-        assert not (out.parent / "m.safetensors").exists()
+        assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
 def test_stored_states_see_the_episode_as_moved_this_epoch() -> None:
