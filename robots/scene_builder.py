@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from robots.arm_description import arm_spec, clean_urdf
 from robots.instrument import HOUSING_LENGTH_M, HOUSING_RADIUS_M, InstrumentGeometry
-from robots.scene_config import CameraConfig, SceneConfig
+from robots.scene_config import FLEX_RADIUS_M, CameraConfig, SceneConfig
 
 INSTRUMENT_BODY = "instrument"
 JAW_BODIES = ("jaw_left", "jaw_right")
@@ -26,7 +26,6 @@ TISSUE = "tissue"
 TISSUE_BASE = "tissue_base"
 SENSOR_SITE = "ft_sensor"
 TIP_SITE = "tool_tip"
-FLEX_RADIUS_M = 0.003  # collision radius of the tissue shell [m]
 GRASP_SLOTS = 4  # connect constraints reserved for grasping tissue vertices
 # Collision groups: the instrument and tissue collide with each other and the base; the arm
 # and the table are visual only (the arm never reaches the table in these tasks).

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from robots.config import field
 
 ROBOT_NAMES = ("panda", "ur5")
+FLEX_RADIUS_M = 0.003  # collision radius of the tissue shell's vertices [m]
 
 
 @dataclass
@@ -63,6 +64,16 @@ class TissueConfig:
     def validate(self) -> None:
         if min(self.size_m) <= 0.0:
             raise ValueError(f"size_m must be positive, got {self.size_m}")
+        # MuJoCo refuses a flex grid whose vertices sit closer than their diameter
+        side, diameter = min(self.size_m), 2.0 * FLEX_RADIUS_M
+        spacing = side / (self.resolution - 1)
+        if spacing < diameter * (1.0 - 1e-9):
+            most = int(side / diameter + 1e-9) + 1
+            raise ValueError(
+                f"resolution {self.resolution} puts the shell's vertices {spacing * 1e3:.2f} mm "
+                f"apart on a {side * 1e3:g} mm side, closer than their {diameter * 1e3:g} mm "
+                f"diameter; at most {most} for this size_m"
+            )
 
 
 @dataclass

@@ -27,6 +27,8 @@ BAD_OVERRIDES = [
     ("tissue.youngs_modulus_Pa.x=1", "tissue.youngs_modulus_Pa", "is not a table"),
     ('feedback.passivity.observer="sensor"', "feedback.passivity.observer", "must be one of"),
     ("seed=1.5", "seed", "must be an integer"),
+    # in the field's range (4-30) but finer than MuJoCo builds for a 10 cm tissue
+    ("tissue.resolution=20", "tissue", "closer than their 6 mm diameter; at most 17"),
 ]
 
 
