@@ -563,6 +563,7 @@ class FakeLink:
 
     def wait_for(self, seq: int, timeout_s: float = 1.0) -> WrenchEstimate | None:
         if self.answer == "ok":
+            self.stats.received += 1
             return WrenchEstimate(seq, np.zeros(6), 0.0, 0.0)
         self.stats.rejected += 1
         self.stats.lost += 1
@@ -571,6 +572,7 @@ class FakeLink:
     def poll(self) -> list[WrenchEstimate]:
         seqs, self._unanswered = self._unanswered, []
         if self.answer == "ok":
+            self.stats.received += len(seqs)  # as the client counts them
             return [WrenchEstimate(s, np.zeros(6), 0.0, 0.0) for s in seqs]
         if self.answer == "nan":
             self.stats.rejected += len(seqs)
@@ -624,3 +626,25 @@ def test_realtime_never_blocks_on_a_restart() -> None:
     sup._thread.join(5)
     assert sup.publish(_obs(1), 0.4) and sup.up
     assert sup.stats.resume_times_s == [0.4] and sup.stats.restarts == 1
+
+
+def test_realtime_forgets_observations_lost_in_transit() -> None:
+    """Realtime: observations whose answers never come while later ones are answered (lost in
+    transit) are not a hang, and are dropped from the waiting list once older than
+    timeout_s, so a long lossy run neither restarts nor accumulates them."""
+    link = FakeLink()
+    link.answer = "ok"
+    sup = Supervisor(link, timeout_s=0.15)
+    lost = []
+    for seq in range(40):  # ticks 40 ms apart: an answer every tick but every third
+        assert sup.publish(_obs(seq), seq * 0.04)
+        if seq % 3 == 0:
+            link._unanswered.remove(seq)
+            lost.append(seq)
+        answered = [e.seq for e in sup.collect_realtime(seq * 0.04)]
+        assert answered == ([] if seq % 3 == 0 else [seq])
+        time.sleep(0.04)
+    assert sup.up and sup.stats.outages == 0 and sup.stats.timeouts == 0
+    assert len(lost) == 14
+    # still waiting: only the lost ones younger than timeout_s (the last 4 ticks or so)
+    assert set(sup._outstanding) <= {33, 36, 39} and 39 in sup._outstanding
