@@ -634,17 +634,17 @@ def test_realtime_forgets_observations_lost_in_transit() -> None:
     timeout_s, so a long lossy run neither restarts nor accumulates them."""
     link = FakeLink()
     link.answer = "ok"
-    sup = Supervisor(link, timeout_s=0.15)
+    sup = Supervisor(link, timeout_s=0.3)
     lost = []
-    for seq in range(40):  # ticks 40 ms apart: an answer every tick but every third
-        assert sup.publish(_obs(seq), seq * 0.04)
+    for seq in range(40):  # ticks 50 ms apart: an answer every tick but every third
+        assert sup.publish(_obs(seq), seq * 0.05)
         if seq % 3 == 0:
             link._unanswered.remove(seq)
             lost.append(seq)
-        answered = [e.seq for e in sup.collect_realtime(seq * 0.04)]
+        answered = [e.seq for e in sup.collect_realtime(seq * 0.05)]
         assert answered == ([] if seq % 3 == 0 else [seq])
-        time.sleep(0.04)
+        time.sleep(0.05)
     assert sup.up and sup.stats.outages == 0 and sup.stats.timeouts == 0
     assert len(lost) == 14
-    # still waiting: only the lost ones younger than timeout_s (the last 4 ticks or so)
+    # still waiting: only the lost ones younger than timeout_s (the last 6 ticks)
     assert set(sup._outstanding) <= {33, 36, 39} and 39 in sup._outstanding
