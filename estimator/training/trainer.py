@@ -66,6 +66,7 @@ from estimator.dataset import (
     list_episodes,
     read_episode,
     split_by_episode,
+    window_starts,
 )
 from estimator.estimators.armax import ArmaxModel, ArmaxOrders
 from estimator.estimators.rcnn import CASE_ESTIMATORS, SignalScaling
@@ -201,7 +202,7 @@ class StepBudget:
 
 def windows_per_episode(ds: SequenceDataset) -> list[int]:
     """Stride-1 window count of each episode of `ds`."""
-    return [max(0, s.n_samples - ds.window + 1) for s in ds.sources]
+    return [len(window_starts(s.n_samples, ds.window)) for s in ds.sources]
 
 
 def iterations_per_epoch(stage: Stage, world_size: int = 1) -> int:
@@ -245,7 +246,7 @@ def check_lstm_fits(
     Raises:
         ValueError: Too few windows, naming the counts.
     """
-    windows = [max(0, n - time_steps + 1) for n in lengths]
+    windows = [len(window_starts(n, time_steps)) for n in lengths]
     _steps_per_epoch(
         "lstm", windows, time_steps, config.window_stride, config.batch_windows, world_size
     )

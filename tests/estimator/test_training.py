@@ -271,9 +271,8 @@ def test_time_steps_set_the_training_window_and_are_checked(
     than the preset's T) and the model still runs whole episodes; a T under 2 and a T longer
     than every training episode are refused with exit 2 before anything is written (the
     latter before stage 1, from the episode lengths)."""
-    rc = cli("train --case I --preset quick --no-progress --time-steps 16", data=dataset,
-             out=tmp_path / "t16" / "m")  # fmt: skip
-    assert rc == 0
+    t16 = "train --case I --preset quick --no-progress --time-steps 16"
+    assert cli(t16, data=dataset, out=tmp_path / "t16" / "m") == 0
     header = read_model_header(tmp_path / "t16" / "m.json")
     assert header["config"]["time_steps"] == 16
     plain = train(_options(dataset, tmp_path / "plain" / "m", case="I"))
@@ -287,8 +286,8 @@ def test_time_steps_set_the_training_window_and_are_checked(
     assert resolve_plan("cpu", "III").with_time_steps(128).model.time_steps == 128
     for bad, says in (("1", "time steps"), ("100000", "training windows of 100000 steps")):
         out = tmp_path / f"bad{bad}" / "m"
-        rc = cli(f"train --case I --preset quick --no-progress --time-steps {bad}",
-                 data=dataset, out=out)  # fmt: skip
+        words = f"train --case I --preset quick --no-progress --time-steps {bad}"
+        rc = cli(words, data=dataset, out=out)
         assert rc == 2 and says in capsys.readouterr().err
         assert not out.parent.exists() or not any(out.parent.iterdir())
 
