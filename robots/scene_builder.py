@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from robots.arm_description import arm_spec, clean_urdf
 from robots.instrument import HOUSING_LENGTH_M, HOUSING_RADIUS_M, InstrumentGeometry
-from robots.scene_config import FLEX_RADIUS_M, CameraConfig, SceneConfig
+from robots.scene_config import FLEX_RADIUS_M, CameraConfig, SceneConfig, TissueConfig
 
 INSTRUMENT_BODY = "instrument"
 JAW_BODIES = ("jaw_left", "jaw_right")
@@ -141,32 +141,7 @@ def build_scene_xml(cfg: SceneConfig) -> str:
     asset = root.find("asset")
     if asset is None:
         asset = ET.SubElement(root, "asset")
-    r, g, b = tc.color_rgb
-    ET.SubElement(
-        asset,
-        "texture",
-        name="organ_tex",
-        type="2d",
-        builtin="gradient",
-        rgb1=_fmt([r, g, b]),
-        rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]),
-        mark="random",
-        random="0.08",
-        markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
-        width="256",
-        height="256",
-    )
-    ET.SubElement(
-        asset,
-        "material",
-        name="organ",
-        texture="organ_tex",
-        texrepeat="3 3",
-        specular="0.9",
-        shininess="0.8",
-        reflectance="0.05",
-        rgba="1 1 1 1",
-    )
+    _add_organ_material(asset, tc)
     ET.SubElement(
         asset,
         "texture",
@@ -407,6 +382,63 @@ def build_scene_xml(cfg: SceneConfig) -> str:
             solimp="0.95 0.99 0.001",
         )
     return ET.tostring(root, encoding="unicode")
+
+
+def _add_organ_material(asset: ET.Element, tc: TissueConfig) -> None:
+    """The tissue's texture and material ("organ"), as `tc.texture` says."""
+    r, g, b = tc.color_rgb
+    if tc.texture == "grid":
+        # One texture tile is one grid cell with a dark line along two of its edges; the
+        # shell's texture coordinates span the whole sheet once, so the repeat is size/spacing.
+        ET.SubElement(
+            asset,
+            "texture",
+            name="organ_tex",
+            type="2d",
+            builtin="flat",
+            rgb1=_fmt([r, g, b]),
+            mark="edge",
+            markrgb=_fmt([0.3 * r, 0.3 * g, 0.3 * b]),
+            width="64",
+            height="64",
+        )
+        repeat = [s / tc.grid_spacing_m for s in tc.size_m]
+        ET.SubElement(
+            asset,
+            "material",
+            name="organ",
+            texture="organ_tex",
+            texrepeat=_fmt(repeat),
+            specular="0.3",
+            shininess="0.5",
+            rgba="1 1 1 1",
+        )
+        return
+    ET.SubElement(
+        asset,
+        "texture",
+        name="organ_tex",
+        type="2d",
+        builtin="gradient",
+        rgb1=_fmt([r, g, b]),
+        rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]),
+        mark="random",
+        random="0.08",
+        markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
+        width="256",
+        height="256",
+    )
+    ET.SubElement(
+        asset,
+        "material",
+        name="organ",
+        texture="organ_tex",
+        texrepeat="3 3",
+        specular="0.9",
+        shininess="0.8",
+        reflectance="0.05",
+        rgba="1 1 1 1",
+    )
 
 
 def _copy_arm_inertias(model: mujoco.MjModel, robot: str) -> None:

@@ -8,6 +8,7 @@ from robots.config import field
 
 ROBOT_NAMES = ("panda", "ur5")
 FLEX_RADIUS_M = 0.003  # collision radius of the tissue shell's vertices [m]
+TISSUE_TEXTURES = ("blotch", "grid")
 
 
 @dataclass
@@ -60,6 +61,10 @@ class TissueConfig:
     yaw_rad: float = 0.0  # rotation about world z [rad]
     friction: float = field(0.6, min=0.0, max=3.0)  # tool-tissue sliding friction [-]
     color_rgb: tuple[float, float, float] = (0.72, 0.26, 0.24)  # base albedo of the organ [-]
+    # look of the surface: "blotch", soft random blotches (recipe v3), or "grid", dark lines
+    # every grid_spacing_m, which bend where the tool indents the shell (docs/dataset.md)
+    texture: str = field("grid", choices=TISSUE_TEXTURES)
+    grid_spacing_m: float = field(0.01, min=0.002, max=0.05)  # line spacing of "grid" [m]
 
     def validate(self) -> None:
         if min(self.size_m) <= 0.0:

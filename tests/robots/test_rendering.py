@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from robots.scene_builder import camera_xyaxes, project_point
-from robots.scene_config import CameraConfig, SceneConfig
+from robots.scene_config import CameraConfig, SceneConfig, TissueConfig
 from robots.simulation import SlaveSimulation
 
 from .conftest import Driver
@@ -59,3 +59,44 @@ def test_project_point_is_the_pinhole_of_the_camera() -> None:
     assert project_point(cam, top)[0] == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError, match="not in front"):
         project_point(cam, 2 * pos - look)
+
+
+@pytest.mark.parametrize("spacing_m", [0.01, 0.02])
+def test_grid_texture_draws_lines_every_grid_spacing(spacing_m: float) -> None:
+    """`tissue.texture = "grid"` draws dark lines `grid_spacing_m` apart on the surface (seen
+    from above; the line pitch in pixels is converted to metres through the camera's pinhole)."""
+    cam = CameraConfig(
+        name="top",
+        width=240,
+        height=240,
+        pos_m=(0.5, -0.001, 0.28),
+        look_at_m=(0.5, 0.0, 0.1),
+        fovy_deg=30.0,
+    )
+    tissue = TissueConfig(texture="grid", grid_spacing_m=spacing_m)
+    with SlaveSimulation(SceneConfig(cameras=[cam], tissue=tissue)) as sim:
+        gray = sim.render()[0].astype(float).mean(axis=2)
+    r0, c0 = (int(v) for v in project_point(cam, [0.5, 0.0, 0.1]))
+    px_per_m = (project_point(cam, [0.51, 0.0, 0.1])[1] - c0) / 0.01
+    band = gray[r0 + 20 : r0 + 80, c0 - 100 : c0 + 100].mean(axis=0)  # below the tool
+    dark = band < band.mean() - 0.5 * band.std()
+    starts = np.flatnonzero(np.diff(dark.astype(int)) == 1)
+    assert len(starts) >= 3
+    assert np.median(np.diff(starts)) / px_per_m == pytest.approx(spacing_m, rel=0.05)
+
+
+def test_blotch_texture_has_no_lines_and_grid_has() -> None:
+    """The recipe-v3 look ("blotch") varies smoothly: neighbouring columns of a row band
+    differ by a few grey levels (3 here), where the grid's line edges differ by 17."""
+    cam = CameraConfig(
+        name="top", width=240, height=240, pos_m=(0.5, -0.001, 0.28), look_at_m=(0.5, 0.0, 0.1)
+    )
+    r0, c0 = (int(v) for v in project_point(cam, [0.5, 0.0, 0.1]))
+    steps = {}
+    for texture in ("blotch", "grid"):
+        tissue = TissueConfig(texture=texture)
+        with SlaveSimulation(SceneConfig(cameras=[cam], tissue=tissue)) as sim:
+            gray = sim.render()[0].astype(float).mean(axis=2)
+        band = gray[r0 + 10 : r0 + 40, c0 - 40 : c0 + 40].mean(axis=0)
+        steps[texture] = np.abs(np.diff(band)).max()
+    assert steps["blotch"] < 6.0 < 12.0 < steps["grid"]
