@@ -23,6 +23,7 @@ import math
 import os
 import platform
 import random
+import tomllib
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -99,6 +100,36 @@ def stored_draw(scenario_toml: str) -> dict[str, Any] | None:
                 raise ValueError("the draw line is not a JSON object")
             return draw
     return None
+
+
+#: The tissue look of episodes recorded before `tissue.texture` existed (recipes v1-v3).
+PRE_V4_TEXTURE = "blotch"
+
+
+def tissue_texture(scenario_toml: str) -> str | None:
+    """The `tissue.texture` an episode's frames were drawn with, from its stored scenario:
+    `PRE_V4_TEXTURE` for a scenario written before the key existed (every recorded scenario
+    has every default written out), None for one without a tissue table (or no scenario)."""
+    try:
+        tissue = tomllib.loads(scenario_toml).get("tissue")
+    except tomllib.TOMLDecodeError:
+        return None
+    if not isinstance(tissue, dict):
+        return None
+    return str(tissue.get("texture", PRE_V4_TEXTURE))
+
+
+def texture_mismatch(trained: Sequence[str], shown: Iterable[str | None]) -> str | None:
+    """Why a video model that learned from frames of the tissue looks `trained` is not judged
+    on its own terms when shown `shown`, or None (also when `trained` is unknown, empty)."""
+    seen = sorted({t for t in shown if t is not None} - set(trained))
+    if not trained or not seen:
+        return None
+    return (
+        f"the model learned from frames with tissue.texture {', '.join(map(repr, trained))} "
+        f"and is shown {', '.join(map(repr, seen))}: its estimates include that mismatch (record "
+        "and train on that look, or set tissue.texture to the model's)"
+    )
 
 
 def software_versions(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, str]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -30,7 +30,13 @@ from tqdm import tqdm
 from estimator.base import Estimator
 from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
 from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
-from estimator.dataset import Episode, list_episodes, read_episode
+from estimator.dataset import (
+    Episode,
+    list_episodes,
+    read_episode,
+    texture_mismatch,
+    tissue_texture,
+)
 from estimator.estimators.armax import ARMAX_FORMAT, ArmaxEstimator, armax_file
 from estimator.estimators.rcnn import (
     CASE_ESTIMATORS,
@@ -70,6 +76,8 @@ class ModelInfo:
         heldout: Episode ids held out in training ([] if unknown).
         trained_on: The space-time frames its CNN learned from, "offline" or "realtime"
             ("" when unknown or the model reads no video).
+        tissue_textures: The `tissue.texture` of its training episodes (() when unknown or
+            the model reads no video).
     """
 
     path: str
@@ -82,6 +90,7 @@ class ModelInfo:
     loss: str
     heldout: tuple[str, ...]
     trained_on: str = ""
+    tissue_textures: tuple[str, ...] = ()
 
 
 def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
@@ -128,7 +137,17 @@ def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
         loss=str(training.get("loss", "")),
         heldout=heldout,
         trained_on=str(training.get("preprocessing") or "") if case in ("II", "III") else "",
+        tissue_textures=tuple(str(t) for t in (meta.get("data") or {}).get("tissue_textures", []))
+        if case in ("II", "III")
+        else (),
     )
+
+
+def scene_mismatch(info: ModelInfo, textures: Iterable[str | None]) -> str | None:
+    """Why a video model's scores on episodes drawn with `textures` are not its own, or
+    None: a CNN that learned from one tissue look is shown another (docs/dataset.md, "The
+    tissue's look")."""
+    return texture_mismatch(info.tissue_textures, textures) if info.uses_video else None
 
 
 def select_episodes(
@@ -353,8 +372,10 @@ def evaluate(
     offline = mode == "offline" and info.kind == "rcnn"
     loaded = load_rcnn(model) if offline else None
     preds: list[EpisodePrediction] = []
+    textures: set[str | None] = set()
     for path in tqdm(paths, desc=f"evaluate ({mode})", unit="episode", disable=not progress):
         ep = read_episode(path)
+        textures.add(tissue_texture(ep.meta.scenario_toml))
         if loaded is not None:
             est = predict_offline(loaded, ep, device)
         else:
@@ -393,6 +414,7 @@ def evaluate(
         "units": {"rmse": list(WRENCH_UNITS), "rmse_normalized": "paper's +/-5 scale"},
         "mre_delta": PAPER_MRE_DELTA,
         "preprocessing_mismatch": preprocessing_mismatch(info, mode_name),
+        "scene_mismatch": scene_mismatch(info, textures),
     }
     for group in GROUPS:
         doc[group] = group_metrics([p for p in preds if group == "all" or p.task == group])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 from dataclasses import dataclass
@@ -81,6 +82,23 @@ def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | No
     return path if path.is_file() else None
 
 
+def scene_mismatch(model: str, texture: str) -> str | None:
+    """Whether a video model learned from another tissue look than the scenario draws, read
+    from its JSON (`meta.data.tissue_textures`; None for models without it, tool-only models
+    and files that are not model JSON: loading the model reports those)."""
+    from estimator.dataset import texture_mismatch
+
+    path = Path(model)
+    path = path if path.suffix == ".json" else path.with_name(path.name + ".json")
+    try:
+        doc = json.loads(path.read_text())
+        case = str(doc["config"]["case"])
+        trained = [str(t) for t in doc["meta"]["data"]["tissue_textures"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return texture_mismatch(trained, [texture]) if case in ("II", "III") else None
+
+
 def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, dict[str, Any]]:
     """Start (or connect to) the estimator; returns the link and its description."""
     from estimator import registry
@@ -91,6 +109,10 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
     if model is not None and not Path(model).exists():
         raise FileNotFoundError(f"model file not found: {model}")
     info: dict[str, Any] = {"name": sel.name, "model": sel.model, "options": opts}
+    note = scene_mismatch(model, scn.tissue.texture) if model else None
+    if note:
+        print(f"teleop: note: {note}", file=sys.stderr)
+        info["scene_mismatch"] = note
     if in_process:
         kwargs = dict(opts)
         if model:

@@ -97,6 +97,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{doc['estimator']}: {doc['label']}  [{doc['mode']} preprocessing]")
     if doc.get("preprocessing_mismatch"):
         print(f"estimator evaluate: note: {doc['preprocessing_mismatch']}", file=sys.stderr)
+    if doc.get("scene_mismatch"):
+        print(f"estimator evaluate: note: {doc['scene_mismatch']}", file=sys.stderr)
     print("components: Fx Fy Fz Tx Ty Tz")
     for group in ("push", "pull", "all"):
         print(_row(group, doc[group]))

@@ -66,6 +66,7 @@ from estimator.dataset import (
     list_episodes,
     read_episode,
     split_by_episode,
+    tissue_texture,
     window_starts,
 )
 from estimator.estimators.armax import ArmaxModel, ArmaxOrders
@@ -775,6 +776,14 @@ class PreparedData(NamedTuple):
             "heldout": [self.episodes[p].meta.episode_id for p in self.heldout],
             "fps": self.fps,
             "camera": opts.camera,
+            # what the frames showed (docs/dataset.md, "The tissue's look")
+            "tissue_textures": sorted(
+                {
+                    t
+                    for p in self.train
+                    if (t := tissue_texture(self.episodes[p].meta.scenario_toml)) is not None
+                }
+            ),
         }
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from estimator.dataset import (
+    PRE_V4_TEXTURE,
     SCHEMA,
     EpisodeMeta,
     EpisodeWriter,
@@ -21,6 +22,8 @@ from estimator.dataset import (
     read_episode,
     software_versions,
     split_by_episode,
+    texture_mismatch,
+    tissue_texture,
 )
 from estimator.exceptions import DatasetError
 from estimator.normalization import Normalizer
@@ -260,3 +263,23 @@ def test_sequence_dataset_from_files_normalizes_and_preprocesses(tmp_path: Path)
     np.testing.assert_allclose(norm.denormalize_wrench(w["wrench"]), w["wrench_phys"], atol=1e-5)
     rt = load_episode_arrays(paths[0], norm, camera="cam_1", preprocess=cfg, realtime=True)
     assert rt["frames"].shape == (20, 3, 16, 16)
+
+
+def test_tissue_texture_is_read_from_the_stored_scenario() -> None:
+    """The look an episode was drawn with: the stored `tissue.texture`; "blotch" for a
+    scenario written before the key existed (recipes v1-v3 write every other default); None
+    without a tissue table or with no (or damaged) scenario."""
+    assert tissue_texture('[tissue]\ntexture = "grid"\nfriction = 0.6\n') == "grid"
+    assert tissue_texture('[tissue]\ntexture = "blotch"\n') == "blotch"
+    assert tissue_texture("[tissue]\nfriction = 0.6\n") == PRE_V4_TEXTURE == "blotch"
+    assert tissue_texture('seed = 0\n[arm]\nname = "panda"\n') is None
+    assert tissue_texture("") is None
+    assert tissue_texture("[tissue\nfriction =") is None
+
+
+def test_texture_mismatch_names_both_looks_and_only_then() -> None:
+    note = texture_mismatch(["grid"], ["blotch", None])
+    assert note is not None and "'grid'" in note and "'blotch'" in note
+    assert texture_mismatch(["grid"], ["grid", None]) is None
+    assert texture_mismatch(["blotch", "grid"], ["blotch"]) is None
+    assert texture_mismatch([], ["blotch"]) is None  # the model does not say: no claim

@@ -8,6 +8,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -33,6 +34,7 @@ from estimator.training.trainer import (
     TrainOptions,
     epoch_batches,
     iterations_per_epoch,
+    prepare_data,
     run_dir_of,
     train,
 )
@@ -446,6 +448,7 @@ def test_train_writes_a_model_that_rebuilds_itself(trained: Path, dataset: Path)
     assert loaded.preprocess.out_size == cfg.input_size_px == 32
     meta = read_model_header(trained)["meta"]
     assert set(meta["data"]["train"]).isdisjoint(meta["data"]["heldout"])
+    assert meta["data"]["tissue_textures"] == []  # synthetic episodes store no scenario
     assert meta["training"]["fidelity"] == "compact" and meta["estimator"] == "rcnn"
     for stage in ("cnn", "lstm"):
         history = meta["training"]["history"][stage]
@@ -649,3 +652,20 @@ def test_tool_position_jitter_trains_differently_and_is_recorded(
     )
     assert rc == 2 and "tool_position_jitter_m" in capsys.readouterr().err
     assert not out.parent.exists() or not any(out.parent.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("scenario", "textures"),
+    [('[tissue]\ntexture = "grid"\n', ["grid"]), ("[tissue]\nfriction = 0.6\n", ["blotch"])],
+)
+def test_the_data_record_names_the_tissue_look_of_the_training_frames(
+    tmp_path: Path, scenario: str, textures: list[str]
+) -> None:
+    """`meta.data.tissue_textures` is the set of looks of the training episodes, read from
+    their stored scenarios (a pre-v4 scenario without the key counts as "blotch")."""
+    write_synthetic_episodes(tmp_path)
+    for path in tmp_path.glob("*.h5"):
+        with h5py.File(path, "r+") as f:
+            f.attrs["scenario_toml"] = scenario
+    opts = _options(tmp_path, tmp_path / "model")
+    assert prepare_data(opts).describe(opts)["tissue_textures"] == textures

@@ -1,5 +1,6 @@
 """The `teleop` command line: help, usage errors (exit code 2, no traceback, nothing written)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -143,3 +144,40 @@ def test_learned_estimator_without_model_uses_the_shipped_one(tmp_path: Path) ->
     assert default_model(load_scenario(PUSH, ['estimator.name="oracle"']), models) is None
     tool = load_scenario(PUSH, ['estimator.name="tool-lstm"'])
     assert default_model(tool, models) is None  # no tool_lstm_IA.json there
+
+
+def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> None:
+    """`teleop run` notes (stderr and report) when the scenario draws another tissue look
+    than the video model's training frames showed; not for tool-only models, models that do
+    not say, or files that are not model JSON (loading reports those)."""
+    from teleop.session import scene_mismatch
+
+    def model(name: str, case: str, textures: object) -> Path:
+        doc: dict[str, object] = {"config": {"case": case}, "meta": {"data": {}}}
+        if textures is not None:
+            doc["meta"] = {"data": {"tissue_textures": textures}}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(doc))
+        return path
+
+    video = model("video", "III", ["grid"])
+    note = scene_mismatch(str(video), "blotch")
+    assert note is not None and "'grid'" in note and "'blotch'" in note
+    assert scene_mismatch(str(tmp_path / "video"), "blotch") == note  # the stem, as --model
+    assert scene_mismatch(str(video), "grid") is None
+    assert scene_mismatch(str(model("tool", "I", ["grid"])), "blotch") is None
+    assert scene_mismatch(str(model("old", "III", None)), "blotch") is None
+    (tmp_path / "bad.json").write_text("{not json")
+    assert scene_mismatch(str(tmp_path / "bad.json"), "blotch") is None
+
+
+def test_the_shipped_rcnn_says_what_it_learned_from() -> None:
+    """The shipped RCNN records the tissue look of its training frames, and the default
+    scene draws that look."""
+    from estimator.evaluation import describe_model, scene_mismatch
+    from robots.scene_config import TissueConfig
+
+    info = describe_model(ROOT / "models" / "rcnn_compact_IIIA.json")
+    assert info.tissue_textures == (TissueConfig().texture,) == ("grid",)
+    assert scene_mismatch(info, ["grid"]) is None
+    assert scene_mismatch(info, ["blotch"]) is not None
