@@ -384,60 +384,42 @@ def build_scene_xml(cfg: SceneConfig) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def _add_organ_material(asset: ET.Element, tc: TissueConfig) -> None:
-    """The tissue's texture and material ("organ"), as `tc.texture` says."""
+def _organ_look(tc: TissueConfig) -> tuple[dict[str, str], dict[str, str]]:
+    """Attributes of the tissue's texture and material for `tc.texture`."""
     r, g, b = tc.color_rgb
     if tc.texture == "grid":
         # One texture tile is one grid cell with a dark line along two of its edges; the
         # shell's texture coordinates span the whole sheet once, so the repeat is size/spacing.
-        ET.SubElement(
-            asset,
-            "texture",
-            name="organ_tex",
-            type="2d",
-            builtin="flat",
-            rgb1=_fmt([r, g, b]),
-            mark="edge",
-            markrgb=_fmt([0.3 * r, 0.3 * g, 0.3 * b]),
-            width="64",
-            height="64",
-        )
-        repeat = [s / tc.grid_spacing_m for s in tc.size_m]
-        ET.SubElement(
-            asset,
-            "material",
-            name="organ",
-            texture="organ_tex",
-            texrepeat=_fmt(repeat),
-            specular="0.3",
-            shininess="0.5",
-            rgba="1 1 1 1",
-        )
-        return
+        texture = {
+            "builtin": "flat",
+            "rgb1": _fmt([r, g, b]),
+            "mark": "edge",
+            "markrgb": _fmt([0.3 * r, 0.3 * g, 0.3 * b]),
+            "width": "64",
+            "height": "64",
+        }
+        repeat = _fmt([s / tc.grid_spacing_m for s in tc.size_m])
+        return texture, {"texrepeat": repeat, "specular": "0.3", "shininess": "0.5"}
+    texture = {
+        "builtin": "gradient",
+        "rgb1": _fmt([r, g, b]),
+        "rgb2": _fmt([0.55 * r, 0.5 * g, 0.5 * b]),
+        "mark": "random",
+        "random": "0.08",
+        "markrgb": _fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
+        "width": "256",
+        "height": "256",
+    }
+    material = {"texrepeat": "3 3", "specular": "0.9", "shininess": "0.8", "reflectance": "0.05"}
+    return texture, material
+
+
+def _add_organ_material(asset: ET.Element, tc: TissueConfig) -> None:
+    """The tissue's texture and material ("organ"), as `tc.texture` says."""
+    texture, material = _organ_look(tc)
+    ET.SubElement(asset, "texture", {"name": "organ_tex", "type": "2d", **texture})
     ET.SubElement(
-        asset,
-        "texture",
-        name="organ_tex",
-        type="2d",
-        builtin="gradient",
-        rgb1=_fmt([r, g, b]),
-        rgb2=_fmt([0.55 * r, 0.5 * g, 0.5 * b]),
-        mark="random",
-        random="0.08",
-        markrgb=_fmt([min(1.0, r + 0.2), g + 0.1, b + 0.1]),
-        width="256",
-        height="256",
-    )
-    ET.SubElement(
-        asset,
-        "material",
-        name="organ",
-        texture="organ_tex",
-        texrepeat="3 3",
-        specular="0.9",
-        shininess="0.8",
-        reflectance="0.05",
-        rgba="1 1 1 1",
+        asset, "material", {"name": "organ", "texture": "organ_tex", "rgba": "1 1 1 1", **material}
     )
 
 
