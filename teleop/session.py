@@ -109,10 +109,9 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
     if model is not None and not Path(model).exists():
         raise FileNotFoundError(f"model file not found: {model}")
     info: dict[str, Any] = {"name": sel.name, "model": sel.model, "options": opts}
-    note = scene_mismatch(model, scn.tissue.texture) if model else None
-    if note:
-        print(f"teleop: note: {note}", file=sys.stderr)
-        info["scene_mismatch"] = note
+    info["scene_mismatch"] = scene_mismatch(model, scn.tissue.texture) if model else None
+    if info["scene_mismatch"]:
+        print(f"teleop: note: {info['scene_mismatch']}", file=sys.stderr)
     if in_process:
         kwargs = dict(opts)
         if model:
