@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from dataclasses import dataclass
@@ -83,20 +82,19 @@ def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | No
 
 
 def scene_mismatch(model: str, texture: str) -> str | None:
-    """Whether a video model learned from another tissue look than the scenario draws, read
-    from its JSON (`meta.data.tissue_textures`; None for models without it, tool-only models
-    and files that are not model JSON: loading the model reports those)."""
-    from estimator.dataset import texture_mismatch
+    """Whether a video model learned from another tissue look than the scenario draws
+    (`estimator.evaluation.scene_mismatch` on the model's header; None for models that do not
+    say, tool-only models and files that are not model files: loading the model reports
+    those)."""
+    from estimator.evaluation import describe_model
+    from estimator.evaluation import scene_mismatch as mismatch
+    from estimator.exceptions import ModelFileError
 
-    path = Path(model)
-    path = path if path.suffix == ".json" else path.with_name(path.name + ".json")
     try:
-        doc = json.loads(path.read_text())
-        case = str(doc["config"]["case"])
-        trained = [str(t) for t in doc["meta"]["data"]["tissue_textures"]]
-    except (OSError, ValueError, KeyError, TypeError):
+        info = describe_model(model)
+    except ModelFileError:
         return None
-    return texture_mismatch(trained, [texture]) if case in ("II", "III") else None
+    return mismatch(info, [texture])
 
 
 def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, dict[str, Any]]:

@@ -150,12 +150,17 @@ def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> Non
     """`teleop run` notes (stderr and report) when the scenario draws another tissue look
     than the video model's training frames showed; not for tool-only models, models that do
     not say, or files that are not model JSON (loading reports those)."""
+    from estimator.checkpoint import MODEL_FORMAT
     from teleop.session import scene_mismatch
 
     def model(name: str, case: str, textures: object) -> Path:
-        doc: dict[str, object] = {"config": {"case": case}, "meta": {"data": {}}}
-        if textures is not None:
-            doc["meta"] = {"data": {"tissue_textures": textures}}
+        data = {} if textures is None else {"tissue_textures": textures}
+        doc = {
+            "format": MODEL_FORMAT,
+            "model_type": "rcnn",
+            "config": {"case": case},
+            "meta": {"data": data},
+        }
         path = tmp_path / f"{name}.json"
         path.write_text(json.dumps(doc))
         return path
