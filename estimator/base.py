@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, ClassVar
 
 from estimator.observation import FloatArray, Observation
 
@@ -17,6 +17,9 @@ class Estimator(ABC):
 
     #: Registry name, set by `register`.
     name: str = ""
+    #: Whether it reads a model file (option model=PATH). None: it does not say (a plugin),
+    #: so a model given to it is passed on unchecked; False: `teleop run --model` is refused.
+    takes_model: ClassVar[bool | None] = None
 
     @abstractmethod
     def reset(self) -> None:

@@ -50,16 +50,31 @@ def available() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def create(name: str, **options: Any) -> Estimator:
-    """Build the estimator registered as `name` with keyword options (e.g. model=PATH)."""
+def _factory(name: str) -> Factory:
     _load_builtin_and_plugins()
     try:
-        factory = _REGISTRY[name]
+        return _REGISTRY[name]
     except KeyError:
         raise UnknownEstimatorError(
             f"unknown estimator {name!r}; available: {', '.join(sorted(_REGISTRY))}"
         ) from None
-    est = factory(**options)
+
+
+def takes_model(name: str) -> bool | None:
+    """Whether estimator `name` reads a model file (`Estimator.takes_model`), without
+    building it; None when its factory does not say (a plugin function, or a class that
+    leaves the default).
+
+    Raises:
+        UnknownEstimatorError: No estimator is registered as `name`.
+    """
+    flag = getattr(_factory(name), "takes_model", None)
+    return flag if isinstance(flag, bool) else None
+
+
+def create(name: str, **options: Any) -> Estimator:
+    """Build the estimator registered as `name` with keyword options (e.g. model=PATH)."""
+    est = _factory(name)(**options)
     if not est.name:
         est.name = name
     return est

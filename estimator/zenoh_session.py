@@ -35,11 +35,23 @@ def free_loopback_port() -> int:
         return int(s.getsockname()[1])
 
 
-def resolve_port(endpoint: str) -> str:
-    """`tcp/HOST:0` -> `tcp/HOST:<free port>`, so the endpoint can be told to a peer."""
+def check_endpoint(endpoint: str) -> re.Match[str]:
+    """The parts of a zenoh endpoint (`proto`, `host`, `port`, `rest`).
+
+    Raises:
+        ValueError: `endpoint` is not of the form PROTO/HOST:PORT.
+    """
     m = _TCP_ENDPOINT.match(endpoint)
     if m is None:
-        raise ValueError(f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT")
+        raise ValueError(
+            f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+        )
+    return m
+
+
+def resolve_port(endpoint: str) -> str:
+    """`tcp/HOST:0` -> `tcp/HOST:<free port>`, so the endpoint can be told to a peer."""
+    m = check_endpoint(endpoint)
     if m["port"] != "0":
         return endpoint
     if m["host"] not in _LOOPBACK_HOSTS:
@@ -66,10 +78,7 @@ def session_config(
     retries every 20-200 ms; a client fails at once if nothing answers.
     """
     for ep in (*listen, *connect):
-        if _TCP_ENDPOINT.match(ep) is None:
-            raise ValueError(
-                f"endpoint {ep!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
-            )
+        check_endpoint(ep)
     conf = zenoh.Config()
     if mode is None:
         mode = "peer" if listen else "client"

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 EXIT_USAGE = 2  # bad arguments, scenario or model file
+EXIT_ESTIMATOR_LOST = 3  # the run finished, but the estimator was lost for good (report written)
 
 
 class UsageError(Exception):
@@ -20,17 +21,30 @@ def _add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--estimator",
         metavar="NAME",
-        help="estimator giving the feedback (default: the scenario's); "
-        "`estimator list` shows them all",
+        help="estimator giving the feedback (default: the scenario's [estimator] name, "
+        "oracle when it names none, as in scenarios/*.toml but record_*.toml, which name "
+        "zero); `estimator list` shows them all",
     )
-    p.add_argument("--model", metavar="PATH", help="model file for learned estimators")
+    p.add_argument(
+        "--model",
+        metavar="PATH",
+        help="model file of a learned estimator (rcnn, tool-lstm, video-lstm, armax; "
+        "without --model it runs its shipped file in models/ when that is there); refused "
+        "for estimators that take none (oracle, zero, momentum)",
+    )
     p.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),
         help="lockstep: deterministic, waits for each estimate; realtime: paced to "
-        "the wall clock (default: the scenario's)",
+        "the wall clock (default: the scenario's [clock] kind, lockstep when it names "
+        "none, as in every scenarios/*.toml)",
     )
-    p.add_argument("--seed", type=int, help="seed (default: the scenario's)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="seed, >= 0 (default: the scenario's seed, 0 when it names none, as in every "
+        "scenarios/*.toml)",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -38,7 +52,7 @@ def _add_common_run_args(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="override a scenario field, e.g. --set tissue.youngs_modulus_Pa=8000 "
-        "(repeatable; values are TOML)",
+        "(repeatable; values are TOML, a bare word such as rcnn is taken as a string)",
     )
     p.add_argument(
         "--estimator-endpoint",
@@ -58,7 +72,13 @@ def _add_common_run_args(p: argparse.ArgumentParser) -> None:
 def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file (see scenarios/)")
     _add_common_run_args(p)
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output folder, made if missing; a run replaces the report.json, scenario.toml, "
+        "plots and video.mp4 of an earlier run there and leaves other files alone",
+    )
     p.add_argument(
         "--video",
         action="store_true",
@@ -85,7 +105,7 @@ def _run_run(args: argparse.Namespace) -> int:
     report = run_scenario(req)
     print(summary_text(report))
     print(f"wrote {Path(args.out) / 'report.json'}")
-    return 0
+    return EXIT_ESTIMATOR_LOST if report["faults"].get("gave_up_at_s") is not None else 0
 
 
 def summary_text(report: dict[str, Any]) -> str:
@@ -118,10 +138,50 @@ def summary_text(report: dict[str, Any]) -> str:
     if fa.get("estimator_outages") or fa.get("rejected_messages") or fa.get("lost_in_transit"):
         lines.append(
             f"  faults:       outages {fa['estimator_outages']}, restarts "
-            f"{fa['estimator_restarts']}, rejected messages {fa['rejected_messages']}, "
-            f"lost in transit {fa.get('lost_in_transit', 0)}"
+            f"{fa['estimator_restarts']} ({fa.get('cold_restarts', 0)} cold, "
+            f"{fa.get('replayed_observations', 0)} observations replayed), rejected messages "
+            f"{fa['rejected_messages']}, lost in transit {fa.get('lost_in_transit', 0)}; "
+            f"no feedback for {fa.get('feedback_lost_s', 0.0):.2f} s"
         )
+    lines += warnings(report)
     return "\n".join(lines)
+
+
+#: Share of observations below which the estimation metrics are flagged as partial.
+ANSWERED_WARN_BELOW = 0.95
+
+
+def warnings(report: dict[str, Any]) -> list[str]:
+    """Summary lines for what makes a run's figures weaker than they look."""
+    out = []
+    fa = report.get("faults", {})
+    if fa.get("gave_up_at_s") is not None:
+        since = (fa.get("outage_times_s") or [fa["gave_up_at_s"]])[-1]
+        out.append(
+            f"  WARNING: the estimator was lost for good: the master felt no force from "
+            f"t = {since:.2f} s on (restarts given up at {fa['gave_up_at_s']:.2f} s: "
+            f"{fa.get('last_error', '')})"
+        )
+    elif fa.get("cold_restarts"):
+        out.append(
+            f"  WARNING: {fa['cold_restarts']} restart(s) resumed from a reset estimator, which "
+            "had forgotten the episode: its estimates after that can be wrong"
+        )
+    answered = report.get("estimation", {}).get("answered_fraction")
+    if answered is not None and answered < ANSWERED_WARN_BELOW:
+        out.append(
+            f"  WARNING: only {100 * answered:.0f} % of the observations got an estimate; "
+            "estimation.rmse/pcc score those only"
+        )
+    tm = report.get("timing", {})
+    misses, ticks = tm.get("deadline_misses") or 0, tm.get("ticks") or 0
+    if report.get("clock") == "realtime" and misses:
+        share = f" of {ticks} ticks" if ticks else ""
+        out.append(
+            f"  WARNING: this machine did not keep real time: {misses} deadline misses{share}, "
+            f"real-time factor {tm.get('realtime_factor') or 0:.2f}"
+        )
+    return out
 
 
 COMMANDS: dict[
@@ -147,7 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="teleop",
         description="Headless haptic teleoperation testbed with sensorless force feedback.",
-        epilog="Example: teleop run scenarios/push.toml --estimator oracle --out out/push",
+        epilog="Example: teleop run scenarios/push.toml --estimator oracle --out out/push\n\n"
+        "Exit codes: 0 done; 2 bad arguments, scenario or model file (nothing run or written); "
+        "3 the run finished and wrote its report, but the estimator was lost for good (no "
+        "force feedback from faults.gave_up_at_s on); 130 interrupted.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

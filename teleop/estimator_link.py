@@ -19,12 +19,21 @@ estimates, fades the displayed force to zero on silence (`teleop.feedback`). The
 joins it `restart_after_s` of simulated time after the outage, so the simulated timeline is
 the same whatever the restart costs in wall time; realtime never blocks on it and resumes at
 the first tick after `restart_after_s` at which the restart has finished.
+
+A reset estimator has forgotten the episode: a video estimator's running mean would take the
+pressed tissue for the resting one and read the release as a pull. So the supervisor keeps
+every observation since the estimator was last reset (up to `replay_budget_bytes`) and, after
+the restart, *replays* them, those of the outage included, discarding the answers: the new
+estimator is in the state the old one would have reached. If the replay fails (the fault was
+in the input and comes back, or the history outgrew its budget) the estimator is restarted
+again and resumes *cold*, from a reset state, and the stats say so (`cold_restarts`).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -39,6 +48,15 @@ RESET_AFTER_REFUSED = 25
 _EPS_S = 1e-9  # float slack on simulated times (0.6 - 0.4 < 0.2)
 #: Failed restarts after which the supervisor gives up (the feedback stays faded out).
 MAX_FAILED_RESTARTS = 3
+#: Memory the observations kept for a replay may take [bytes]: 1 GiB is 90 s of one
+#: 320x240 camera at 50 fps; past it the history is dropped and a restart resumes cold.
+REPLAY_BUDGET_BYTES = 1 << 30
+
+
+def observation_bytes(obs: Observation) -> int:
+    """Memory an observation holds [bytes] (frames and state vectors)."""
+    arrays = [*obs.frames, obs.x_tool, obs.q, obs.dq, obs.tau, obs.true_wrench]
+    return sum(int(getattr(a, "nbytes", 0)) for a in arrays)
 
 
 class EstimatorLink(Protocol):
@@ -120,8 +138,12 @@ class SupervisorStats:
     refused: int = 0  # answers that came but were refused (malformed, non-finite, errors)
     resets: int = 0  # resets after `reset_after_refused` refused answers in a row
     outage_times_s: list[float] = field(default_factory=list)  # simulated time of each outage
+    outage_reasons: list[str] = field(default_factory=list)  # why, for each outage
     resume_times_s: list[float] = field(default_factory=list)  # simulated time feedback resumed
     restart_wall_s: list[float] = field(default_factory=list)  # wall time each restart took
+    replayed: int = 0  # observations replayed into restarted estimators
+    cold_restarts: int = 0  # restarts that resumed from a reset state (replay failed / none)
+    gave_up_at_s: float | None = None  # simulated time of the last failed restart, if no more
     last_error: str = ""
 
 
@@ -154,6 +176,10 @@ class Supervisor:
         restart_after_s: Simulated time from an outage to the resumption [s].
         restart: Restart on outages (False: stay down, the feedback fades out).
         reset_after_refused: Refused answers in a row that trigger a reset (0: never).
+        replay_budget_bytes: Most memory the observations kept for a replay may take (0: no
+            replay, restarts resume cold).
+        notify: Called with a one-line message at every outage, restart and give-up (the
+            loop prints them on stderr).
     """
 
     def __init__(
@@ -163,6 +189,8 @@ class Supervisor:
         restart_after_s: float = 0.2,
         restart: bool = True,
         reset_after_refused: int = RESET_AFTER_REFUSED,
+        replay_budget_bytes: int = REPLAY_BUDGET_BYTES,
+        notify: Callable[[str], None] | None = None,
     ) -> None:
         self.link = link
         self.timeout_s = timeout_s
@@ -180,14 +208,51 @@ class Supervisor:
         self._seen_answers = _answers(link.stats)  # at the last check (realtime)
         self._seen_refusals = _refusals(link.stats)
         self._last_answer_at = time.perf_counter()
+        self.replay_budget_bytes = replay_budget_bytes
+        self._notify = notify
+        # observations since the estimator's last reset, for a replay (None: over budget)
+        self._history: list[Observation] | None = []
+        self._history_bytes = 0
+        self._replayed_upto = 0  # how much of the history the restarted estimator has seen
+        self._cold = False  # the last restart resumed from a reset state
+        self._go_cold = False  # the next restart skips the replay (the last one failed)
 
     @property
     def up(self) -> bool:
         return self._down_since is None
 
+    def reset(self) -> None:
+        """Reset the estimator at the start of an episode (forgets the replay history)."""
+        self.link.reset()
+        self._forget_history()
+
+    def _forget_history(self) -> None:
+        self._history = [] if self.replay_budget_bytes > 0 else None
+        self._history_bytes = 0
+
+    def _keep(self, obs: Observation) -> None:
+        if self._history is None or not self.restart_enabled:
+            return
+        self._history_bytes += observation_bytes(obs)
+        if self._history_bytes > self.replay_budget_bytes:
+            self._history = None  # a later restart resumes cold
+            mib = self.replay_budget_bytes >> 20
+            self._say(
+                f"the observations kept for a replay passed {mib} MiB at t = "
+                f"{obs.sim_time_s:.2f} s: a restart from now on resumes cold"
+            )
+            return
+        self._history.append(obs)
+
+    def _say(self, message: str) -> None:
+        if self._notify is not None:
+            self._notify(message)
+
     def publish(self, obs: Observation, t_s: float) -> bool:
-        """Send an observation unless the service is down; True if it was sent."""
+        """Send an observation unless the service is down; True if it was sent. Every
+        observation, sent or not, is kept for a replay after a restart."""
         self._maybe_resume(t_s)
+        self._keep(obs)
         if not self.up:
             return False
         try:
@@ -267,16 +332,22 @@ class Supervisor:
             return
         self.stats.resets += 1
         self._outstanding.clear()
+        self._forget_history()  # the estimator starts over here
 
     def _outage(self, t_s: float, why: str) -> None:
         if not self.up:
             return
         self.stats.outages += 1
         self.stats.outage_times_s.append(t_s)
+        self.stats.outage_reasons.append(why)
         self.stats.last_error = why
         self._down_since = t_s
         self._outstanding.clear()
         self._refused_in_row = 0
+        self._say(
+            f"estimator outage at t = {t_s:.2f} s ({why}); the feedback fades out"
+            + ("; restarting" if self.restart_enabled else "")
+        )
         if self.restart_enabled:
             self._start_restart()
 
@@ -289,8 +360,31 @@ class Supervisor:
     def _restart(self) -> None:
         try:
             self.link.restart()  # kills, respawns (or reconnects) and resets the estimator
+            self._replayed_upto = 0
+            self._cold = self._go_cold or self._history is None
+            if not self._cold and not self._replay():
+                self._cold = True
+                self.link.restart()  # the replay failed: start over from a reset state
         except BaseException as e:  # reported on the loop's thread
             self._restart_error = e
+
+    def _replay(self) -> bool:
+        """Feed the restarted estimator the history, answers discarded; False if one went
+        unanswered or the history was dropped. Runs on the restart thread while the loop
+        keeps appending; `_maybe_resume` replays the rest on the loop's thread."""
+        while True:
+            history = self._history
+            if history is None:
+                return False
+            if self._replayed_upto >= len(history):
+                return True
+            obs = history[self._replayed_upto]
+            self.link.publish(obs)
+            if self.link.wait_for(obs.seq, self.timeout_s) is None:
+                self.stats.last_error = f"replay after a restart: observation {obs.seq} unanswered"
+                return False
+            self._replayed_upto += 1
+            self.stats.replayed += 1
 
     def _maybe_resume(self, t_s: float) -> None:
         if self._down_since is None or self._thread is None:
@@ -301,14 +395,50 @@ class Supervisor:
             return  # realtime never blocks on a restart: try again next tick
         if not self._finish_restart():
             if self.stats.failed_restarts < MAX_FAILED_RESTARTS:  # again after an interval
+                self._say(f"{self.stats.last_error}; trying again")
                 self._down_since = t_s
                 self._start_restart()
+            else:
+                self.stats.gave_up_at_s = t_s
+                self._history = None  # nothing will be replayed any more
+                self._say(
+                    f"gave up on the estimator after {self.stats.failed_restarts} failed "
+                    f"restarts ({self.stats.last_error}): no force feedback from t = "
+                    f"{self.stats.outage_times_s[-1]:.2f} s on"
+                )
             return
+        if not self._cold and not self._catch_up():
+            # what came during the restart did not replay: restart again, cold this time
+            self._go_cold = True
+            self._down_since = t_s
+            self._start_restart()
+            return
+        self._go_cold = False
+        if self._cold:
+            self.stats.cold_restarts += 1
+            self._forget_history()  # the estimator starts over here
         self.stats.resume_times_s.append(t_s)
+        self._say(
+            f"estimator restarted; feedback resumes at t = {t_s:.2f} s "
+            + (
+                "from a reset estimator (no replay: it has forgotten the episode so far)"
+                if self._cold
+                else f"after replaying {self._replayed_upto} observations"
+            )
+        )
         self._down_since = None
         st = self.link.stats
         self._seen_answers, self._seen_refusals = _answers(st), _refusals(st)
         self._last_answer_at = time.perf_counter()
+
+    def _catch_up(self) -> bool:
+        """Replay on the loop's thread what the history gained after the restart thread's
+        replay ended; False if that failed."""
+        try:
+            return self._replay()
+        except (ServiceUnavailableError, zenoh.ZError) as e:
+            self.stats.last_error = f"replay after a restart failed: {e}"
+            return False
 
     def _finish_restart(self, timeout_s: float | None = None) -> bool:
         """Join the restart thread and book its result; True if it succeeded."""
@@ -346,7 +476,11 @@ class Supervisor:
             "refused": s.refused,
             "resets": s.resets,
             "outage_times_s": s.outage_times_s,
+            "outage_reasons": s.outage_reasons,
             "resume_times_s": s.resume_times_s,
             "restart_wall_s": s.restart_wall_s,
+            "replayed_observations": s.replayed,
+            "cold_restarts": s.cold_restarts,
+            "gave_up_at_s": s.gave_up_at_s,
             "last_error": s.last_error,
         }

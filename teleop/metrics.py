@@ -110,7 +110,9 @@ def lag_s(reference: FloatArray, delayed: FloatArray, dt_s: float, max_lag_s: fl
 
     Signals (N,) or (N, C) are centred per component and the correlations summed over
     components; the peak within ±`max_lag_s` is refined by a parabola through its neighbours.
-    Positive: `delayed` comes later. nan if either signal is constant.
+    Positive: `delayed` comes later. nan if either signal is constant, or if the correlation
+    peaks at the edge of the search (no lag within ±`max_lag_s` explains the signals: the edge
+    value would be the bound, not a measurement).
     """
     r, d = _same_shape(reference, delayed)
     if np.all(_constant(r)) or np.all(_constant(d)):
@@ -125,6 +127,8 @@ def lag_s(reference: FloatArray, delayed: FloatArray, dt_s: float, max_lag_s: fl
     lags = np.arange(-max_k, max_k + 1)
     vals = c[lags % nfft]
     i = int(np.argmax(vals))
+    if len(vals) > 1 and i in (0, len(vals) - 1):
+        return math.nan
     shift = 0.0
     if 0 < i < len(vals) - 1:
         y0, y1, y2 = vals[i - 1], vals[i], vals[i + 1]

@@ -386,6 +386,20 @@ def task_label(scn: Scenario) -> str:
     return label
 
 
+def check_record_table(path: Path) -> None:
+    """Refuse a scenario file without a [record] table: its episodes would all be drawn from
+    RecordConfig's defaults, ranges no one chose for that scenario.
+
+    Raises:
+        RecordError: The file has no [record] table.
+    """
+    if "record" not in tomllib.loads(Path(path).read_text()):
+        raise RecordError(
+            f"{path}: no [record] table: teleop record draws every episode from the "
+            "scenario's [record] ranges (see scenarios/record_push.toml, docs/dataset.md)"
+        )
+
+
 def episode_id(task: str, seed: int, index: int, test_set: bool) -> str:
     """``push_s0_e0003``; test-set episodes start with ``test_``."""
     return f"{'test_' if test_set else ''}{task}_s{seed}_e{index:04d}"
@@ -448,7 +462,8 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     """The episodes `req` asks for, in order; nothing is simulated or written.
 
     Raises:
-        RecordError: A scenario cannot be labelled push/pull, or the request is invalid.
+        RecordError: A scenario cannot be labelled push/pull or has no [record] table, or
+            the request is invalid.
         ConfigError, FileNotFoundError: A scenario file is bad or missing.
     """
     if req.episodes < 1:
@@ -461,6 +476,8 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
         raise RecordError("no scenario given")
     scns = [load_scenario(p, overrides_for(req.overrides, p, req.scenarios)) for p in req.scenarios]
     labels = [task_label(s) for s in scns]
+    for p in req.scenarios:
+        check_record_table(p)
     versions = software_versions()
     plans = []
     for i in range(req.episodes):
@@ -537,6 +554,7 @@ def record_episode(plan: EpisodePlan) -> EpisodeResult:
             progress=False,
             on_observation=w.append_observation,
             all_cameras=plan.all_views,
+            replay_budget_bytes=0,  # an in-process zero estimator cannot die: no replay history
         )
         try:
             log = loop.run()
@@ -644,7 +662,10 @@ def record_dataset(
     One worker records in this process; more run in spawned processes. Episodes are
     independent of the worker count (each one's parameters come from its index).
     """
+    from teleop.session import check_out_dir
+
     plans = plan_episodes(req)
+    check_out_dir(req.out)
     req.out.mkdir(parents=True, exist_ok=True)
     todo = [p for p in plans if not existing_episode(p)]
     skipped = tuple(p.episode_id for p in plans if p not in todo)
@@ -709,6 +730,7 @@ __all__ = [
     "RecordError",
     "RecordRequest",
     "RecordSummary",
+    "check_record_table",
     "draw_episode",
     "draw_in",
     "draw_out",

@@ -49,6 +49,19 @@ def _clean(v: Any) -> Any:
     return v
 
 
+def feedback_lost_s(supervisor: dict[str, Any], duration_s: float) -> float:
+    """Simulated time the estimator was down (outage to resumption, or to the end) [s]."""
+    outages = supervisor.get("outage_times_s", [])
+    resumes = supervisor.get("resume_times_s", [])
+    lost, k = 0.0, 0
+    for t_out in outages:
+        while k < len(resumes) and resumes[k] < t_out:
+            k += 1
+        t_back = resumes[k] if k < len(resumes) else duration_s
+        lost += max(0.0, t_back - t_out)
+    return lost
+
+
 def build_report(
     scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str, seed: int
 ) -> dict[str, Any]:
@@ -106,6 +119,7 @@ def build_report(
         "estimator_compute_p50_ms": log.link_stats.get("compute_p50_ms"),
         "estimator_compute_p99_ms": log.link_stats.get("compute_p99_ms"),
         "deadline_misses": cs.get("deadline_misses", 0),
+        "ticks": len(log.t_s),
         "sections": cs.get("sections", {}),
         "wall_s": log.wall_s,
     }
@@ -118,14 +132,25 @@ def build_report(
         "rejected_by_feedback": log.feedback_stats.get("rejected", 0),
         "estimate_timeouts": sup.get("timeouts", 0),
         "lost_in_transit": log.link_stats.get("skipped", 0),
-        "outage_times_s": sup.get("outage_times_s", []),
-        "resume_times_s": sup.get("resume_times_s", []),
+        "outage_times_s": [round(t, 6) for t in sup.get("outage_times_s", [])],
+        "outage_reasons": sup.get("outage_reasons", []),
+        "resume_times_s": [round(t, 6) for t in sup.get("resume_times_s", [])],
+        "replayed_observations": sup.get("replayed_observations", 0),
+        "cold_restarts": sup.get("cold_restarts", 0),
+        "gave_up_at_s": sup.get("gave_up_at_s"),
+        "feedback_lost_s": feedback_lost_s(sup, float(len(log.t_s) * dt)),
         "last_error": sup.get("last_error", ""),
     }
+    estimator = dict(estimator_info)
+    if estimator.get("process") == "zenoh":  # the service running at the end, and the first
+        estimator["first_pid"] = estimator.get("pid")
+        estimator["pid"] = log.estimator_pid
+        if log.estimator_endpoint:
+            estimator["endpoint"] = log.estimator_endpoint
     report = {
         "scenario": scn.name,
         "description": scn.description,
-        "estimator": estimator_info,
+        "estimator": estimator,
         "clock": clock,
         "seed": seed,
         "duration_s": float(len(log.t_s) * dt),

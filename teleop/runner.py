@@ -20,7 +20,7 @@ from estimator.observation import Observation, WrenchEstimate
 from robots.impedance_controller import CartesianImpedanceController, PoseReference
 from robots.simulation import SlaveSimulation
 from teleop.clocks import Clock, DelayLine, make_clock
-from teleop.estimator_link import EstimatorLink, Supervisor
+from teleop.estimator_link import REPLAY_BUDGET_BYTES, EstimatorLink, Supervisor
 from teleop.feedback import ForceFeedback
 from teleop.master_device import MasterDevice, clip_norm
 from teleop.motion_scaling import MotionScaling
@@ -71,6 +71,14 @@ class RunLog:
     R_world_sensor: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     master_limited_steps: int = 0
     wall_s: float = 0.0
+    # the estimator service at the end of the run (another one after a restart)
+    estimator_pid: int | None = None
+    estimator_endpoint: str | None = None
+
+
+def _notify_stderr(message: str) -> None:
+    """Fault messages of the supervisor, on stderr above the progress bar."""
+    tqdm.write(f"teleop: {message}", file=sys.stderr)
 
 
 def estimator_options(scn: Scenario) -> dict[str, Any]:
@@ -96,6 +104,8 @@ class TeleopLoop:
             recorder writes them to an episode file).
         all_cameras: Put every camera's frame into the observations (scenario order), not
             only the estimator camera's; for recording several views.
+        replay_budget_bytes: Memory the supervisor may keep observations in for a replay
+            after a restart (0: none; for a link that cannot die, such as the recorder's).
     """
 
     def __init__(
@@ -108,6 +118,7 @@ class TeleopLoop:
         clock: Clock | None = None,
         on_observation: Callable[[Observation], None] | None = None,
         all_cameras: bool = False,
+        replay_budget_bytes: int = REPLAY_BUDGET_BYTES,
     ) -> None:
         self.scn = scenario
         self.seed = seed
@@ -136,7 +147,12 @@ class TeleopLoop:
         )
         self.observer = PassivityObserver(self.scaling.k_f, self.scaling.k_p, self.dt)
         self.clock = clock or make_clock(scenario.clock, self.dt)
-        self.supervisor = Supervisor(link, timeout_s=scenario.clock.estimate_timeout_s)
+        self.supervisor = Supervisor(
+            link,
+            timeout_s=scenario.clock.estimate_timeout_s,
+            replay_budget_bytes=replay_budget_bytes,
+            notify=_notify_stderr,
+        )
         self.delay: DelayLine[tuple[WrenchEstimate, float, float]] = DelayLine(
             scenario.clock.latency_ms * 1e-3
         )
@@ -192,7 +208,7 @@ class TeleopLoop:
         sim.set_jaw(open_=False)
         st = sim.state()
         last_obs_tip = st.tip_pos_m.copy()
-        self.supervisor.link.reset()
+        self.supervisor.reset()
         clock = self.clock
         bar = tqdm(
             total=n,
@@ -322,5 +338,8 @@ class TeleopLoop:
         log.supervisor = self.supervisor.describe()
         link = self.supervisor.link
         log.link_stats = link.stats.summary()
+        log.estimator_pid = link.pid
+        endpoints = getattr(link, "endpoints", None)
+        log.estimator_endpoint = endpoints[0] if endpoints else None
         log.master_limited_steps = int(getattr(self.master, "force_limited_steps", 0))
         return log

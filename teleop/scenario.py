@@ -42,6 +42,12 @@ class EstimatorSelection:
     endpoint: str = ""  # connect to a running service here instead of spawning one
     camera: int = field(0, min=0)  # which camera's frames the estimator sees
 
+    def validate(self) -> None:
+        if self.endpoint:
+            from estimator.zenoh_session import check_endpoint
+
+            check_endpoint(self.endpoint)  # before a run starts, not when it connects
+
 
 @dataclass
 class Range:
@@ -84,7 +90,7 @@ class Scenario:
     name: str = "unnamed"
     description: str = ""
     duration_s: float = field(0.0, min=0.0)  # 0: the task's length plus 0.5 s
-    seed: int = 0
+    seed: int = field(0, min=0)  # numpy's generators take non-negative seeds only
     timestep_s: float = field(0.001, gt=0.0, max=0.01)  # physics and haptic tick [s]
     arm: ArmConfig = field(default_factory=ArmConfig)
     instrument: InstrumentConfig = field(default_factory=InstrumentConfig)
@@ -149,15 +155,38 @@ def _normalize(data: dict[str, Any]) -> dict[str, Any]:
     return data
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """`a.b.c=value` -> (["a", "b", "c"], value parsed as TOML, or as a string)."""
+#: What marks a --set value as meant for TOML (a list, table, quoted string, number): one
+#: that does not parse is refused rather than taken as a string.
+_TOML_MARKS = frozenset("[]{},=\"'")
+
+
+def _bare_word(raw: str) -> bool:
+    """Whether an unparsable value reads as an unquoted string (`rcnn`, `models/x.json`)."""
+    first = raw[:1]
+    return not (set(raw) & _TOML_MARKS) and not (first.isdigit() or first in ("+", "-"))
+
+
+def parse_override(text: str, where: str = "--set") -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (["a", "b", "c"], value parsed as TOML, or as a string).
+
+    A value that is not TOML is taken as a string when it is a bare word (`arm.name=ur5`).
+
+    Raises:
+        ConfigError: No `=`, or a value that looks like TOML (brackets, braces, commas,
+            quotes, a leading digit or sign) but does not parse; `where` is its source.
+    """
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
-        raise ConfigError("--set", text, "expected dotted.key=value")
+        raise ConfigError(where, text, "expected dotted.key=value")
+    raw = raw.strip()
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError as e:
+        if not _bare_word(raw):
+            raise ConfigError(
+                where, key.strip(), f"{raw!r} is not a TOML value ({e}); quote a string"
+            ) from None
+        value = raw
     return [p.strip() for p in key.strip().split(".")], value
 
 
@@ -189,7 +218,7 @@ def apply_overrides(
     defaults = _defaults()
     where = f"{source} (--set)"
     for text in overrides:
-        path, value = parse_override(text)
+        path, value = parse_override(text, where)
         node: Any = data
         default: Any = defaults
         for i, part in enumerate(path):

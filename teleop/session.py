@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from robots.config import ConfigError
 from teleop.estimator_link import EstimatorLink, InProcessLink
 from teleop.report import build_report, write_plots, write_report
 from teleop.runner import RunLog, TeleopLoop, estimator_options
@@ -69,6 +70,92 @@ DEFAULT_MODEL_FILES = {
 }
 
 
+#: The files a run writes into its output folder (video.mp4 with --video only). They, and
+#: nothing else, are removed before a run writes, so a reused folder keeps no stale output.
+RUN_OUTPUTS = (
+    "report.json",
+    "scenario.toml",
+    "forces.png",
+    "positions.png",
+    "energy.png",
+    "video.mp4",
+)
+
+
+def check_out_dir(out: Path, flag: str = "--out") -> None:
+    """Refuse an output folder that cannot be made or written, before anything runs.
+
+    Raises:
+        ConfigError: `out` exists and is not a folder, or the nearest part of it that exists
+            is a file or cannot be written.
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(flag, str(out), "exists and is not a folder")
+    nearest = next((p for p in (out, *out.parents) if p.exists()), None)
+    if nearest is None:
+        return
+    if not nearest.is_dir():
+        raise ConfigError(flag, str(out), f"cannot be created: {nearest} is a file")
+    if not os.access(nearest, os.W_OK | os.X_OK):
+        raise ConfigError(flag, str(out), f"cannot be written: {nearest} is not writable")
+
+
+def clear_outputs(out: Path) -> list[Path]:
+    """Remove the RUN_OUTPUTS files in `out` (no other file); returns those removed.
+
+    All of them go, not just those this run will not write, so a run that fails while
+    writing leaves none of an earlier run's files next to its own.
+    """
+    removed = []
+    for name in RUN_OUTPUTS:
+        path = out / name
+        if path.is_file() or path.is_symlink():
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
+def check_estimator(scn: Scenario) -> None:
+    """What can be checked of the estimator without starting it: its model file exists, its
+    name is registered (unless a running service at estimator.endpoint hosts it), and one
+    that takes no model file (`Estimator.takes_model` False) is given none.
+
+    Raises:
+        FileNotFoundError: The model file does not exist.
+        UnknownEstimatorError: No estimator of that name, and no endpoint.
+        ConfigError: A model for an estimator that reads none.
+    """
+    from estimator import registry
+
+    sel = scn.estimator
+    if sel.model and not Path(sel.model).exists():
+        raise FileNotFoundError(f"model file not found: {sel.model}")
+    if sel.endpoint and sel.name not in registry.available():
+        return  # the service elsewhere may host a plugin this host lacks
+    if registry.takes_model(sel.name) is False and sel.model:
+        raise ConfigError(
+            scn.source,
+            "estimator.model",
+            f"estimator {sel.name!r} takes no model file, got {sel.model!r} "
+            "(drop --model, or name a learned estimator)",
+        )
+
+
+def prepare(req: RunRequest) -> Scenario:
+    """The resolved scenario of `req` once everything that can be checked without running
+    has been: the scenario and overrides, the estimator and model, the output folder.
+    Starts and writes nothing.
+
+    Raises:
+        ConfigError, FileNotFoundError, UnknownEstimatorError: see `check_estimator`,
+            `check_out_dir` and `load_scenario`.
+    """
+    scn = resolve(req)
+    check_estimator(scn)
+    check_out_dir(req.out)
+    return scn
+
+
 def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | None:
     """The shipped model file of a learned estimator that names none, if it is there.
 
@@ -101,11 +188,10 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
     """Start (or connect to) the estimator; returns the link and its description."""
     from estimator import registry
 
+    check_estimator(scn)
     sel = scn.estimator
     opts = estimator_options(scn)
     model = sel.model or None
-    if model is not None and not Path(model).exists():
-        raise FileNotFoundError(f"model file not found: {model}")
     info: dict[str, Any] = {"name": sel.name, "model": sel.model, "options": opts}
     info["scene_mismatch"] = scene_mismatch(model, scn.tissue.texture) if model else None
     if info["scene_mismatch"]:
@@ -117,8 +203,6 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         link: EstimatorLink = InProcessLink(registry.create(sel.name, **kwargs))
         info.update(process="in-process", pid=os.getpid(), endpoint="")
         return link, info
-    if sel.name not in registry.available() and not sel.endpoint:
-        registry.create(sel.name)  # raises UnknownEstimatorError listing what exists
     from estimator.client import EstimatorClient
 
     if sel.endpoint:
@@ -155,12 +239,14 @@ def simulate(
 def run_scenario(req: RunRequest) -> dict[str, Any]:
     """Run and write report.json, scenario.toml, plots (and video.mp4); return the report.
 
-    Nothing is written before the run has finished, so a usage error (exit code 2) or a crash
-    leaves no partial results behind.
+    Everything that can be checked without running is checked first (`prepare`), and
+    nothing is written before the run has finished, so a usage error (exit code 2) or a
+    crash leaves no partial results behind. Earlier RUN_OUTPUTS in `req.out` are removed.
     """
-    scn = resolve(req)
+    scn = prepare(req)
     log, info = simulate(scn, req.in_process, video=req.video, progress=req.progress)
     req.out.mkdir(parents=True, exist_ok=True)
+    clear_outputs(req.out)
     (req.out / "scenario.toml").write_text(scn.to_toml())
     return finish(scn, log, info, req.out, video=req.video)
 

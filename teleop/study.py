@@ -20,7 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from teleop.session import RunRequest, run_scenario  # noqa: E402
+from teleop.session import RunRequest, check_out_dir, prepare, run_scenario  # noqa: E402
 
 #: (report section, key, label, unit) of the study's columns.
 COLUMNS: tuple[tuple[str, str, str, str], ...] = (
@@ -59,8 +59,38 @@ def _stat(values: list[Any]) -> dict[str, Any]:
     return {"mean": float(np.mean(nums)), "std": float(np.std(nums)), "n": len(nums)}
 
 
+def run_request(req: StudyRequest, scenario: str, estimator: str, seed: int) -> RunRequest:
+    """The `teleop run` of one cell and seed, into OUT/runs/<scenario>/<estimator>/seed<k>."""
+    return RunRequest(
+        scenario=scenario,
+        out=req.out / "runs" / Path(scenario).stem / estimator / f"seed{seed}",
+        estimator=estimator,
+        model=req.models.get(estimator),
+        seed=seed,
+        overrides=list(req.overrides),
+        progress=req.progress,
+    )
+
+
+def check_study(req: StudyRequest) -> None:
+    """Check every run of the grid as far as that is possible without running it (each
+    scenario with the overrides, estimator name, model file, output folder: see
+    `teleop.session.prepare`), so a bad cell stops the study before its first run.
+
+    Raises:
+        ConfigError, FileNotFoundError, UnknownEstimatorError: as `prepare` does.
+    """
+    check_out_dir(req.out)
+    for scenario in req.scenarios:
+        for est in req.estimators:
+            for seed in range(req.seeds):
+                prepare(run_request(req, scenario, est, seed))
+
+
 def run_study(req: StudyRequest) -> dict[str, Any]:
-    """Run the grid and write study.json, study.md and plots; returns the study dict."""
+    """Check the grid (`check_study`), run it and write study.json, study.md and plots;
+    returns the study dict."""
+    check_study(req)
     results: dict[str, dict[str, Any]] = {}
     t0 = time.perf_counter()
     n_total = len(req.scenarios) * len(req.estimators) * req.seeds
@@ -71,19 +101,9 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
         for est in req.estimators:
             reports = []
             for seed in range(req.seeds):
-                out = req.out / "runs" / name / est / f"seed{seed}"
                 done += 1
                 print(f"[{done}/{n_total}] {name} / {est} / seed {seed}", flush=True)
-                rr = RunRequest(
-                    scenario=scenario,
-                    out=out,
-                    estimator=est,
-                    model=req.models.get(est),
-                    seed=seed,
-                    overrides=list(req.overrides),
-                    progress=req.progress,
-                )
-                reports.append(run_scenario(rr))
+                reports.append(run_scenario(run_request(req, scenario, est, seed)))
             cell: dict[str, Any] = {}
             for sec, key, _, _ in COLUMNS:
                 vals = [r[sec][key] for r in reports]
@@ -94,9 +114,7 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
                     }
                 else:
                     cell[key] = _stat(vals)
-            cell["runs"] = [
-                str(req.out / "runs" / name / est / f"seed{s}") for s in range(req.seeds)
-            ]
+            cell["runs"] = [str(run_request(req, scenario, est, s).out) for s in range(req.seeds)]
             results[name][est] = cell
     study = {
         "scenarios": [Path(s).stem for s in req.scenarios],

@@ -377,6 +377,8 @@ class ArmaxEstimator(Estimator):
         ModelFileError: No model given, or the file is missing or not an ARMAX model.
     """
 
+    takes_model = True
+
     def __init__(self, model: str | os.PathLike[str] | None = None, **_: Any) -> None:
         if model is None or str(model) == "":
             raise ModelFileError(

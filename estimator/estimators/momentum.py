@@ -30,6 +30,8 @@ class MomentumObserver(Estimator):
         instrument: Instrument configuration table (defaults: the standard instrument).
     """
 
+    takes_model = False  # its "model" is the Pinocchio model of the arm, built from options
+
     def __init__(
         self,
         robot: str = "panda",

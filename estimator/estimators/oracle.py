@@ -15,6 +15,8 @@ from estimator.registry import register
 class OracleEstimator(Estimator):
     """Returns the observation's true wrench (what a perfect sensor would read)."""
 
+    takes_model = False
+
     def __init__(self, **_: Any) -> None:
         pass
 

@@ -156,6 +156,7 @@ class RCNNEstimator(Estimator):
 
     #: Cases of the paper this name runs.
     cases: ClassVar[tuple[str, ...]] = ("III",)
+    takes_model = True
 
     def __init__(
         self, model: str | os.PathLike[str] | None = None, device: str = "cpu", **_: Any

@@ -15,6 +15,8 @@ from estimator.registry import register
 class ZeroEstimator(Estimator):
     """Always returns a zero wrench."""
 
+    takes_model = False
+
     def __init__(self, **_: Any) -> None:
         pass
 

@@ -17,8 +17,20 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         default="oracle,zero,momentum",
         help="comma-separated estimator names (default: oracle,zero,momentum)",
     )
-    p.add_argument("--seeds", type=int, default=1, help="seeds per cell (default 1)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="N",
+        help="seeds per cell: each cell runs seeds 0..N-1 (default 1: seed 0 only)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output folder: study.json, study.md, plots, and runs/<scenario>/<estimator>/"
+        "seed<k>/ per run",
+    )
     p.add_argument(
         "--models-dir",
         default="models",

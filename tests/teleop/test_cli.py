@@ -186,3 +186,187 @@ def test_the_shipped_rcnn_says_what_it_learned_from() -> None:
     assert info.tissue_textures == (TissueConfig().texture,) == ("grid",)
     assert scene_mismatch(info, ["grid"]) is None
     assert scene_mismatch(info, ["blotch"]) is not None
+
+
+# --- bad input is refused before anything runs ----------------------------------------------
+
+
+@pytest.fixture
+def no_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Any simulation fails the test: what it checks must be refused before one starts."""
+
+    def simulate(*args: object, **kwargs: object) -> None:
+        pytest.fail("a simulation started")
+
+    monkeypatch.setattr("teleop.session.simulate", simulate)
+
+
+def refused(argv: list[str], capsys: pytest.CaptureFixture[str], *messages: str) -> str:
+    """Run `teleop ARGV`, which must exit 2 with one error line naming every message."""
+    assert main(argv) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith(f"teleop {argv[0]}: error:") and "Traceback" not in err
+    for m in messages:
+        assert m in err
+    return err
+
+
+@pytest.mark.parametrize("command", ["run", "study"])
+@pytest.mark.parametrize("under", [False, True], ids=["file", "under-file"])
+def test_out_that_is_or_lies_under_a_file_is_refused(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    no_simulation: None,
+    command: str,
+    under: bool,
+) -> None:
+    """--out naming a file, or a folder inside one, exits 2 naming the file; it is left as is."""
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    out = afile / "sub" if under else afile
+    reason = "is a file" if under else "exists and is not a folder"
+    refused([command, str(PUSH), "--quiet", "--out", str(out)], capsys, str(afile), reason)
+    assert afile.read_text() == "keep"
+
+
+@pytest.mark.parametrize(
+    "extra,messages",
+    [
+        (["--seed", "-1"], ["seed", "must be >= 0, got -1"]),
+        (["--set", "seed=-1"], ["seed", "must be >= 0, got -1"]),
+        (["--estimator-endpoint", "foo"], ["endpoint 'foo' is not of the form PROTO/HOST:PORT"]),
+        (
+            ["--estimator", "oracle", "--model", str(ROOT / "models" / "rcnn_compact_IIIA.json")],
+            ["estimator.model", "'oracle' takes no model file"],
+        ),
+        (["--estimator", "zero", "--set", f'estimator.model="{PUSH}"'], ["'zero' takes no model"]),
+        (["--set", "scaling.force_scale=[1,"], ["scaling.force_scale", "is not a TOML value"]),
+    ],
+    ids=["seed", "set-seed", "endpoint", "model-for-oracle", "model-for-zero", "set-not-toml"],
+)
+def test_bad_run_input_exits_2_before_running(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    no_simulation: None,
+    extra: list[str],
+    messages: list[str],
+) -> None:
+    """A negative seed, a malformed endpoint, a model for a model-less estimator and a --set
+    value that is not TOML exit 2 naming what is wrong, before a run starts or a file is made."""
+    out = tmp_path / "out"
+    refused(["run", str(PUSH), "--quiet", "--out", str(out), *extra], capsys, *messages)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra,messages",
+    [
+        (["--estimators", "oracle,foo"], ["unknown estimator 'foo'"]),
+        (
+            ["--estimators", "oracle,rcnn", "--model-for", "rcnn=/no/such/model.json"],
+            ["model file not found: /no/such/model.json"],
+        ),
+        (["--estimators", "oracle", "--set", "scaling.foo=1"], ["scaling.foo", "unknown key"]),
+        # record_push has four cameras, push one: the first scenario's cells would run
+        (["--estimators", "oracle", "--set", "cameras.1.width=64"], ["cameras.1", "no such"]),
+        (["--estimators", "oracle,zero", "--model-for", f"zero={PUSH}"], ["'zero' takes no"]),
+    ],
+    ids=["estimator", "model", "set", "set-second-scenario", "model-for-model-less"],
+)
+def test_study_checks_every_cell_before_the_first_run(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    no_simulation: None,
+    extra: list[str],
+    messages: list[str],
+) -> None:
+    """A bad estimator, model or override in any cell stops the study before its first run
+    (the good oracle cell included) and leaves no output folder."""
+    out = tmp_path / "study"
+    scenarios = [str(ROOT / "scenarios" / "record_push.toml"), str(PUSH)]
+    refused(["study", *scenarios, "--quiet", "--out", str(out), *extra], capsys, *messages)
+    assert not out.exists()
+
+
+def test_record_refuses_a_scenario_without_record_ranges(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`teleop record` on push.toml (no [record] table) exits 2 naming the table, writes
+    nothing."""
+    out = tmp_path / "rec"
+    argv = ["record", str(PUSH), "--episodes", "1", "--quiet", "--out", str(out)]
+    refused(argv, capsys, str(PUSH), "no [record] table")
+    assert not out.exists()
+
+
+def test_record_refuses_a_negative_seed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`teleop record --seed -1` exits 2 naming --seed, writes nothing."""
+    out = tmp_path / "rec"
+    scenario = ROOT / "scenarios" / "record_push.toml"
+    argv = ["record", str(scenario), "--episodes", "1", "--seed", "-1", "--out", str(out)]
+    refused(argv, capsys, "--seed must be >= 0, got -1")
+    assert not out.exists()
+
+
+# --- help -----------------------------------------------------------------------------------
+
+
+def test_run_help_says_what_the_defaults_are(capsys: pytest.CaptureFixture[str]) -> None:
+    """`teleop run --help` names the shipped scenarios' defaults and the shipped models, and
+    those defaults are what scenarios/*.toml use."""
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "[estimator] name, oracle when it names none" in out
+    assert "[clock] kind, lockstep when it names none" in out
+    assert "seed, 0 when it names none" in out
+    assert "shipped file in models/" in out
+    from teleop.scenario import load_scenario
+
+    for path in sorted((ROOT / "scenarios").glob("*.toml")):
+        scn = load_scenario(path)
+        assert scn.clock.kind == "lockstep" and scn.seed == 0, path.name
+        assert scn.estimator.name == ("zero" if path.stem.startswith("record_") else "oracle")
+
+
+def test_study_help_says_which_seeds(capsys: pytest.CaptureFixture[str]) -> None:
+    """`teleop study --help` says --seeds N runs seeds 0..N-1."""
+    with pytest.raises(SystemExit):
+        main(["study", "--help"])
+    assert "seeds 0..N-1" in capsys.readouterr().out
+
+
+def test_summary_warns_of_lost_estimators_partial_estimates_and_missed_deadlines() -> None:
+    """The figures a run's summary must not let pass silently: feedback lost for good (with
+    since when), a cold restart, estimates for few observations, a realtime run slower than
+    real time; a clean run gets no warning."""
+    from teleop.cli import warnings
+
+    clean = {"faults": {}, "estimation": {"answered_fraction": 1.0}, "clock": "lockstep"}
+    assert warnings(clean) == []
+    lost = {
+        "faults": {"gave_up_at_s": 3.22, "outage_times_s": [2.62], "last_error": "no model"},
+        "estimation": {"answered_fraction": 0.37},
+        "clock": "realtime",
+        "timing": {"deadline_misses": 5300, "ticks": 5300, "realtime_factor": 0.56},
+    }
+    text = "\n".join(warnings(lost))
+    assert "lost for good" in text and "from t = 2.62 s" in text and "no model" in text
+    assert "37 %" in text and "5300 deadline misses of 5300 ticks" in text and "0.56" in text
+    cold = {"faults": {"cold_restarts": 1}, "estimation": {"answered_fraction": 0.97}}
+    assert "reset estimator" in "\n".join(warnings(cold))
+
+
+def test_a_run_whose_estimator_was_lost_for_good_exits_3(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """`teleop run` writes its report either way, and exits 3 (not 0) when the supervisor gave
+    up on the estimator, so a script sees that the feedback was lost."""
+    import teleop.cli as cli
+    import teleop.session as session
+
+    for gave_up, code in ((None, 0), (3.2, 3)):
+        report = {"faults": {"gave_up_at_s": gave_up}}
+        monkeypatch.setattr(session, "run_scenario", lambda req, r=report: r)
+        monkeypatch.setattr(cli, "summary_text", lambda r: "summary")
+        assert cli.main(["run", str(PUSH), "--out", str(tmp_path / "o")]) == code

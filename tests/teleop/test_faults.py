@@ -32,7 +32,7 @@ import pytest
 import zenoh
 
 from estimator.cli import READY_MARKER
-from estimator.client import ClientStats, EstimatorClient
+from estimator.client import ClientStats, EstimatorClient, ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
 from estimator.protocol import HEADER_SIZE, encode_observation, encode_wrench
 from estimator.zenoh_session import free_loopback_port, session_config
@@ -79,6 +79,7 @@ class HookedLink:
         self.client = client
         self._actions = sorted(actions, key=lambda a: a[0])
         self.fired_at_s: list[float] = []
+        self.fired_pids: list[int | None] = []  # the service's pid when each action ran
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.client, name)
@@ -86,6 +87,7 @@ class HookedLink:
     def publish(self, obs: Observation) -> None:
         while self._actions and obs.sim_time_s >= self._actions[0][0] - 1e-9:
             _, action = self._actions.pop(0)
+            self.fired_pids.append(self.client.pid)
             action(self.client)
             self.fired_at_s.append(obs.sim_time_s)
         self.client.publish(obs)
@@ -165,10 +167,12 @@ def check_fade_and_resume(
 # --------------------------------------------------------------------------- 1, 2: kill, hang
 
 
-def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None) -> None:
+def test_killed_service_fades_restarts_and_replays(tmp_path: Path, plugins: None) -> None:
     """SIGKILL of the estimator process at t = 0.3 s: the force fades to zero within
-    fade_time_s, the loop runs on, the service is respawned and reset (the counter starts
-    again at 1), feedback comes back, and report.json counts the outage and the restart."""
+    fade_time_s, the loop runs on, the service is respawned, reset and fed the episode so far
+    (the counter goes on from where a fault-free run would be: Fx = seq + 1 throughout, the
+    observations of the outage included), feedback comes back, and report.json counts the
+    outage, the restart and the replay."""
     t_kill = 0.3
     scn, log, report, link = run_loop(
         tmp_path,
@@ -186,10 +190,13 @@ def test_killed_service_fades_restarts_and_resets(tmp_path: Path, plugins: None)
     print("kill timeline [s]:", timeline)
     fx = log.obs_wrench_est[:, 0]
     before = fx[log.obs_t_s < t_kill]
-    after = fx[log.obs_t_s >= t_resume]
+    resumed = np.flatnonzero(log.obs_t_s >= t_resume)
     np.testing.assert_array_equal(before, np.arange(1, len(before) + 1))
-    np.testing.assert_array_equal(after, np.arange(1, len(after) + 1))  # reset: from 1 again
-    assert report["estimator"]["pid"] != link.client.pid  # a new process
+    np.testing.assert_array_equal(fx[resumed], resumed + 1)  # replayed: as if never killed
+    assert faults["replayed_observations"] == resumed[0]  # seq 0 .. the one before resuming
+    assert faults["cold_restarts"] == 0 and faults["gave_up_at_s"] is None
+    assert link.fired_pids and report["estimator"]["first_pid"] == link.fired_pids[0]
+    assert report["estimator"]["pid"] not in (None, link.fired_pids[0])  # the new process
     assert report["link"]["restarts"] >= 1
 
 
@@ -211,11 +218,15 @@ def test_hung_estimator_times_out_fades_and_restarts(tmp_path: Path, plugins: No
     t_hang = 15 * 0.02  # observation 15 is the first unanswered one
     assert faults["outage_times_s"][0] == pytest.approx(t_hang)
     assert faults["estimate_timeouts"] >= 1 and faults["estimator_restarts"] >= 1
-    assert "within 1 s" in faults["last_error"]
+    assert "within 1 s" in faults["outage_reasons"][0]
+    assert "replay" in faults["last_error"]
     timeline = check_fade_and_resume(scn, log, t_hang, faults["resume_times_s"][0])
     print("hang timeline [s]:", timeline)
     est = log.obs_wrench_est[np.all(np.isfinite(log.obs_wrench_est), axis=1)]
     np.testing.assert_array_equal(est, np.tile([4.0, 0, 0, 0, 0, 0], (len(est), 1)))
+    # the replay fed the new estimator the same 15 frames and it hung again: so it was
+    # restarted once more and resumed cold, from a reset state
+    assert faults["cold_restarts"] == 1 and faults["replayed_observations"] == 15
 
 
 # --------------------------------------------------------------------------- 3: refused messages
@@ -648,3 +659,160 @@ def test_realtime_forgets_observations_lost_in_transit() -> None:
     assert len(lost) == 14
     # still waiting: only the lost ones younger than timeout_s (the last 6 ticks)
     assert set(sup._outstanding) <= {33, 36, 39} and 39 in sup._outstanding
+
+
+# --------------------------------------------------------------------------- replay after restart
+
+
+class CountingLink:
+    """An in-memory stateful estimator (Fx = observations seen since the last reset) whose
+    death the test decides; `restart` resets it, as a respawned service starts reset."""
+
+    def __init__(self, fail_replay_of: int | None = None) -> None:
+        self.stats = ClientStats()
+        self.alive = True
+        self.pid = None
+        self.count = 0
+        self.seen: list[int] = []  # seqs fed since the last reset
+        self.fail_replay_of = fail_replay_of  # a seq the first restarted estimator hangs on
+        self.restarts = 0
+        self._ready: dict[int, WrenchEstimate] = {}
+
+    def publish(self, obs: Observation) -> None:
+        self.stats.published += 1
+        if not self.alive or (self.restarts == 1 and obs.seq == self.fail_replay_of):
+            return  # never answered: wait_for returns None
+        self.count += 1
+        self.seen.append(obs.seq)
+        self._ready[obs.seq] = WrenchEstimate(obs.seq, np.r_[self.count, np.zeros(5)], 0, 0)
+
+    def wait_for(self, seq: int, timeout_s: float = 1.0) -> WrenchEstimate | None:
+        est = self._ready.pop(seq, None)
+        if est is None:
+            self.stats.timeouts += 1
+        else:
+            self.stats.received += 1
+        return est
+
+    def poll(self) -> list[WrenchEstimate]:
+        out = list(self._ready.values())
+        self._ready.clear()
+        self.stats.received += len(out)
+        return out
+
+    def reset(self) -> None:
+        self.count, self.seen = 0, []
+        self._ready.clear()
+
+    def restart(self) -> None:
+        self.restarts += 1
+        self.alive = True
+        self.reset()
+
+    def close(self) -> None:
+        pass
+
+
+def _lockstep(sup: Supervisor, seqs: range, link: CountingLink, die_at: int = -1) -> list[float]:
+    """Publish and collect `seqs` 20 ms apart (lockstep); the link dies before `die_at`."""
+    fx = []
+    for seq in seqs:
+        if seq == die_at:
+            link.alive = False
+        t = seq * 0.02
+        est = sup.collect_lockstep(seq, t) if sup.publish(_obs(seq), t) else None
+        fx.append(math.nan if est is None else float(est.wrench[0]))
+    return fx
+
+
+def test_a_restarted_estimator_is_replayed_the_episode_including_the_outage() -> None:
+    """Death at observation 10, restart_after_s 0.2 s: observations 10-19 go unsent, the new
+    estimator is fed 0-19 before 20 is sent, so it answers 20 onwards as if it never died."""
+    link, said = CountingLink(), []
+    sup = Supervisor(link, timeout_s=1.0, restart_after_s=0.2, notify=said.append)
+    sup.reset()
+    fx = _lockstep(sup, range(30), link, die_at=10)
+    assert fx[:10] == [float(s + 1) for s in range(10)]
+    assert all(math.isnan(v) for v in fx[10:20])
+    assert fx[20:] == [float(s + 1) for s in range(20, 30)]
+    assert link.seen == list(range(30)) and link.restarts == 1
+    assert sup.stats.replayed == 20 and sup.stats.cold_restarts == 0
+    assert sup.stats.resume_times_s == [pytest.approx(0.4)]
+    assert any("outage at t = 0.20 s" in m for m in said)
+    assert any("after replaying 20 observations" in m for m in said)
+
+
+def test_a_replay_that_fails_again_restarts_cold() -> None:
+    """If the restarted estimator does not answer a replayed observation (a fault in the
+    input comes back), it is restarted again and resumes from a reset state, said so."""
+    link, said = CountingLink(fail_replay_of=5), []
+    sup = Supervisor(link, timeout_s=0.05, restart_after_s=0.2, notify=said.append)
+    sup.reset()
+    fx = _lockstep(sup, range(30), link, die_at=10)
+    assert link.restarts == 2 and sup.stats.cold_restarts == 1
+    assert fx[20:] == [float(k + 1) for k in range(10)]  # counts from 1 again: cold
+    assert "observation 5 unanswered" in sup.stats.last_error
+    assert any("from a reset estimator" in m for m in said)
+
+
+def test_replay_history_over_budget_means_a_cold_restart_and_a_reset_forgets_it() -> None:
+    """The kept observations stop at the memory budget (a restart then resumes cold), and
+    a reset at an episode start empties them, so replays never cross episodes."""
+    per_obs = 16 * 16 * 3 + 8 * (8 + 7 + 7 + 7 + 6)
+    link, said = CountingLink(), []
+    sup = Supervisor(link, 1.0, 0.2, replay_budget_bytes=5 * per_obs, notify=said.append)
+    sup.reset()
+    fx = _lockstep(sup, range(30), link, die_at=10)
+    assert sup.stats.cold_restarts == 1 and sup.stats.replayed == 0
+    assert fx[20:] == [float(k + 1) for k in range(10)]
+    assert any("passed 0 MiB" in m for m in said)
+    link2 = CountingLink()
+    sup2 = Supervisor(link2, 1.0, 0.2)
+    sup2.reset()
+    _lockstep(sup2, range(5), link2)
+    sup2.reset()  # the next episode
+    link2.seen = []
+    fx2 = _lockstep(sup2, range(30), link2, die_at=10)
+    assert sup2.stats.replayed == 20 and fx2[20:] == [float(s + 1) for s in range(20, 30)]
+
+
+def test_giving_up_on_the_estimator_is_said_and_reported() -> None:
+    """Three failed restarts: the supervisor stops trying, says since when the master feels
+    nothing, and `gave_up_at_s` marks it (teleop run then exits 3)."""
+    link, said = FakeLink(), []
+    link.answer = "ok"
+
+    def refuse() -> None:
+        raise ServiceUnavailableError("no model file")
+
+    link.restart = refuse  # type: ignore[method-assign]
+    sup = Supervisor(link, timeout_s=1.0, restart_after_s=0.2, notify=said.append)
+    assert sup.publish(_obs(0), 0.0) and sup.collect_lockstep(0, 0.0) is not None
+    link.alive, link.answer = False, "nan"  # dies: no answer, token gone
+    assert sup.publish(_obs(1), 0.02) and sup.collect_lockstep(1, 0.02) is None
+    assert not sup.up and sup.stats.outages == 1
+    for k in range(2, 60):
+        assert not sup.publish(_obs(k), k * 0.02)
+    assert sup.stats.failed_restarts == 3 and sup.stats.gave_up_at_s is not None
+    assert any("gave up on the estimator" in m and "from t = 0.02 s" in m for m in said)
+
+
+def test_realtime_replays_what_came_during_the_restart_before_resuming() -> None:
+    """Realtime: the restart thread replays the history it finds; the observations the loop
+    kept meanwhile are replayed on resumption, so the estimator has seen every one, in order."""
+    link = CountingLink()
+    sup = Supervisor(link, timeout_s=1.0, restart_after_s=0.2)
+    sup.reset()
+    answered: dict[int, float] = {}
+    for seq in range(40):
+        if seq == 10:
+            link.alive = False
+        t = seq * 0.02
+        sup.publish(_obs(seq), t)
+        for est in sup.collect_realtime(t):
+            answered[est.seq] = float(est.wrench[0])
+        if seq == 12:
+            assert sup._thread is not None
+            sup._thread.join(5)  # the restart is done; observations 13.. arrive after it
+    assert link.seen == list(range(40)) and sup.stats.cold_restarts == 0
+    assert all(answered[s] == s + 1 for s in answered if s >= 20) and max(answered) == 39

@@ -86,6 +86,15 @@ def test_lag_of_a_delayed_sine_with_subsample_precision():
     assert lag_s(ideal, shown, DT) * 1e3 == pytest.approx(12.5, abs=0.3)
 
 
+def test_lag_is_undefined_when_the_correlation_peaks_at_the_search_bound():
+    """A display that is the ideal force 600 ms late (beyond the ±500 ms searched) has no lag
+    within the search: nan, not 500 ms. The same shift inside the bound is measured."""
+    ideal = np.where((T > 0.5) & (T < 1.0), 1.0, 0.0)
+    late = np.roll(ideal, 600)
+    assert math.isnan(lag_s(ideal, late, DT, max_lag_s=0.5))
+    assert lag_s(ideal, late, DT, max_lag_s=0.8) * 1e3 == pytest.approx(600, abs=1)
+
+
 def test_oscillation_index_of_fast_and_slow_sines():
     """A 20 Hz sine has oscillation index ~1 and a 1 Hz sine ~0 (mean and offset ignored)."""
     assert oscillation_index(2.0 + np.sin(2 * np.pi * 20.0 * T), DT) > 0.99

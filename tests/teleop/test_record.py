@@ -294,6 +294,17 @@ def test_bad_requests_are_refused(tmp_path: Path) -> None:
             parse_size(bad)
 
 
+def test_a_scenario_without_record_ranges_is_refused(tmp_path: Path) -> None:
+    """A push or pull scenario with no [record] table is refused naming the file and the
+    table (its episodes would all come from RecordConfig's defaults), a negative seed too."""
+    push = ROOT / "scenarios" / "push.toml"
+    with pytest.raises(RecordError, match=r"push.toml: no \[record\] table"):
+        plan_episodes(RecordRequest([RECORD_SCENARIOS[0], push], tmp_path, episodes=1))
+    with pytest.raises(RecordError, match="--seed must be >= 0"):
+        plan_episodes(RecordRequest(RECORD_SCENARIOS, tmp_path, episodes=1, seed=-1))
+    assert list(tmp_path.iterdir()) == []
+
+
 # --- recording ------------------------------------------------------------------------------
 
 

@@ -12,7 +12,7 @@ import pytest
 from teleop.cli import main
 from teleop.report import build_report
 from teleop.scenario import load_scenario
-from teleop.session import simulate
+from teleop.session import RUN_OUTPUTS, clear_outputs, simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 PUSH = ROOT / "scenarios" / "push.toml"
@@ -45,6 +45,31 @@ def documented_keys() -> list[str]:
         if line.startswith("| `"):
             keys += re.findall(r"`([A-Za-z_.0-9]+)`", line.split("|")[1])
     return keys
+
+
+#: Documented keys an in-process run has no value for (the zenoh test checks them).
+ZENOH_ONLY_KEYS = {"estimator.run_id", "estimator.first_pid"}
+
+
+def report_keys(report: dict, prefix: str = "") -> list[str]:
+    """Every leaf of report.json as a dotted key (lists and empty tables are leaves)."""
+    keys = []
+    for k, v in report.items():
+        key = f"{prefix}{k}"
+        keys += report_keys(v, f"{key}.") if isinstance(v, dict) and v else [key]
+    return keys
+
+
+def undocumented(report: dict) -> list[str]:
+    """The keys of `report` that docs/metrics.md documents neither themselves nor through a
+    table above them (`timing.sections` covers `timing.sections.physics.count`)."""
+    documented = set(documented_keys())
+
+    def covered(key: str) -> bool:
+        parts = key.split(".")
+        return any(".".join(parts[:i]) in documented for i in range(1, len(parts) + 1))
+
+    return [k for k in report_keys(report) if not covered(k)]
 
 
 def numbers_except_timing(report: dict) -> dict:
@@ -92,11 +117,14 @@ def test_docs_list_the_issue_keys():
 
 
 def test_report_has_every_documented_key(report):
-    """Every key of docs/metrics.md is in report.json, with the documented shape."""
+    """Every key of docs/metrics.md is in report.json, with the documented shape, and every
+    key of report.json is documented."""
     keys = documented_keys()
     assert len(keys) > 30
     for k in keys:
-        get(report, k)
+        if k not in ZENOH_ONLY_KEYS:
+            get(report, k)
+    assert undocumented(report) == []
     assert report["scenario"] == "push" and report["clock"] == "lockstep"
     assert report["seed"] == 3 and report["estimator"]["name"] == "oracle"
     assert report["duration_s"] == pytest.approx(SECONDS)
@@ -132,6 +160,44 @@ def test_outputs_exist_and_decode(run_dir):
         assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 600
         assert img[..., :3].std() > 10  # not a blank canvas
     assert (run_dir / "scenario.toml").is_file()
+
+
+def test_run_outputs_name_every_file_a_run_writes(run_dir):
+    """RUN_OUTPUTS, the names a run clears before writing, are exactly what a --video run
+    writes."""
+    assert sorted(p.name for p in run_dir.iterdir()) == sorted(RUN_OUTPUTS)
+
+
+def test_a_reused_out_keeps_no_stale_output_and_no_foreign_file_is_touched(tmp_path):
+    """A run without --video into the folder of a run with one leaves no old video.mp4; a
+    file of another name stays as it was."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "video.mp4").write_text("an earlier run's video")
+    (out / "report.json").write_text("{}")
+    (out / "notes.txt").write_text("mine")
+    argv = ["run", str(PUSH), "--quiet", "--in-process", "--out", str(out)]
+    assert main([*argv, "--set", "duration_s=0.1"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted({*RUN_OUTPUTS, "notes.txt"} - {"video.mp4"})
+    assert (out / "notes.txt").read_text() == "mine"
+    assert json.loads((out / "report.json").read_text())["duration_s"] == pytest.approx(0.1)
+
+
+def test_clear_outputs_removes_only_run_output_files(tmp_path):
+    """clear_outputs removes the RUN_OUTPUTS files and nothing else: not other files, not a
+    folder that happens to carry an output's name."""
+    for name in (*RUN_OUTPUTS, "notes.txt", "forces.png.bak"):
+        (tmp_path / name).write_text("x")
+    (tmp_path / "video.mp4").unlink()
+    (tmp_path / "video.mp4").mkdir()
+    removed = clear_outputs(tmp_path)
+    assert sorted(p.name for p in removed) == sorted(set(RUN_OUTPUTS) - {"video.mp4"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "forces.png.bak",
+        "notes.txt",
+        "video.mp4",
+    ]
 
 
 def test_resolved_scenario_round_trips(run_dir):
@@ -202,6 +268,10 @@ def test_default_runs_the_estimator_in_a_zenoh_child(tmp_path):
     assert e["process"] == "zenoh"
     assert isinstance(e["pid"], int) and e["pid"] != os.getpid()
     assert e["endpoint"].startswith("tcp/127.0.0.1:")
+    assert isinstance(e["run_id"], str) and e["run_id"]
+    for k in documented_keys():  # the zenoh run has every documented key, and no other
+        get(r, k)
+    assert undocumented(r) == []
     assert r["estimation"]["answered_fraction"] == 1.0
     assert max(r["estimation"]["rmse"]) < 1e-6  # oracle across the wire (float32 payloads)
     assert r["faults"]["estimator_outages"] == 0

@@ -7,7 +7,7 @@ import pytest
 
 from robots.config import ConfigError
 from teleop.cli import EXIT_USAGE, main
-from teleop.scenario import Scenario, load_scenario
+from teleop.scenario import Scenario, load_scenario, parse_override
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
@@ -29,6 +29,9 @@ BAD_OVERRIDES = [
     ("seed=1.5", "seed", "must be an integer"),
     # in the field's range (4-30) but finer than MuJoCo builds for a 10 cm tissue
     ("tissue.resolution=20", "tissue", "closer than their 6 mm diameter; at most 17"),
+    ("seed=-1", "seed", "must be >= 0, got -1"),
+    ('estimator.endpoint="foo"', "estimator", "'foo' is not of the form PROTO/HOST:PORT"),
+    ("scaling.force_scale=[1,", "scaling.force_scale", "'[1,' is not a TOML value"),
 ]
 
 
@@ -83,6 +86,26 @@ def test_set_overrides_fields_list_elements_and_passivity_shorthand():
     assert scn.arm.name == "ur5"
     # untouched fields keep the file's values
     assert scn.scaling == base.scaling and scn.task[0] == base.task[0]
+
+
+@pytest.mark.parametrize(
+    "raw", ["rcnn", "models/rcnn_compact_IIIA.json", "./x.json", "tcp/10.0.0.5:7447", "a b"]
+)
+def test_set_takes_a_bare_word_as_a_string(raw):
+    """A value that is not TOML but a bare word (no brackets, braces, commas, quotes, `=`, no
+    leading digit or sign) is the string itself."""
+    assert parse_override(f"estimator.model={raw}") == (["estimator", "model"], raw)
+
+
+@pytest.mark.parametrize("raw", ["[1,", "{a = 1", "1,2", "1.2.3", "-x", "'open", '"open', "a=b"])
+def test_set_refuses_a_broken_toml_value(raw):
+    """A value that looks like TOML but does not parse is refused naming the key and the TOML
+    error, not read as a string that fails later."""
+    with pytest.raises(ConfigError) as info:
+        load_scenario(PUSH, [f"scaling.force_scale={raw}"])
+    assert info.value.key == "scaling.force_scale"
+    assert f"{raw!r} is not a TOML value (" in info.value.reason
+    assert str(PUSH) in info.value.source
 
 
 def test_set_passivity_table_keys_and_later_overrides_win():
