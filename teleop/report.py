@@ -49,17 +49,20 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def feedback_lost_s(supervisor: dict[str, Any], duration_s: float) -> float:
-    """Simulated time the estimator was down (outage to resumption, or to the end) [s]."""
-    outages = supervisor.get("outage_times_s", [])
+def outage_spans(supervisor: dict[str, Any], end_s: float) -> list[tuple[float, float]]:
+    """(outage, resumption) of each outage [s]; a last one never resumed ends at `end_s`."""
     resumes = supervisor.get("resume_times_s", [])
-    lost, k = 0.0, 0
-    for t_out in outages:
+    spans, k = [], 0
+    for t_out in supervisor.get("outage_times_s", []):
         while k < len(resumes) and resumes[k] < t_out:
             k += 1
-        t_back = resumes[k] if k < len(resumes) else duration_s
-        lost += max(0.0, t_back - t_out)
-    return lost
+        spans.append((t_out, resumes[k] if k < len(resumes) else end_s))
+    return spans
+
+
+def feedback_lost_s(supervisor: dict[str, Any], duration_s: float) -> float:
+    """Simulated time the estimator was down (outage to resumption, or to the end) [s]."""
+    return sum(max(0.0, t1 - t0) for t0, t1 in outage_spans(supervisor, duration_s))
 
 
 def build_report(
@@ -185,9 +188,20 @@ def plot_forces(log: RunLog, scn: Scenario, path: Path, estimator_name: str) -> 
     rot = _sensor_to_world(log)
     est_world = np.einsum("nij,nj->ni", rot, log.wrench_held[:, :3])  # nan before the first
     disp_slave = (log.f_display_N @ R.T) / k_f  # what the display corresponds to on the slave
+    down = outage_spans(log.supervisor, float(t[-1]) if len(t) else 0.0)
     for i, name in enumerate("xyz"):
         ax = axes[i]
         _phase_bands(ax, log, labels=i == 0)
+        for j, (t0, t1) in enumerate(down):
+            ax.axvspan(
+                t0,
+                t1,
+                facecolor="none",
+                edgecolor="tab:red",
+                hatch="//",
+                lw=0,
+                label="estimator down (outage to resumption)" if j == 0 else None,
+            )
         ax.plot(t, log.f_env_N[:, i], label="true tissue force F_e", color="k", lw=1.4)
         ax.plot(
             t,
@@ -207,6 +221,8 @@ def plot_forces(log: RunLog, scn: Scenario, path: Path, estimator_name: str) -> 
         ax.set_ylabel(f"F{name} world [N]")
         ax.grid(alpha=0.3)
     _phase_bands(axes[3], log, labels=False)
+    for t0, t1 in down:
+        axes[3].axvspan(t0, t1, facecolor="none", edgecolor="tab:red", hatch="//", lw=0)
     axes[3].plot(t, log.wrench_true[:, 2], color="k", lw=1.4)
     axes[3].plot(t, log.wrench_held[:, 2], color="tab:blue", lw=1)
     axes[3].set_ylabel("Fz sensor frame [N]\n(along the shaft;\n- = compressive)")
@@ -310,7 +326,13 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     )
     _phase_bands(a0, log)
     _phase_bands(a1, log, labels=False)
-    a0.plot(t, log.energy_J * 1e3, color="k", lw=1.2, label="E(n), two-port observer")
+    a0.plot(
+        t,
+        log.energy_J * 1e3,
+        color="k",
+        lw=1.2,
+        label="E(n): energy into the two-port (hand and true tissue force; the metric)",
+    )
     a0.axhline(0.0, color="0.5", lw=0.6)
     a0.axhline(
         -epsilon_J * 1e3,
@@ -325,7 +347,12 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     e_min = min(0.0, float(np.min(log.energy_J, initial=0.0)))
     verdict = "passive" if e_min >= -epsilon_J else "NOT passive"
     pc = scn.feedback.passivity
-    pc_text = f"on, observer {pc.observer}" if pc.enabled else "off"
+    ledger = {
+        "display": "its own ledger: the display port",
+        "two_port": "its own ledger: the two-port with the estimates",
+        "two_port_true": "its ledger: the two-port with the true force",
+    }
+    pc_text = f"on, {ledger.get(pc.observer, pc.observer)}" if pc.enabled else "off"
     a0.set_title(
         f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ (passivity controller {pc_text})",
         pad=14,

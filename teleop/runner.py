@@ -49,7 +49,7 @@ class RunLog:
     x_tool_m: np.ndarray  # (N, 3) tool tip
     v_tool_m_s: np.ndarray  # (N, 3)
     wrench_true: np.ndarray  # (N, 6) sensor frame
-    wrench_held: np.ndarray  # (N, 6) latest applied estimate (nan before the first)
+    wrench_held: np.ndarray  # (N, 6) latest applied estimate (nan before the first and in outages)
     energy_J: np.ndarray  # (N,) two-port passivity observer E(n)
     pc_active: np.ndarray  # (N,) bool
     pc_damping: np.ndarray  # (N,)
@@ -321,6 +321,8 @@ class TeleopLoop:
             log.x_tool_m[k] = st.tip_pos_m
             log.v_tool_m_s[k] = st.tip_vel_m_s
             log.wrench_true[k] = st.wrench_sensor
+            if not self.supervisor.up:
+                held = np.full(6, np.nan)  # no estimate is applied during an outage
             log.wrench_held[k] = held
             log.R_world_sensor[k] = st.rotation_world_sensor
             log.energy_J[k] = energy

@@ -152,3 +152,14 @@ def test_timing_percentiles():
     assert stats.p50_ms == pytest.approx(5.05) and stats.max_ms == pytest.approx(10.0)
     assert percentile_ms(samples, 99) == pytest.approx(9.901)
     assert TimingStats.of([]).to_dict()["p99_ms"] is None
+
+
+def test_feedback_lost_counts_each_outage_to_its_resumption_or_the_end():
+    """Outages at 1.0 s (back at 1.2 s) and 3.0 s (never back, run ends at 5.0 s): 2.2 s
+    without feedback; a resumption of an earlier outage is not matched to a later one."""
+    from teleop.report import feedback_lost_s, outage_spans
+
+    sup = {"outage_times_s": [1.0, 3.0], "resume_times_s": [1.2]}
+    assert outage_spans(sup, 5.0) == [(1.0, 1.2), (3.0, 5.0)]
+    assert feedback_lost_s(sup, 5.0) == pytest.approx(2.2)
+    assert feedback_lost_s({}, 5.0) == 0.0
