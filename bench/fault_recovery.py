@@ -118,12 +118,16 @@ def main() -> int:
         f"observations ({fa['cold_restarts']} cold restarts)"
     )
     print("clean: no fault; killed: SIGKILL, restart, replay; cold: the same kill, no replay")
-    print(f"{'run':8s} {'NRMSE':>7s} {'PCC':>7s}  RMSE after resumption Fx Fy Fz [N]  wall [s]")
+    print(
+        f"{'run':8s} {'NRMSE':>7s} {'PCC':>7s}  RMSE after resumption Fx Fy Fz [N]  "
+        f"{'min E [mJ]':>10s} passive  wall [s]"
+    )
     for name, (rep, rmse, wall) in rows.items():
-        tr = rep["transparency"]
+        tr, st = rep["transparency"], rep["stability"]
         print(
             f"{name:8s} {tr['force_nrmse']:7.3f} {tr['force_pcc']:7.3f}  "
-            f"{rmse[0]:.3f} {rmse[1]:.3f} {rmse[2]:.3f}{'':18s} {wall:7.1f}"
+            f"{rmse[0]:.3f} {rmse[1]:.3f} {rmse[2]:.3f}{'':18s} "
+            f"{st['min_energy_J'] * 1e3:10.2f} {str(st['passive']):7s} {wall:8.1f}"
         )
     print(
         json.dumps(
@@ -138,6 +142,8 @@ def main() -> int:
                 "nrmse": {k: v[0]["transparency"]["force_nrmse"] for k, v in rows.items()},
                 "pcc": {k: v[0]["transparency"]["force_pcc"] for k, v in rows.items()},
                 "rmse_after_resume_N": {k: v[1] for k, v in rows.items()},
+                "min_energy_J": {k: v[0]["stability"]["min_energy_J"] for k, v in rows.items()},
+                "passive": {k: v[0]["stability"]["passive"] for k, v in rows.items()},
                 "peak_tissue_force_N": {
                     k: v[0]["ground_truth"]["peak_force_N"] for k, v in rows.items()
                 },

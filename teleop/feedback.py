@@ -17,6 +17,9 @@ Stages, once per haptic tick:
 9. passivity controller (`teleop.passivity`) on the one-port behind the device: the network
    made of this path, the channel, the slave and the tissue, seen through power
    ``-F_fb · v_m`` (F_fb the force from stage 8). Its damping ``-alpha v_m`` is added last.
+   When the fade has brought the display to zero, the ledger forfeits any positive reserve:
+   the energy the hand put into the displayed force vanished with it, so it cannot license
+   the fade-in to push the hand back out of a press it sank into while feeling nothing.
 
 Saturation comes before the rate limit so the limiter cannot wind up on a huge estimate (it
 would hold the display saturated long after the force vanished); both bounds then hold on the
@@ -298,6 +301,10 @@ class ForceFeedback:
             max(self._fade_phase - step, 0.0) if silent else min(self._fade_phase + step, 1.0)
         )
         gain = 0.5 * (1.0 - math.cos(math.pi * self._fade_phase))
+        if gain == 0.0 and not self.two_port:
+            # Faded out: the display holds no force, so the energy its ledger kept from
+            # earlier presses is gone; it must not license the fade-in to push the hand.
+            self._pc.forfeit_reserve()
 
         held = self._held_now(t_s)
         scaled = self.k_f * (self._R @ held)

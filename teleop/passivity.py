@@ -221,6 +221,12 @@ class PassivityController:
         self.min_energy_J = min(self.min_energy_J, self._ledger_J)
         return PassivityAction(-alpha * v, alpha, self._ledger_J, predicted, alpha > 0.0)
 
+    def forfeit_reserve(self) -> None:
+        """Drop the energy the ledger holds in reserve (keep it if negative): for a one-port
+        whose stored energy vanished without flowing back through the port (a display that
+        faded to zero under a still hand), so none of it may be paid out again."""
+        self._ledger_J = min(self._ledger_J, 0.0)
+
     def book(self, energy_J: float) -> float:
         """Add energy that became known late (a delayed port's); returns the ledger."""
         self._ledger_J += float(energy_J)

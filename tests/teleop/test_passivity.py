@@ -167,3 +167,48 @@ def test_record_replaces_the_prediction_with_what_flowed():
     # What flowed: the port force plus the damping's reaction alpha v, over the same velocity.
     applied = np.array([-2.0, 0.0, 0.0]) - action.force_N
     assert pc.record(applied, np.array([0.1, 0.0, 0.0])) == pytest.approx(0.0, abs=1e-15)
+
+
+def _press_through_an_outage(forfeit: bool, monkeypatch: pytest.MonkeyPatch) -> float:
+    """A 300 N/m virtual wall displayed through ForceFeedback (PC on, display ledger); the
+    operator presses 20 mm into it and holds, the estimates stop for 0.3 s mid-press
+    (the display fades out and the hand sinks in), then come back. Returns the hand-port
+    energy's minimum [J]."""
+    if not forfeit:
+        monkeypatch.setattr(PassivityController, "forfeit_reserve", lambda self: None)
+    dev = MasterDevice(MasterDeviceConfig(initial_position_m=(0.0, 0.0, 0.005)))
+    op = ScriptedOperator(
+        Task.from_list(
+            [
+                {"type": "press", "depth_m": 0.02, "duration_s": 0.5},
+                {"type": "hold", "duration_s": 1.5},
+            ]
+        )
+    )
+    cfg = FeedbackConfig(saturation_N=3.0, rate_limit_N_per_s=400.0)
+    fb = ForceFeedback(cfg, force_scale=1.0, position_scale=1.0)
+    obs = PassivityObserver(1.0, 1.0, DT)
+    f_disp = np.zeros(3)
+    for n in range(2000):
+        t = n * DT
+        if n % 20 == 0 and not 0.8 <= t < 1.1:  # camera frames, none during the outage
+            fz = 300.0 * max(0.0, -dev.position_m[2])
+            fb.submit(np.array([0.0, 0.0, fz, 0.0, 0.0, 0.0]), t, t)
+        f_h = op.step(dev.position_m, dev.velocity_m_per_s, f_disp, t, DT)
+        f_disp = fb.step(t, np.eye(3), dev.velocity_m_per_s).force_N
+        dev.step(f_h, f_disp, DT)
+        fb.record_applied(dev.applied_force_N, dev.port_velocity_m_per_s)
+        obs.update(f_h, dev.port_velocity_m_per_s)
+    return obs.min_energy_J
+
+
+def test_a_faded_out_display_forfeits_its_stored_energy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Feedback lost mid-press and back: the wall's force returns on a hand that sank in
+    without feeling it. The energy the display ledger kept from the press vanished with the
+    fade (no motion gave it back), so the controller must not spend it on the fade-in: with
+    the reserve forfeited the hand port stays above -epsilon; keeping it, it does not."""
+    kept = _press_through_an_outage(False, monkeypatch)
+    monkeypatch.undo()
+    forfeited = _press_through_an_outage(True, monkeypatch)
+    assert kept < -EPS
+    assert forfeited >= -EPS
