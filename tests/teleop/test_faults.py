@@ -31,13 +31,14 @@ import numpy as np
 import pytest
 import zenoh
 
+from estimator.base import Estimator
 from estimator.cli import READY_MARKER
 from estimator.client import ClientStats, EstimatorClient, ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
 from estimator.protocol import HEADER_SIZE, encode_observation, encode_wrench
 from estimator.zenoh_session import free_loopback_port, session_config
 from teleop.cli import main as teleop_main
-from teleop.estimator_link import Supervisor
+from teleop.estimator_link import InProcessLink, Supervisor
 from teleop.report import build_report, write_report
 from teleop.runner import RunLog, TeleopLoop
 from teleop.scenario import Scenario, load_scenario
@@ -664,53 +665,53 @@ def test_realtime_forgets_observations_lost_in_transit() -> None:
 # --------------------------------------------------------------------------- replay after restart
 
 
-class CountingLink:
-    """An in-memory stateful estimator (Fx = observations seen since the last reset) whose
-    death the test decides; `restart` resets it, as a respawned service starts reset."""
+class _Counter(Estimator):
+    """Fx = observations seen since the last reset; remembers their seqs."""
 
-    def __init__(self, fail_replay_of: int | None = None) -> None:
-        self.stats = ClientStats()
-        self.alive = True
-        self.pid = None
-        self.count = 0
-        self.seen: list[int] = []  # seqs fed since the last reset
-        self.fail_replay_of = fail_replay_of  # a seq the first restarted estimator hangs on
-        self.restarts = 0
-        self._ready: dict[int, WrenchEstimate] = {}
-
-    def publish(self, obs: Observation) -> None:
-        self.stats.published += 1
-        if not self.alive or (self.restarts == 1 and obs.seq == self.fail_replay_of):
-            return  # never answered: wait_for returns None
-        self.count += 1
-        self.seen.append(obs.seq)
-        self._ready[obs.seq] = WrenchEstimate(obs.seq, np.r_[self.count, np.zeros(5)], 0, 0)
-
-    def wait_for(self, seq: int, timeout_s: float = 1.0) -> WrenchEstimate | None:
-        est = self._ready.pop(seq, None)
-        if est is None:
-            self.stats.timeouts += 1
-        else:
-            self.stats.received += 1
-        return est
-
-    def poll(self) -> list[WrenchEstimate]:
-        out = list(self._ready.values())
-        self._ready.clear()
-        self.stats.received += len(out)
-        return out
+    def __init__(self) -> None:
+        self.reset()
 
     def reset(self) -> None:
-        self.count, self.seen = 0, []
-        self._ready.clear()
+        self.count, self.seen = 0, list[int]()
+
+    def update(self, observation: Observation) -> np.ndarray:
+        self.count += 1
+        self.seen.append(observation.seq)
+        return np.r_[float(self.count), np.zeros(5)]
+
+
+class CountingLink(InProcessLink):
+    """A stateful estimator in memory whose death the test decides; `restart` resets it, as a
+    respawned service starts reset. The first restarted estimator can be made to leave one
+    seq unanswered (a fault in the input that comes back on the replay)."""
+
+    def __init__(self, fail_replay_of: int | None = None) -> None:
+        self.counter = _Counter()
+        super().__init__(self.counter)
+        self.alive = True
+        self.fail_replay_of = fail_replay_of
+        self.restarts = 0
+
+    @property
+    def seen(self) -> list[int]:
+        return self.counter.seen
+
+    def publish(self, obs: Observation) -> None:
+        if not self.alive or (self.restarts == 1 and obs.seq == self.fail_replay_of):
+            self.stats.published += 1
+            return  # never answered
+        super().publish(obs)
+
+    def wait_for(self, seq: int, timeout_s: float = 1.0) -> WrenchEstimate | None:
+        est = super().wait_for(seq, timeout_s)
+        if est is None:
+            self.stats.timeouts += 1
+        return est
 
     def restart(self) -> None:
         self.restarts += 1
         self.alive = True
         self.reset()
-
-    def close(self) -> None:
-        pass
 
 
 def _lockstep(sup: Supervisor, seqs: range, link: CountingLink, die_at: int = -1) -> list[float]:
@@ -728,7 +729,7 @@ def _lockstep(sup: Supervisor, seqs: range, link: CountingLink, die_at: int = -1
 def test_a_restarted_estimator_is_replayed_the_episode_including_the_outage() -> None:
     """Death at observation 10, restart_after_s 0.2 s: observations 10-19 go unsent, the new
     estimator is fed 0-19 before 20 is sent, so it answers 20 onwards as if it never died."""
-    link, said = CountingLink(), []
+    link, said = CountingLink(), list[str]()
     sup = Supervisor(link, timeout_s=1.0, restart_after_s=0.2, notify=said.append)
     sup.reset()
     fx = _lockstep(sup, range(30), link, die_at=10)
@@ -745,7 +746,7 @@ def test_a_restarted_estimator_is_replayed_the_episode_including_the_outage() ->
 def test_a_replay_that_fails_again_restarts_cold() -> None:
     """If the restarted estimator does not answer a replayed observation (a fault in the
     input comes back), it is restarted again and resumes from a reset state, said so."""
-    link, said = CountingLink(fail_replay_of=5), []
+    link, said = CountingLink(fail_replay_of=5), list[str]()
     sup = Supervisor(link, timeout_s=0.05, restart_after_s=0.2, notify=said.append)
     sup.reset()
     fx = _lockstep(sup, range(30), link, die_at=10)
@@ -759,7 +760,7 @@ def test_replay_history_over_budget_means_a_cold_restart_and_a_reset_forgets_it(
     """The kept observations stop at the memory budget (a restart then resumes cold), and
     a reset at an episode start empties them, so replays never cross episodes."""
     per_obs = 16 * 16 * 3 + 8 * (8 + 7 + 7 + 7 + 6)
-    link, said = CountingLink(), []
+    link, said = CountingLink(), list[str]()
     sup = Supervisor(link, 1.0, 0.2, replay_budget_bytes=5 * per_obs, notify=said.append)
     sup.reset()
     fx = _lockstep(sup, range(30), link, die_at=10)
@@ -771,7 +772,7 @@ def test_replay_history_over_budget_means_a_cold_restart_and_a_reset_forgets_it(
     sup2.reset()
     _lockstep(sup2, range(5), link2)
     sup2.reset()  # the next episode
-    link2.seen = []
+    link2.counter.seen = []
     fx2 = _lockstep(sup2, range(30), link2, die_at=10)
     assert sup2.stats.replayed == 20 and fx2[20:] == [float(s + 1) for s in range(20, 30)]
 
@@ -779,7 +780,7 @@ def test_replay_history_over_budget_means_a_cold_restart_and_a_reset_forgets_it(
 def test_giving_up_on_the_estimator_is_said_and_reported() -> None:
     """Three failed restarts: the supervisor stops trying, says since when the master feels
     nothing, and `gave_up_at_s` marks it (teleop run then exits 3)."""
-    link, said = FakeLink(), []
+    link, said = FakeLink(), list[str]()
     link.answer = "ok"
 
     def refuse() -> None:

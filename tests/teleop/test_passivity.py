@@ -1,5 +1,7 @@
 """Tests of the passivity observer and controller."""
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -118,6 +120,29 @@ def test_controller_damping_is_bounded():
     assert pc.active_fraction > 0.5
 
 
+def drive(
+    dev: MasterDevice,
+    op: ScriptedOperator,
+    fb: ForceFeedback,
+    ticks: int,
+    estimates: Callable[[int, float], list[tuple[float, float]]],
+) -> PassivityObserver:
+    """The scripted hand on the master, displaying what `fb` makes of the Fz estimates
+    `estimates(n, t)` gives as (stamp, Fz) at tick n; returns the hand port's observer."""
+    obs = PassivityObserver(1.0, 1.0, DT)
+    f_disp = np.zeros(3)
+    for n in range(ticks):
+        t = n * DT
+        for stamp, fz in estimates(n, t):
+            fb.submit(np.array([0.0, 0.0, fz, 0.0, 0.0, 0.0]), stamp, t)
+        f_h = op.step(dev.position_m, dev.velocity_m_per_s, f_disp, t, DT)
+        f_disp = fb.step(t, np.eye(3), dev.velocity_m_per_s).force_N
+        dev.step(f_h, f_disp, DT)
+        fb.record_applied(dev.applied_force_N, dev.port_velocity_m_per_s)
+        obs.update(f_h, dev.port_velocity_m_per_s)
+    return obs
+
+
 def test_feedback_path_controller_damps_a_delayed_contact():
     """A delayed stiff contact displayed through ForceFeedback is kept passive at the hand."""
 
@@ -130,21 +155,17 @@ def test_feedback_path_controller_damps_a_delayed_contact():
             passivity=PassivityConfig(enabled=pc_enabled),
         )
         fb = ForceFeedback(cfg, force_scale=1.0, position_scale=1.0)
-        obs = PassivityObserver(1.0, 1.0, DT)
-        pending, f_disp = [], np.zeros(3)
-        for n in range(3000):
-            t = n * DT
+        pending: list[tuple[float, float, float]] = []
+
+        def estimates(n: int, t: float) -> list[tuple[float, float]]:
             if n % 20 == 0:  # a camera frame; its estimate arrives 40 ms later
                 pending.append((t + 0.04, t, 200.0 * max(0.0, -dev.position_m[2])))
+            due = []
             while pending and pending[0][0] <= t + 1e-9:
-                _, stamp, fz = pending.pop(0)
-                fb.submit(np.array([0.0, 0.0, fz, 0.0, 0.0, 0.0]), stamp, t)
-            f_h = op.step(dev.position_m, dev.velocity_m_per_s, f_disp, t, DT)
-            f_disp = fb.step(t, np.eye(3), dev.velocity_m_per_s).force_N
-            dev.step(f_h, f_disp, DT)
-            fb.record_applied(dev.applied_force_N, dev.port_velocity_m_per_s)
-            obs.update(f_h, dev.port_velocity_m_per_s)
-        return obs, fb
+                due.append(pending.pop(0)[1:])
+            return due
+
+        return drive(dev, op, fb, 3000, estimates), fb
 
     off, _ = run(False)
     on, fb = run(True)
@@ -187,19 +208,13 @@ def _press_through_an_outage(forfeit: bool, monkeypatch: pytest.MonkeyPatch) -> 
     )
     cfg = FeedbackConfig(saturation_N=3.0, rate_limit_N_per_s=400.0)
     fb = ForceFeedback(cfg, force_scale=1.0, position_scale=1.0)
-    obs = PassivityObserver(1.0, 1.0, DT)
-    f_disp = np.zeros(3)
-    for n in range(2000):
-        t = n * DT
+
+    def estimates(n: int, t: float) -> list[tuple[float, float]]:
         if n % 20 == 0 and not 0.8 <= t < 1.1:  # camera frames, none during the outage
-            fz = 300.0 * max(0.0, -dev.position_m[2])
-            fb.submit(np.array([0.0, 0.0, fz, 0.0, 0.0, 0.0]), t, t)
-        f_h = op.step(dev.position_m, dev.velocity_m_per_s, f_disp, t, DT)
-        f_disp = fb.step(t, np.eye(3), dev.velocity_m_per_s).force_N
-        dev.step(f_h, f_disp, DT)
-        fb.record_applied(dev.applied_force_N, dev.port_velocity_m_per_s)
-        obs.update(f_h, dev.port_velocity_m_per_s)
-    return obs.min_energy_J
+            return [(t, 300.0 * max(0.0, -dev.position_m[2]))]
+        return []
+
+    return drive(dev, op, fb, 2000, estimates).min_energy_J
 
 
 def test_a_faded_out_display_forfeits_its_stored_energy(monkeypatch: pytest.MonkeyPatch) -> None:
