@@ -14,9 +14,13 @@ same two-file layout with its own format name, so resumed training reads no pick
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from collections.abc import Callable, Mapping
+import signal
+import threading
+import uuid
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol, cast
 
@@ -131,9 +135,34 @@ def _atomic_write(path: Path, write: Callable[[Path], object]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # as open() would make it (the writer may not)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: Signals held back while a pair is written, so Ctrl-C or a polite kill lands after it.
+_DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block ends (main thread; a no-op elsewhere): a
+    KeyboardInterrupt then comes after both files of a pair are written, not between them."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _write_pair(
@@ -153,11 +182,15 @@ def _write_pair(
         for k, v in flat.items()
     }
     header["software"] = {"torch": torch.__version__, "safetensors": safetensors.__version__}
+    # One token in both files: a pair torn by a crash between the two writes (SIGKILL, power)
+    # is recognized when read instead of loading tensors of one save with the JSON of another.
+    token = uuid.uuid4().hex
+    header["pair"] = token
     text = json.dumps(header, indent=2, sort_keys=False)  # raises TypeError if not JSON-able
-    file_meta = {"format": fmt, "format_version": str(FORMAT_VERSION)}
-    # Tensors first, JSON last: a crash in between leaves no JSON pointing at stale tensors.
-    _atomic_write(files.tensors, lambda p: safetensors.torch.save_file(flat, p, file_meta))
-    _atomic_write(files.config, lambda p: p.write_text(text + "\n"))
+    file_meta = {"format": fmt, "format_version": str(FORMAT_VERSION), "pair": token}
+    with signals_deferred():
+        _atomic_write(files.tensors, lambda p: safetensors.torch.save_file(flat, p, file_meta))
+        _atomic_write(files.config, lambda p: p.write_text(text + "\n"))
 
 
 def _read_pair(
@@ -184,6 +217,8 @@ def _read_pair(
         )
     try:
         tensors = safetensors.torch.load_file(files.tensors, device="cpu")
+        with safetensors.safe_open(files.tensors, framework="pt") as f:
+            file_meta = f.metadata() or {}
     except Exception as exc:  # safetensors raises its own error types for corrupt files
         raise ModelFileError(f"{files.tensors}: not a readable safetensors file ({exc})") from exc
     listed = header.get("tensors")
@@ -202,6 +237,11 @@ def _read_pair(
                 f"{files.tensors}: {name} has shape {list(t.shape)}, "
                 f"{files.config.name} says {shape}"
             )
+    if header.get("pair") != file_meta.get("pair"):  # files written before tokens have neither
+        raise ModelFileError(
+            f"{files.tensors} and {files.config.name} come from different saves (a save was "
+            "cut off between its two files, e.g. by a SIGKILL); they cannot be used together"
+        )
     return files, header, tensors
 
 

@@ -256,6 +256,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser(_selected_command(words)).parse_args(words)
     try:
         return int(args._run(args))
+    except KeyboardInterrupt:
+        hint = ""
+        if getattr(args, "command", None) == "train":
+            hint = (
+                "; the last checkpoint is in MODEL.run/: the same command with --resume goes on "
+                "from it"
+            )
+        print(f"estimator: interrupted{hint}", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # `estimator ... | head`: the reader left; stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit

@@ -59,6 +59,7 @@ from estimator.checkpoint import (
     read_model_header,
     save_model,
     save_training_state,
+    signals_deferred,
 )
 from estimator.dataset import (
     Episode,
@@ -397,10 +398,11 @@ def run_stage(
                 "finished": int(finished),
             }
             meta = {"stage": stage.name, "iteration": step}
-            if refreshed_from is not None:  # before the pair that marks the checkpoint whole
-                save_model(files.refresh.config, refreshed_from, extra_meta={"epoch": epoch})
-            save_model(files.model.config, module, extra_meta=meta)
-            save_training_state(files.state.config, optimizer, counters, {"history": history})
+            with signals_deferred():  # Ctrl-C lands after the whole checkpoint, not inside it
+                if refreshed_from is not None:  # before the pair that marks the checkpoint whole
+                    save_model(files.refresh.config, refreshed_from, extra_meta={"epoch": epoch})
+                save_model(files.model.config, module, extra_meta=meta)
+                save_training_state(files.state.config, optimizer, counters, {"history": history})
         ctx.barrier()
 
     def refresh(epoch: int, first: int) -> nn.Module | None:

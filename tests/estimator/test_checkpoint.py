@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
+import signal
+import stat
 from pathlib import Path
 
 import pytest
@@ -18,6 +21,7 @@ from estimator.checkpoint import (
     read_model_header,
     save_model,
     save_training_state,
+    signals_deferred,
 )
 from estimator.exceptions import ModelFileError
 from estimator.models import RCNN, CompactCNN, RCNNConfig, RecurrentRegressor
@@ -232,3 +236,43 @@ def test_checkpoint_files_naming() -> None:
         Path("models/model.json"),
     )
     assert checkpoint_files("a/rcnn.v2").config == Path("a/rcnn.v2.json")
+
+
+def test_a_pair_torn_between_two_saves_is_refused(tmp_path: Path) -> None:
+    """The tensors of one save beside the JSON of the next (a SIGKILL between the two writes)
+    have the same names and shapes, yet are refused: each save marks both files with one
+    token. Files written before the token (neither has one) still load."""
+    first = save_model(tmp_path / "m", RecurrentRegressor(2, 2))
+    old_tensors = first.tensors.read_bytes()
+    torch.manual_seed(1)
+    save_model(tmp_path / "m", RecurrentRegressor(2, 2))
+    first.tensors.write_bytes(old_tensors)
+    with pytest.raises(ModelFileError, match="come from different saves"):
+        load_model(tmp_path / "m")
+    header = json.loads(first.config.read_text())
+    del header["pair"]
+    first.config.write_text(json.dumps(header))
+    with pytest.raises(ModelFileError, match="come from different saves"):  # one has a token
+        load_model(tmp_path / "m")
+
+
+def test_saved_files_are_readable_by_others_as_the_umask_allows(tmp_path: Path) -> None:
+    """Both files get the mode open() would give them (0644 under umask 022), so a service
+    under another account can read a model."""
+    old = os.umask(0o022)
+    try:
+        files = save_model(tmp_path / "m", RecurrentRegressor(2, 2))
+    finally:
+        os.umask(old)
+    assert [stat.S_IMODE(f.stat().st_mode) for f in files] == [0o644, 0o644]
+
+
+def test_ctrl_c_during_a_save_lands_after_it() -> None:
+    """SIGINT (and SIGTERM) raised while a checkpoint is written is held back until the
+    writing block ends: the KeyboardInterrupt comes after both files, never between."""
+    reached = False
+    with pytest.raises(KeyboardInterrupt):
+        with signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            reached = True  # no KeyboardInterrupt inside the block
+    assert reached

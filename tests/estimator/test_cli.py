@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -71,3 +72,25 @@ def test_option_values_are_json_or_strings() -> None:
     assert cli._option("backbone=vgg16") == ("backbone", "vgg16")
     with pytest.raises(argparse.ArgumentTypeError):
         cli._option("novalue")
+
+
+def test_ctrl_c_exits_130_and_says_how_train_resumes(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """A KeyboardInterrupt in a command ends it with exit code 130 and one line, no
+    traceback; for `train` the line says that --resume goes on from the last checkpoint."""
+    import estimator.cli as cli
+
+    cli._load_command_modules()
+
+    def interrupted(args: object) -> int:
+        raise KeyboardInterrupt
+
+    for name in ("train", "list"):
+        monkeypatch.setitem(cli.COMMANDS, name, cli.COMMANDS[name]._replace(run=interrupted))
+    argv = ["train", "--data", str(tmp_path), "--case", "III", "--out", str(tmp_path / "m")]
+    assert cli.main(argv) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    assert cli.main(["list"]) == 130
+    assert "--resume" not in capsys.readouterr().err
