@@ -29,6 +29,10 @@ FloatArray = npt.NDArray[np.float64]
 #: Episode resamples drawn by default, and the seed of their RNG (intervals are reproducible).
 DEFAULT_RESAMPLES = 2000
 DEFAULT_SEED = 0
+#: Fewest episodes whose bootstrap interval is worth reporting: of 1 episode every resample
+#: is that episode (an interval of width 0, A ahead in 0 or 100 % of them), of 2 there are
+#: only 3 distinct resamples.
+MIN_EPISODES = 3
 
 
 class EpisodeMoments(NamedTuple):

@@ -63,6 +63,42 @@ def _load_command_modules() -> None:
         importlib.import_module(info.name)
 
 
+# --------------------------------------------------------------------------- argument types
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds: numpy's generators take no negative ones)."""
+    value = _integer(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (threads, counts)."""
+    value = _integer(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def torch_device(text: str) -> str:
+    """argparse type: a torch device this torch build can run on (`checks.device_problem`)."""
+    from estimator.checks import device_problem
+
+    why = device_problem(text)
+    if why is not None:
+        raise argparse.ArgumentTypeError(f"{text!r}: {why}")
+    return text
+
+
 # --------------------------------------------------------------------------- serve
 
 
@@ -107,7 +143,7 @@ def _add_serve_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", help="key namespace of the run (default: random, printed)")
     p.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         default=1,
         metavar="N",
         help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
@@ -118,11 +154,40 @@ def _add_serve_args(p: argparse.ArgumentParser) -> None:
 
 
 def _limit_threads(n: int) -> None:
-    """Cap the math libraries' thread pools (only those the estimator imported)."""
+    """Cap the math libraries' thread pools (only those the estimator imported) at n >= 1."""
     if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(max(1, n))
+        sys.modules["torch"].set_num_threads(n)
     if "cv2" in sys.modules:
-        sys.modules["cv2"].setNumThreads(max(1, n))
+        sys.modules["cv2"].setNumThreads(n)
+
+
+def _option_problem(name: str, options: dict[str, Any]) -> str | None:
+    """Why `options` cannot go to estimator `name`, or None: a key its factory does not read
+    (`registry.option_names`), or a `device` torch cannot run on. Checked before the
+    estimator is built, which may load a model.
+
+    Raises:
+        UnknownEstimatorError: No estimator is registered as `name`.
+    """
+    import difflib
+
+    from estimator.registry import option_names
+
+    known = option_names(name)
+    if known is not None:
+        for key in sorted(set(options) - known):
+            what = "--model" if key == "model" else f"--option {key}"
+            close = difflib.get_close_matches(key, sorted(known), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            takes = ", ".join(sorted(known)) or "none"
+            return f"{what}: estimator {name!r} takes no option {key!r} (it takes: {takes}){hint}"
+    if "device" in options:
+        from estimator.checks import device_problem
+
+        why = device_problem(str(options["device"]))
+        if why is not None:
+            return f"--option device={options['device']}: {why}"
+    return None
 
 
 def _run_serve(args: argparse.Namespace) -> int:
@@ -132,23 +197,31 @@ def _run_serve(args: argparse.Namespace) -> int:
     from estimator.protocol import Keys
     from estimator.registry import create
     from estimator.service import EstimatorService
-    from estimator.zenoh_session import DEFAULT_LISTEN, error_text, is_loopback, resolve_port
+    from estimator.zenoh_session import (
+        DEFAULT_LISTEN,
+        check_endpoint,
+        error_text,
+        is_loopback,
+        resolve_port,
+    )
 
     options = dict(args.option)
     if args.model is not None:
         options["model"] = args.model
     try:
+        keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
+        check_endpoint(args.connect or args.listen or DEFAULT_LISTEN)  # before a model loads
+        problem = _option_problem(args.estimator, options)
+        if problem is not None:
+            raise ValueError(problem)
         est = create(args.estimator, **options)
+        # port 0 is resolved last: the less time between picking a free port and binding it,
+        # the less chance another process takes it
+        listen = [] if args.connect else [resolve_port(args.listen or DEFAULT_LISTEN)]
     except (EstimatorError, TypeError, ValueError) as e:  # unknown name, bad model or options
         print(f"estimator serve: {e}", file=sys.stderr)
         return EXIT_USAGE
     _limit_threads(args.threads)
-    try:
-        keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
-        listen = [] if args.connect else [resolve_port(args.listen or DEFAULT_LISTEN)]
-    except ValueError as e:
-        print(f"estimator serve: {e}", file=sys.stderr)
-        return EXIT_USAGE
     connect = [args.connect] if args.connect else []
     for ep in listen:
         if not is_loopback(ep):

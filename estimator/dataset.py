@@ -9,7 +9,7 @@ seed, resolved scenario (TOML text), software versions (JSON text), fps and came
 - `EpisodeWriter` appends samples to ``<path>.tmp`` and renames it to `path` only when closed
   without error, so a crash never leaves a file that looks complete.
 - `read_episode`, `list_episodes` refuse corrupt and foreign files with `DatasetError` naming
-  the file.
+  the file; so does reading frames (`Episode.open_frames`) from a damaged chunk.
 - `split_by_episode` splits whole episodes (never frames) into train and test.
 - `SequenceDataset` serves windows of T consecutive steps (T = 64 in the paper) as numpy arrays,
   loading a few episodes at a time.
@@ -550,23 +550,59 @@ class Episode:
         return camera
 
     @contextlib.contextmanager
-    def open_frames(self, camera: int | str = 0) -> Iterator[Any]:
-        """The h5py dataset of one camera's frames, (N, H, W, 3) uint8, for lazy indexing."""
+    def open_frames(self, camera: int | str = 0) -> Iterator[FrameReader]:
+        """One camera's frames, (N, H, W, 3) uint8, for lazy indexing (`FrameReader`)."""
         i = self.camera_index(camera)
         with _open(self.path) as f:
-            yield f[f"frames/cam{i}"]
+            yield FrameReader(f[f"frames/cam{i}"], self.path, camera)
 
     def read_frames(
         self, camera: int | str = 0, start: int = 0, stop: int | None = None
     ) -> ImageArray:
         """Frames start..stop of one camera, uint8 (n, H, W, 3), loaded into memory."""
         with self.open_frames(camera) as ds:
-            try:
-                return np.asarray(ds[start:stop], np.uint8)
-            except OSError as e:  # a damaged chunk fails only when it is decompressed
-                raise DatasetError(
-                    f"{self.path}: damaged frames of camera {camera} ({e})"
-                ) from None
+            return np.asarray(ds[start:stop], np.uint8)
+
+
+class FrameReader:
+    """One camera's frames in an open episode file, (N, H, W, 3) uint8, read on indexing.
+
+    A damaged chunk fails only when it is decompressed, deep inside a training or an
+    evaluation; reading through this class turns h5py's error into a `DatasetError` naming
+    the file and the camera, which every reader of frames (`Episode.open_frames`) gets.
+    """
+
+    def __init__(self, dataset: h5py.Dataset, path: Path, camera: int | str) -> None:
+        self._ds = dataset
+        self.path = path
+        self.camera = camera
+
+    @property
+    def dataset(self) -> h5py.Dataset:
+        """The h5py dataset, for its storage layout (chunks, compression); reading through
+        it bypasses the check above."""
+        return self._ds
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """(N, H, W, 3)."""
+        return tuple(self._ds.shape)
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        """uint8."""
+        return np.dtype(self._ds.dtype)
+
+    def __len__(self) -> int:
+        return int(self._ds.shape[0])
+
+    def __getitem__(self, index: Any) -> ImageArray:
+        try:
+            return np.asarray(self._ds[index])
+        except OSError as e:  # e.g. "filter returned failure during read"
+            raise DatasetError(
+                f"{self.path}: damaged frames of camera {self.camera} ({e})"
+            ) from None
 
 
 def read_episode(path: PathLike) -> Episode:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from estimator.base import Estimator
 from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
 from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
+from estimator.checks import check_device, check_out_dir
 from estimator.dataset import (
     Episode,
     list_episodes,
@@ -357,12 +358,16 @@ def evaluate(
 
     Raises:
         ModelFileError: The model file is missing or invalid.
-        ValueError: Bad mode or selection, or no episodes to evaluate.
+        DatasetError: An episode file is corrupt or its frames are damaged.
+        ValueError: Bad mode, selection or device, an `out_dir` that cannot be made, or no
+            episodes to evaluate; all but the last before any episode is read.
     """
     if mode not in EVAL_MODES:
         raise ValueError(f"mode must be one of {EVAL_MODES}, got {mode!r}")
     if selection not in SELECTIONS:
         raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+    check_device(device)
+    check_out_dir(out_dir, "out_dir")
     info = describe_model(model)
     paths, reason = select_episodes(data_dir, info, selection)
     estimator = create(info.estimator, model=str(model), device=device)

@@ -26,7 +26,6 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from estimator.dataset import TASKS, Episode, PathLike
-from estimator.exceptions import DatasetError
 from estimator.observation import WRENCH_COMPONENTS
 from estimator.preprocessing import PreprocessConfig, Roi, RoiTracker, aspect_crop
 from estimator.preprocessing.spacetime import spacetime_indices_offline
@@ -298,8 +297,6 @@ def episode_panels(
                         spacetime=st,
                     )
                 )
-    except OSError as e:  # a damaged chunk fails only when it is decompressed
-        raise DatasetError(f"{episode.path}: damaged frames of camera {camera} ({e})") from None
     finally:
         bar.close()
     return panels

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
@@ -70,6 +71,30 @@ def takes_model(name: str) -> bool | None:
     """
     flag = getattr(_factory(name), "takes_model", None)
     return flag if isinstance(flag, bool) else None
+
+
+def option_names(name: str) -> frozenset[str] | None:
+    """The keyword options estimator `name`'s factory reads, from its signature, without
+    building it; None when that cannot be told (a catch-all ``**kwargs`` may read any key).
+
+    A catch-all spelled ``**_`` says the keys it takes are ignored: the built-in estimators
+    take one that way, so that one set of options (``model``, ``device``) can be handed to
+    any of them; their named parameters are then all they read.
+
+    Raises:
+        UnknownEstimatorError: No estimator is registered as `name`.
+    """
+    try:
+        params = inspect.signature(_factory(name)).parameters.values()
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return None
+    named = set()
+    for p in params:
+        if p.kind is inspect.Parameter.VAR_KEYWORD and p.name != "_":
+            return None
+        if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY):
+            named.add(p.name)
+    return frozenset(named)
 
 
 def create(name: str, **options: Any) -> Estimator:

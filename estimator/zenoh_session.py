@@ -26,6 +26,8 @@ _TCP_ENDPOINT = re.compile(
     r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)(?P<rest>[?#].*)?$"
 )
 _LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "[::1]"}
+#: Highest TCP/UDP port number.
+MAX_PORT = 65535
 
 
 def free_loopback_port() -> int:
@@ -39,13 +41,16 @@ def check_endpoint(endpoint: str) -> re.Match[str]:
     """The parts of a zenoh endpoint (`proto`, `host`, `port`, `rest`).
 
     Raises:
-        ValueError: `endpoint` is not of the form PROTO/HOST:PORT.
+        ValueError: `endpoint` is not of the form PROTO/HOST:PORT, or PORT is beyond
+            `MAX_PORT` (0 is allowed: a free port, see `resolve_port`).
     """
     m = _TCP_ENDPOINT.match(endpoint)
     if m is None:
         raise ValueError(
             f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
         )
+    if int(m["port"]) > MAX_PORT:
+        raise ValueError(f"endpoint {endpoint!r}: port {int(m['port'])} is not in 0..{MAX_PORT}")
     return m
 
 

@@ -89,15 +89,11 @@ def check_out_dir(out: Path, flag: str = "--out") -> None:
         ConfigError: `out` exists and is not a folder, or the nearest part of it that exists
             is a file or cannot be written.
     """
-    if out.exists() and not out.is_dir():
-        raise ConfigError(flag, str(out), "exists and is not a folder")
-    nearest = next((p for p in (out, *out.parents) if p.exists()), None)
-    if nearest is None:
-        return
-    if not nearest.is_dir():
-        raise ConfigError(flag, str(out), f"cannot be created: {nearest} is a file")
-    if not os.access(nearest, os.W_OK | os.X_OK):
-        raise ConfigError(flag, str(out), f"cannot be written: {nearest} is not writable")
+    from estimator.checks import out_dir_problem
+
+    why = out_dir_problem(out)
+    if why is not None:
+        raise ConfigError(flag, str(out), why)
 
 
 def clear_outputs(out: Path) -> list[Path]:

@@ -4,7 +4,9 @@ A and B are metrics.json files of `estimator evaluate` (or the directories holdi
 the same episodes. Per group (push, pull, all) and component the command prints both PCCs,
 their difference, its 95 % episode-bootstrap interval (paired: every resample draws the same
 episodes for both) and the share of resamples in which A comes out ahead
-(estimator.bootstrap). The last line is one JSON object with the same numbers. Exit code 2,
+(estimator.bootstrap); for a group of fewer than `bootstrap.MIN_EPISODES` episodes those two
+are n/a (null in the JSON), with a note. The last line is one JSON object with the same
+numbers. Exit code 2,
 naming the file, for a missing or foreign file or episodes that differ between A and B.
 """
 
@@ -17,19 +19,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.cli import EXIT_OK, EXIT_USAGE, non_negative_int, positive_int, register_command
 
 GROUPS = ("push", "pull", "all")
 COMPONENTS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+_NA_SPREAD = f"{'n/a':<16}  {'n/a':>7}"  # interval and share of a group too small to resample
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("a", metavar="A", type=Path, help="metrics.json (or its directory) of A")
     p.add_argument("b", metavar="B", type=Path, help="metrics.json (or its directory) of B")
     p.add_argument(
-        "--resamples", type=int, default=2000, help="episode resamples (default %(default)s)"
+        "--resamples",
+        type=positive_int,
+        default=2000,
+        help="episode resamples (default %(default)s)",
     )
-    p.add_argument("--seed", type=int, default=0, help="resampling seed (default %(default)s)")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=0, help="resampling seed (default %(default)s)"
+    )
 
 
 def _load(path: Path) -> dict[str, Any]:
@@ -46,7 +54,7 @@ def _fmt(v: float) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator.bootstrap import EpisodeMoments, paired_difference
+    from estimator.bootstrap import MIN_EPISODES, EpisodeMoments, paired_difference
     from estimator.signal_metrics import json_floats
 
     try:
@@ -75,22 +83,31 @@ def _run(args: argparse.Namespace) -> int:
     print(f"pooled PCC, A - B with its 95 % episode-bootstrap interval, {args.resamples} resamples")
     doc: dict[str, Any] = {"a": a["_file"], "b": b["_file"], "resamples": args.resamples}
     for group, r in results.items():
+        boot = r.episodes >= MIN_EPISODES
         print(f"{group} ({r.episodes} episodes)")
         print("      PCC A   PCC B   A - B   interval          A ahead")
         for c, comp in enumerate(COMPONENTS):
             lo, hi = r.interval[c]
+            spread = f"[{_fmt(lo)}, {_fmt(hi)}]  {100 * r.share_a_better[c]:5.1f} %"
             print(
                 f"  {comp}  {_fmt(r.pcc_a[c])}  {_fmt(r.pcc_b[c])}  {_fmt(r.difference[c])}"
-                f"  [{_fmt(lo)}, {_fmt(hi)}]  {100 * r.share_a_better[c]:5.1f} %"
+                f"  {spread if boot else _NA_SPREAD}"
             )
         doc[group] = {
             "episodes": r.episodes,
             "pcc_a": json_floats(r.pcc_a),
             "pcc_b": json_floats(r.pcc_b),
             "difference": json_floats(r.difference),
-            "interval95": [json_floats(row) for row in r.interval],
-            "share_a_better": json_floats(r.share_a_better),
+            "interval95": [json_floats(row) for row in r.interval] if boot else None,
+            "share_a_better": json_floats(r.share_a_better) if boot else None,
         }
+        if not boot:
+            note = (
+                f"{r.episodes} episode(s): too few for an episode bootstrap (it needs at least "
+                f"{MIN_EPISODES} to resample), so no interval and no share"
+            )
+            print(f"  note: {note}")
+            doc[group]["note"] = note
     print(json.dumps(doc))
     return EXIT_OK
 

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int, register_command, torch_device
 from estimator.exceptions import EstimatorError
 
 
@@ -45,8 +45,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         choices=("auto", "test", "all"),
         help="episodes: the model's held-out ones (test), all, or test if present (auto, default)",
     )
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default torch's)")
+    p.add_argument("--device", default="cpu", type=torch_device, help="torch device (default cpu)")
+    p.add_argument(
+        "--threads", type=positive_int, metavar="N", help="torch CPU threads (default torch's)"
+    )
     p.add_argument(
         "--paper-tables",
         type=Path,
@@ -75,11 +77,13 @@ def _row(group: str, m: dict[str, Any]) -> str:
 def _run(args: argparse.Namespace) -> int:
     import torch
 
+    from estimator.checks import check_out_dir
     from estimator.evaluation import evaluate
 
     if args.threads is not None:
-        torch.set_num_threads(max(1, args.threads))
+        torch.set_num_threads(args.threads)
     try:
+        check_out_dir(args.out, "--out")  # before minutes of scoring
         doc = evaluate(
             args.model,
             args.data,

@@ -18,7 +18,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.cli import (
+    EXIT_OK,
+    EXIT_USAGE,
+    non_negative_int,
+    positive_int,
+    register_command,
+    torch_device,
+)
 from estimator.exceptions import EstimatorError
 
 
@@ -50,7 +57,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--reuse-cnn",
         type=Path,
         metavar="MODEL",
-        help="reuse this trained compact CNN (a case II/III model or MODEL.run/cnn) "
+        help="reuse this trained compact CNN (a case II/III model: its stem or either file, "
+        "or MODEL.run/cnn) "
         "instead of training stage 1; a case III model is also scored as 'shipped'",
     )
     p.add_argument(
@@ -67,9 +75,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="the paper's tables (default docs/paper_tables.json, else "
         "../shared/paper/tables.json beside the repository)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed (default %(default)s)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (1 on busy cores)")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed, >= 0 (default %(default)s)"
+    )
+    p.add_argument("--device", default="cpu", type=torch_device, help="torch device (default cpu)")
+    p.add_argument(
+        "--threads", type=positive_int, metavar="N", help="torch CPU threads (1 on busy cores)"
+    )
     p.add_argument("--lstm-epochs", type=float, metavar="E", help="override stage-2 epochs")
     p.add_argument("--vgg16-iterations", type=int, metavar="N", help="override VGG16 steps")
     p.add_argument("--fresh", action="store_true", help="retrain models found in --work")
@@ -96,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
         print("estimator experiments: --data is required (or --quick)", file=sys.stderr)
         return EXIT_USAGE
     if args.threads is not None:
-        torch.set_num_threads(max(1, args.threads))
+        torch.set_num_threads(args.threads)
     opts = ExperimentOptions(
         out_dir=args.out,
         work_dir=args.work,

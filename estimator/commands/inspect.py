@@ -3,7 +3,8 @@
 Writes DIR/stats.json (the printed statistics) and DIR/preprocessing.png (per task, the
 regions of interest of raw, mean-normalized and space-time frames at a few instants of the
 task's first episode, like the paper's fig. 4). Exit code 2, with a message naming the file,
-for a missing or empty directory, a corrupt or foreign episode file or a missing camera.
+for a missing or empty directory, a corrupt or foreign episode file, damaged frames, a missing
+camera, or an --out that cannot be made (checked first).
 """
 
 from __future__ import annotations
@@ -15,21 +16,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int, register_command
 
 #: Files written into --out.
 FIGURE_NAME = "preprocessing.png"
 STATS_NAME = "stats.json"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _camera(text: str) -> int | str:
@@ -52,13 +43,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--k",
-        type=_positive_int,
+        type=positive_int,
         default=PAPER_K,
         help="spacing of the space-time channels [frames] (default %(default)s, the paper's)",
     )
     p.add_argument(
         "--instants",
-        type=_positive_int,
+        type=positive_int,
         default=4,
         metavar="N",
         help="instants per task shown in the figure (default %(default)s)",
@@ -72,10 +63,14 @@ def _fail(message: str) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from estimator import inspection
+    from estimator.checks import out_dir_problem
     from estimator.dataset import EPISODE_SUFFIXES, list_episodes, read_episode
     from estimator.exceptions import DatasetError
     from estimator.preprocessing import PreprocessConfig
 
+    why = out_dir_problem(args.out)
+    if why is not None:  # before reading every frame of the first episode of each task
+        return _fail(f"--out {args.out}: {why}")
     try:
         paths = list_episodes(args.data)
         if not paths:

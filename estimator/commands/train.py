@@ -17,7 +17,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from estimator.cli import EXIT_OK, EXIT_USAGE, register_command
+from estimator.cli import (
+    EXIT_OK,
+    EXIT_USAGE,
+    non_negative_int,
+    positive_int,
+    register_command,
+    torch_device,
+)
 from estimator.exceptions import EstimatorError
 
 #: Exit code when --stop-after interrupted training (resume with --resume).
@@ -41,7 +48,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--case",
         default="III",
         choices=_CASES,
-        help="I tool only, II video only, III video + tool, armax: the baseline",
+        help="I tool only, II video only, III video + tool, armax: the baseline "
+        "(default %(default)s)",
     )
     p.add_argument(
         "--loss",
@@ -119,9 +127,13 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--overwrite",
         action="store_true",
-        help="discard an earlier run's checkpoints in MODEL.run/ (caches are kept)",
+        help="discard an earlier run's checkpoints in MODEL.run/ (caches are kept) and replace "
+        "the model at MODEL (refused without it); armax over an RCNN also removes its "
+        "MODEL.safetensors",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed (default %(default)s)")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed, >= 0 (default %(default)s)"
+    )
     p.add_argument("--camera", type=int, default=0, metavar="K", help="camera index (default 0)")
     budget = p.add_argument_group("budget overrides (otherwise the preset's)")
     budget.add_argument("--epochs", type=float, help="epochs of both stages")
@@ -140,9 +152,19 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         metavar="ID,ID,...",
         help="hold out exactly these episodes (ids or file names)",
     )
-    p.add_argument("--max-train-episodes", type=int, metavar="N", help="use at most N of them")
     p.add_argument(
-        "--max-heldout-episodes", type=int, metavar="N", help="score at most N held-out episodes"
+        "--max-train-episodes",
+        type=positive_int,
+        metavar="N",
+        help="train on at most N of the training episodes: when the split holds more, N are "
+        "drawn by a shuffle seeded by --seed, the tasks in turn (pull, push, pull, ...) so "
+        "both stay in (default: all; --case armax always uses all)",
+    )
+    p.add_argument(
+        "--max-heldout-episodes",
+        type=positive_int,
+        metavar="N",
+        help="score at most N held-out episodes, drawn the same way",
     )
     p.add_argument(
         "--cache",
@@ -150,10 +172,15 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="frame and feature cache (default MODEL.run/cache)",
     )
-    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda (default cpu)")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        type=torch_device,
+        help="torch device: cpu, cuda, cuda:N (default cpu)",
+    )
     p.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         metavar="N",
         help="torch CPU threads (default: torch's; 1 is faster on busy shared cores)",
     )
@@ -162,7 +189,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         default="offline",
         choices=("offline", "realtime"),
         help="space-time frames both stages learn from: offline (the paper, whole-sequence "
-        "mean) or realtime (causal, as the running estimator sees them)",
+        "mean) or realtime (causal, as the running estimator sees them); default "
+        "%(default)s, but the shipped models use realtime (as `make model` does) and "
+        "`estimator evaluate` streams realtime frames by default, so an offline-trained "
+        "model gets a mismatch note there",
     )
     p.add_argument(
         "--armax-orders",

@@ -37,6 +37,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from estimator.checkpoint import checkpoint_files
+from estimator.checks import check_device, check_out_dir
 from estimator.dataset import Episode, list_episodes, read_episode
 from estimator.evaluation import (
     GROUPS,
@@ -167,7 +169,8 @@ class Study:
         self.cnn_from: Path | None = None
         if opts.reuse_cnn is not None:
             source = read_cnn_source(opts.reuse_cnn)
-            self.cnn_from = Path(opts.reuse_cnn)
+            # the files' stem, whichever form was given (`train --reuse-cnn` takes them all)
+            self.cnn_from = checkpoint_files(opts.reuse_cnn).config.with_suffix("")
             if source.data.get("dir") == str(self.data_dir.resolve()):
                 self.test_episodes = tuple(source.data.get("heldout", []))
             if _is_rcnn_iii(self.cnn_from):  # a trained III model: scored too, as "shipped"
@@ -245,7 +248,7 @@ class Study:
         for cell in CELLS[1:]:
             self._train(f"III-A {cell}", case="III", loss="A", cell=cell, reuse_cnn=self.cnn_from)
         self.clock.lap("cells")
-        armax_opts = self._options("armax", case="armax")
+        armax_opts = self._options("armax", case="armax", overwrite=True)  # refitted each run
         t0 = time.perf_counter()
         path = train_armax(armax_opts)
         meta = json.loads(path.read_text()).get("meta") or {}
@@ -590,7 +593,13 @@ def run_experiments(opts: ExperimentOptions, log: Log = _stderr) -> ExperimentRe
     from estimator.experiments.figures import write_figures
     from estimator.experiments.report import render
 
-    tables, tables_path = paper_tables(opts.paper_tables)  # fail before an hour of training
+    # fail before an hour of training
+    if opts.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {opts.seed}")
+    check_device(opts.device, "--device")
+    check_out_dir(opts.out_dir, "--out")
+    check_out_dir(opts.work_dir, "--work")
+    tables, tables_path = paper_tables(opts.paper_tables)
     study = Study(opts, log)
     doc = study.run()
     predictions = doc.pop("_predictions")

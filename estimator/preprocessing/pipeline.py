@@ -17,9 +17,8 @@ Python); `preprocess_offline` is the paper's offline mode for a whole sequence.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -183,8 +182,17 @@ class RealtimePreprocessor:
         return out
 
 
+class FrameSequence(Protocol):
+    """RGB frames read one at a time, with a length: an array (N, H, W, 3), a list of
+    frames, or an episode file's frames (`estimator.dataset.FrameReader`)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int, /) -> Any: ...
+
+
 def preprocess_offline(
-    frames: npt.NDArray[np.uint8] | Sequence[ImageArray],
+    frames: FrameSequence,
     config: PreprocessConfig | None = None,
     out: Float32Array | None = None,
 ) -> Float32Array:

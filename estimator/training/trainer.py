@@ -31,14 +31,16 @@ epoch takes 1/WORLD_SIZE of the steps. Rank 0 scores the held-out set and writes
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import json
 import math
 import os
 import random
+import shutil
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -61,6 +63,7 @@ from estimator.checkpoint import (
     save_training_state,
     signals_deferred,
 )
+from estimator.checks import check_device, check_out_dir, out_dir_problem
 from estimator.dataset import (
     Episode,
     SequenceDataset,
@@ -374,6 +377,12 @@ def run_stage(
         step, loss_sum, loss_n, train_s, history, finished = _load_stage(
             files, module, optimizer, total, ipe
         )
+        if ctx.is_main:
+            tqdm.write(
+                f"{stage.name}: finished in the run resumed (step {step} of {total})"
+                if finished
+                else f"{stage.name}: resuming at step {step} of {total} (epoch {step // ipe})"
+            )
         if finished:
             return StageResult(history, step)
     if budget.exhausted:  # the previous stage used it up and saved its checkpoint
@@ -577,7 +586,8 @@ class TrainOptions:
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
-        overwrite: Discard the checkpoints of an earlier run in ``<out>.run/`` (keeps caches).
+        overwrite: Discard the checkpoints of an earlier run in ``<out>.run/`` (keeps caches)
+            and replace a model at `out`; without it (or `resume`) either is refused.
         test_fraction: Share of episodes held out (per task).
         test_episodes: Explicit held-out episodes (ids or file names) instead.
         cnn_epochs, cnn_iterations, lstm_epochs, lstm_iterations: Budget overrides.
@@ -650,6 +660,70 @@ def run_dir_of(out: str | os.PathLike[str]) -> Path:
     return stem.with_name(stem.name + ".run")
 
 
+def _run_has_checkpoint(run_dir: Path) -> bool:
+    """Whether `run_dir` holds a whole checkpoint of a stage."""
+    return any(StageFiles.in_dir(run_dir, n).exist() for n in _STAGE_INDEX)
+
+
+def _run_started(run_dir: Path) -> bool:
+    """Whether `run_dir` holds a plan or a stage checkpoint of an earlier run."""
+    return (run_dir / "plan.json").is_file() or _run_has_checkpoint(run_dir)
+
+
+def check_train_options(opts: TrainOptions) -> None:
+    """Refuse what can be refused before any episode is read or anything is written: a
+    negative seed, fewer than one thread, a device torch cannot run on, output paths that
+    cannot be made, and (without `overwrite`) an earlier run or a model at `opts.out`.
+
+    Raises:
+        ValueError: Naming the option and what is wrong with it.
+    """
+    if opts.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {opts.seed}")
+    if opts.threads is not None and opts.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {opts.threads}")
+    check_device(opts.device, "--device")
+    files = checkpoint_files(opts.out)
+    why = out_dir_problem(files.config.parent)
+    if why is not None:
+        raise ValueError(f"--out {opts.out}: the model's folder {files.config.parent} {why}")
+    if opts.cache_dir is not None:
+        check_out_dir(opts.cache_dir, "--cache")
+    armax = opts.case == "armax"
+    run_dir = run_dir_of(opts.out)
+    if not armax:
+        if run_dir.exists() and not run_dir.is_dir():
+            raise ValueError(f"--out {opts.out}: {run_dir} exists and is not a folder")
+        if opts.resume and not (run_dir / "plan.json").is_file():
+            raise ValueError(f"{run_dir}: nothing to resume (no plan.json); drop --resume")
+    if opts.overwrite or (opts.resume and not armax):
+        return
+    if not armax and _run_started(run_dir):
+        raise ValueError(
+            f"{run_dir}: holds an earlier run; pass --resume to continue it or --overwrite"
+        )
+    existing = [f for f in files if f.exists()]
+    if existing:
+        raise ValueError(
+            f"--out {opts.out}: {' and '.join(map(str, existing))} already hold a model; "
+            "pass --overwrite to replace it"
+        )
+
+
+@contextlib.contextmanager
+def _discarded_if_failed_early(run_dir: Path, created: bool) -> Iterator[None]:
+    """Remove `run_dir` (plan, caches) when the code inside fails before the run's first
+    checkpoint, if this invocation `created` it: so a run that failed at once (damaged
+    frames, say) does not block its corrected rerun as "an earlier run". An interruption
+    (Ctrl-C) is not a failure: its run stays, for --resume to use its caches."""
+    try:
+        yield
+    except Exception:
+        if created and run_dir.is_dir() and not _run_has_checkpoint(run_dir):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+
+
 def _limit(paths: Sequence[Path], n: int | None, seed: int) -> list[Path]:
     """At most `n` episodes, alternating tasks, chosen by a seeded shuffle."""
     paths = list(paths)
@@ -717,7 +791,7 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
 def _prepare_run_dir(run_dir: Path, record: dict[str, Any], opts: TrainOptions) -> None:
     plan_file = run_dir / "plan.json"
     stages = [StageFiles.in_dir(run_dir, n) for n in _STAGE_INDEX]
-    started = plan_file.is_file() or any(s.exist() for s in stages)
+    started = _run_started(run_dir)
     if opts.resume:
         if not plan_file.is_file():
             raise ValueError(f"{run_dir}: nothing to resume (no plan.json); drop --resume")
@@ -825,13 +899,15 @@ def train(opts: TrainOptions) -> TrainResult:
     """Run both stages (or resume them) and save the RCNN; see the module docstring.
 
     Raises:
-        ValueError: Bad options, too little data, or a resume that does not match the run.
-        DatasetError: A corrupt episode file.
+        ValueError: Bad options (`check_train_options`, before anything is read or written),
+            too little data, or a resume that does not match the run.
+        DatasetError: A corrupt episode file or damaged frames.
         ModelFileError: Unusable initial weights or checkpoints.
     """
+    check_train_options(opts)
     ctx = init_distributed(opts.device)
     if opts.threads is not None:
-        torch.set_num_threads(max(1, opts.threads))
+        torch.set_num_threads(opts.threads)
     try:
         return _train(opts, ctx)
     finally:
@@ -865,12 +941,10 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         # The plan records how the CNN this model carries was trained.
         plan = dataclasses.replace(plan, cnn=CNNStageConfig(**source.plan["cnn"]))
     prep = prepare_data(opts, plan.max_train_episodes, plan.max_heldout_episodes)
-    train_paths, held_paths, episodes = prep.train, prep.heldout, prep.episodes
-    normalizer, scaling = prep.normalizer, prep.scaling
     preprocess = PreprocessConfig(k=_space_time_k(prep.fps), out_size=plan.model.input_size_px)
     # stage 2's windows are known from the episode lengths: refuse too few before stage 1
     check_lstm_fits(
-        [len(episodes[p].x_tool) for p in train_paths],
+        [len(prep.episodes[p].x_tool) for p in prep.train],
         plan.model.time_steps,
         plan.lstm,
         ctx.world_size,
@@ -878,10 +952,7 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     if source is not None:
         check_reusable(source, plan.model, preprocess, opts.preprocessing, prep.describe(opts))
 
-    out_files = checkpoint_files(opts.out)
     run_dir = run_dir_of(opts.out)
-    cache_dir = Path(opts.cache_dir) if opts.cache_dir else run_dir / "cache"
-    data = prep.describe(opts)
     plan_record = plan.to_dict()
     if not plan.lstm.stored_state:  # absent when off, so runs from before the option resume
         plan_record["lstm"].pop("stored_state", None)
@@ -891,19 +962,41 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     record = {
         "plan": plan_record,
         "seed": opts.seed,
-        "data": data,
+        "data": prep.describe(opts),
         "preprocessing": preprocess.to_dict(),
-        "normalizer": normalizer.to_dict(),
+        "normalizer": prep.normalizer.to_dict(),
         "training_preprocessing": opts.preprocessing,
         "init_weights": str(opts.init_weights) if opts.init_weights else None,
         "world_size": ctx.world_size,
     }
     if source is not None:  # absent otherwise, so runs from before the option still resume
         record["reuse_cnn"] = str(source.path)
+    created = ctx.is_main and not run_dir.exists()
     if ctx.is_main:
         _prepare_run_dir(run_dir, record, opts)
     ctx.barrier()
+    if opts.resume and ctx.is_main and not _run_has_checkpoint(run_dir):
+        tqdm.write(f"{run_dir}: no checkpoint yet; the run starts at step 0 (caches kept)")
+    with _discarded_if_failed_early(run_dir, created):
+        return _train_stages(opts, ctx, plan, prep, preprocess, source, record)
 
+
+def _train_stages(
+    opts: TrainOptions,
+    ctx: DistContext,
+    plan: TrainingPlan,
+    prep: PreparedData,
+    preprocess: PreprocessConfig,
+    source: CNNSource | None,
+    record: dict[str, Any],
+) -> TrainResult:
+    """Stages 1 and 2 in the prepared run directory, then the model file."""
+    train_paths, held_paths, episodes = prep.train, prep.heldout, prep.episodes
+    normalizer, scaling = prep.normalizer, prep.scaling
+    out_files = checkpoint_files(opts.out)
+    run_dir = run_dir_of(opts.out)
+    cache_dir = Path(opts.cache_dir) if opts.cache_dir else run_dir / "cache"
+    data = record["data"]
     torch.manual_seed(opts.seed)  # the same initial weights on every rank
     rcnn = RCNN(plan.model)
     budget = StepBudget(opts.stop_after)
@@ -1039,9 +1132,18 @@ def train_armax(opts: TrainOptions, orders: ArmaxOrders | None = None) -> Path:
     The split and normalizer are made as for the RCNN (same seed, same held-out episodes), and
     the model's held-out metrics (simulation mode, normalized scale) go into its meta.
 
+    With `opts.overwrite` it replaces a model at `opts.out`; an RCNN's ``<out>.safetensors``
+    there goes, so that no tensors are left beside a JSON they do not belong to.
+
     Returns:
         The JSON file written.
+
+    Raises:
+        ValueError: Bad options (`check_train_options`), a model at `opts.out` without
+            `opts.overwrite`, or too little data.
+        DatasetError: A corrupt episode file.
     """
+    check_train_options(dataclasses.replace(opts, case="armax"))
     prep = prepare_data(opts)
     o = orders or ArmaxOrders()
     s = prep.scaling
@@ -1064,4 +1166,7 @@ def train_armax(opts: TrainOptions, orders: ArmaxOrders | None = None) -> Path:
         "normalizer": prep.normalizer.to_dict(),
         "heldout_metrics": summary(y, y_hat),
     }
-    return model.save(checkpoint_files(opts.out).config, meta)
+    files = checkpoint_files(opts.out)
+    written = model.save(files.config, meta)
+    files.tensors.unlink(missing_ok=True)  # an RCNN's tensors, orphaned by the new JSON
+    return written

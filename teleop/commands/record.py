@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from teleop.cli import UsageError, register_command
@@ -90,13 +91,14 @@ def _run(args: argparse.Namespace) -> int:
     from teleop.record import (
         RecordError,
         RecordRequest,
+        RecordWorkerError,
         check_inside,
         exit_on_sigterm,
         parse_size,
         record_dataset,
     )
 
-    exit_on_sigterm()  # `kill` leaves only whole episodes, like Ctrl-C
+    exit_on_sigterm()  # `kill` stops the workers and leaves only whole episodes, like Ctrl-C
     try:
         req = RecordRequest(
             scenarios=[Path(s) for s in args.scenarios],
@@ -113,8 +115,11 @@ def _run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
         )
         summary = record_dataset(req)
-    except RecordError as e:
+    except RecordError as e:  # also: another recorder writing into --out
         raise UsageError(str(e)) from None
+    except RecordWorkerError as e:
+        print(f"teleop record: error: {e}", file=sys.stderr)
+        return 1
     d = summary.to_dict()
     tasks = ", ".join(f"{n} {t}" for t, n in sorted(d["tasks"].items()))
     print(

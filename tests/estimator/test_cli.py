@@ -81,16 +81,67 @@ def test_ctrl_c_exits_130_and_says_how_train_resumes(
     traceback; for `train` the line says that --resume goes on from the last checkpoint."""
     import estimator.cli as cli
 
-    cli._load_command_modules()
-
     def interrupted(args: object) -> int:
         raise KeyboardInterrupt
 
+    def add_out(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--out")
+
+    # stand-ins under the two names (the real commands may be registered in another dict)
+    monkeypatch.setattr(cli, "_load_command_modules", lambda: None)
     for name in ("train", "list"):
-        monkeypatch.setitem(cli.COMMANDS, name, cli.COMMANDS[name]._replace(run=interrupted))
-    argv = ["train", "--data", str(tmp_path), "--case", "III", "--out", str(tmp_path / "m")]
-    assert cli.main(argv) == 130
+        monkeypatch.setitem(cli.COMMANDS, name, cli.Command(add_out, interrupted, ""))
+    assert cli.main(["train", "--out", str(tmp_path / "m")]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
     assert cli.main(["list"]) == 130
     assert "--resume" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--estimator", "zero", "--option", "devcie=cuda"], "'zero' takes no option 'devcie'"),
+        (
+            ["--estimator", "rcnn", "--model", "m.json", "--option", "devcie=cuda"],
+            "takes no option 'devcie' (it takes: device, model); did you mean 'device'?",
+        ),
+        (["--estimator", "oracle", "--model", "m.json"], "--model: estimator 'oracle' takes no"),
+        (
+            ["--estimator", "rcnn", "--model", "m.json", "--option", "device=cuda"],
+            "--option device=cuda: CUDA is not available in this torch build",
+        ),
+        (
+            ["--estimator", "zero", "--listen", "tcp/127.0.0.1:99999"],
+            "port 99999 is not in 0..65535",
+        ),
+        (["--estimator", "zero", "--connect", "tcp/10.0.0.1:70000"], "port 70000 is not in"),
+        (["--estimator", "zero", "--connect", "nowhere"], "is not of the form PROTO/HOST:PORT"),
+    ],
+    ids=[
+        "unknown-key",
+        "typo-of-device",
+        "model-for-oracle",
+        "cuda",
+        "listen-port",
+        "connect-port",
+        "connect-form",
+    ],
+)
+def test_serve_refuses_bad_options_and_endpoints_before_building(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str], no_cuda: None
+) -> None:
+    """An option key the estimator's factory does not read, a device torch cannot run on and
+    an endpoint with a port beyond 65535 exit 2 naming what is wrong, before the estimator
+    is built (m.json does not exist: loading it would fail otherwise) or a session opened."""
+    assert cli.main(["serve", *argv]) == cli.EXIT_USAGE
+    assert message in capsys.readouterr().err
+
+
+def test_thread_counts_below_one_are_refused_at_parsing(capsys: pytest.CaptureFixture[str]) -> None:
+    """serve --threads 0 or -3 is an argparse error (exit 2) naming --threads."""
+    for n in ("0", "-3"):
+        with pytest.raises(SystemExit) as stop:
+            cli.main(["serve", "--estimator", "zero", "--threads", n])
+        assert stop.value.code == 2
+        assert f"argument --threads: must be >= 1, got {n}" in capsys.readouterr().err

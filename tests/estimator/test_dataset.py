@@ -88,7 +88,7 @@ def test_round_trip(tmp_path: Path) -> None:
             np.testing.assert_array_equal(frames[t], sample(t)["frames"][c])
     with ep.open_frames(0) as ds:  # lazy access reads one frame
         np.testing.assert_array_equal(ds[3], sample(3)["frames"][0])
-        assert ds.chunks == (1, *FRAME) and ds.compression == "lzf"
+        assert ds.dataset.chunks == (1, *FRAME) and ds.dataset.compression == "lzf"
     with h5py.File(path) as f:
         assert f.attrs["schema"] == SCHEMA and f["wrench"].attrs["units"] == "N,N,N,N m,N m,N m"
         assert json.loads(f.attrs["software_versions"])["numpy"] == np.__version__
@@ -193,6 +193,42 @@ def test_foreign_hdf5_is_refused_by_name(tmp_path: Path) -> None:
         del f["wrench"]
     with pytest.raises(DatasetError, match="broken.h5.*wrench"):
         read_episode(broken)
+
+
+def damage_frames(path: Path, camera: int = 0) -> int:
+    """Overwrite the compressed chunk of the middle frame of `camera` with garbage, as a bad
+    disk block would; returns that frame's index. The file still opens and its header and
+    time series read; only decompressing that chunk fails."""
+    with h5py.File(path, "r") as f:
+        ds = f[f"frames/cam{camera}"]
+        assert ds.compression is not None  # the writer compresses: a filter reads each chunk
+        index = ds.shape[0] // 2
+        chunk = ds.id.get_chunk_info(index)  # one frame per chunk
+    with path.open("r+b") as fh:
+        fh.seek(chunk.byte_offset)
+        fh.write(b"\xff" * chunk.size)
+    return int(index)
+
+
+def test_damaged_frames_are_refused_by_name(tmp_path: Path) -> None:
+    """A damaged frame chunk raises DatasetError naming the file and camera from every way of
+    reading frames (lazy indexing, slices, training arrays); the header still reads."""
+    hurt = write_episode(tmp_path / "hurt.h5", n=12)
+    bad = damage_frames(hurt)
+    ep = read_episode(hurt)
+    assert ep.n_samples == 12 and list_episodes(tmp_path) == [hurt]
+    with ep.open_frames(0) as frames:
+        assert len(frames) == 12 and frames.shape == (12, *FRAME)
+        assert frames[0].shape == FRAME  # an intact chunk reads
+        with pytest.raises(DatasetError, match=r"hurt\.h5: damaged frames of camera 0"):
+            frames[bad]
+    assert ep.read_frames(1).shape == (12, *FRAME)  # the other camera is intact
+    with pytest.raises(DatasetError, match=r"hurt\.h5: damaged frames"):
+        ep.read_frames(0)
+    cfg = PreprocessConfig(out_size=16)
+    for realtime in (False, True):
+        with pytest.raises(DatasetError, match=r"hurt\.h5: damaged frames"):
+            load_episode_arrays(hurt, camera=0, preprocess=cfg, realtime=realtime)
 
 
 def make_dataset(root: Path, n_push: int = 6, n_pull: int = 4) -> list[Path]:

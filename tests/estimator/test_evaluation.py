@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from estimator import evaluation
 from estimator.cli import main
 from estimator.estimators.rcnn import load_rcnn
 from estimator.evaluation import describe_model, select_episodes
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
 from estimator.training.trainer import TrainOptions, train
+from tests.estimator.test_dataset import damage_frames
 from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
 
 # ------------------------------------------------------------------------------ metrics
@@ -181,6 +184,63 @@ def test_evaluate_reports_a_bad_model(
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("mode", ["--realtime", "--offline"])
+def test_evaluate_refuses_damaged_frames_by_name(
+    setup: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], mode: str
+) -> None:
+    """Damaged frames in an episode end `evaluate` (streamed or offline) with exit 2 and a
+    message naming the file; nothing is written."""
+    data, model = setup
+    hurt = tmp_path / "data"
+    shutil.copytree(data, hurt)
+    for path in hurt.glob("*.h5"):
+        damage_frames(path)
+    out = tmp_path / "eval"
+    rc = cli(f"evaluate {mode} --no-progress --no-plots", model=model, data=hurt, out=out)
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{hurt}/" in err and ".h5: damaged frames of camera 0" in err
+    assert not out.exists()
+
+
+def test_evaluate_checks_out_device_and_threads_before_scoring(
+    setup: tuple[Path, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    no_cuda: None,
+) -> None:
+    """An --out that is (or lies inside) a file exits 2 naming it, a device this torch build
+    cannot run on or fewer than one thread exit 2 naming the option: all before any episode
+    is scored."""
+    data, model = setup
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("an episode was scored before the arguments were checked")
+
+    monkeypatch.setattr(evaluation, "predict_streaming", not_reached)
+    monkeypatch.setattr(evaluation, "predict_offline", not_reached)
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    for out, reason in ((afile, "exists and is not a folder"), (afile / "sub", "is a file")):
+        for mode in ("--realtime", "--offline"):
+            rc = cli(f"evaluate {mode} --no-progress", model=model, data=data, out=out)
+            err = capsys.readouterr().err
+            assert rc == 2 and f"--out {out}: " in err and reason in err
+    assert afile.read_text() == "keep"
+    base = ["evaluate", "--model", str(model), "--data", str(data), "--out", str(tmp_path / "o")]
+    for words, message in (
+        ("--device cuda", "argument --device: 'cuda': CUDA is not available in this torch build"),
+        ("--device bogus", "argument --device: 'bogus': not a torch device"),
+        ("--threads 0", "argument --threads: must be >= 1, got 0"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main([*base, *words.split()])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(ValueError, match="device 'cuda': CUDA is not available"):
+        evaluation.evaluate(model, data, tmp_path / "o", device="cuda")
+    assert not (tmp_path / "o").exists()
+
+
 # ------------------------------------------------------------------------------ bootstrap
 
 
@@ -268,3 +328,36 @@ def test_compare_two_evaluations_on_the_command_line(
     (tmp_path / "c.json").write_text(json.dumps(other))
     assert cli(f"compare {tmp_path / 'a'} {tmp_path / 'c.json'}") == 2
     assert "other episodes" in capsys.readouterr().err
+
+
+def test_compare_gives_no_interval_for_a_group_of_too_few_episodes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A group of fewer than MIN_EPISODES episodes gets n/a for the interval and the share
+    (null in the JSON) and a note saying why; a larger group gets both."""
+    from estimator.bootstrap import MIN_EPISODES, episode_moments
+
+    rng = np.random.default_rng(3)
+    eps = _episodes(rng, [1.0, 2.0, 1.0, 3.0, 2.0], noise=0.1)
+    tasks = ["push", "push", "push", "push", "pull"]  # 4 push episodes, 1 pull
+    assert tasks.count("pull") < MIN_EPISODES <= tasks.count("push")
+    for name, extra in (("a", 0.0), ("b", 1.0)):
+        rows = [
+            {
+                "episode_id": f"e{k}",
+                "task": task,
+                "moments": episode_moments(y, h + extra * rng.normal(size=h.shape)).to_dict(),
+            }
+            for k, ((y, h), task) in enumerate(zip(eps, tasks, strict=True))
+        ]
+        (tmp_path / f"{name}.json").write_text(json.dumps({"per_episode": rows}))
+    capsys.readouterr()
+    assert cli(f"compare {tmp_path / 'a.json'} {tmp_path / 'b.json'}", resamples=200) == 0
+    out = capsys.readouterr().out
+    res = json.loads(out.strip().splitlines()[-1])
+    assert len(res["push"]["interval95"]) == 6 and len(res["push"]["share_a_better"]) == 6
+    assert res["pull"]["interval95"] is None and res["pull"]["share_a_better"] is None
+    assert "too few for an episode bootstrap" in res["pull"]["note"] and "note" not in res["push"]
+    pull = out.split("pull (1 episodes)")[1].split("all (")[0]
+    assert "%" not in pull and pull.count("n/a") == 12 and "note: 1 episode(s)" in pull
+    assert len(res["pull"]["difference"]) == 6  # the point difference is still given

@@ -14,10 +14,10 @@ from safetensors.numpy import load_file
 
 from estimator.cli import main
 from estimator.evaluation import default_paper_tables
-from estimator.experiments import CASES, CELLS
+from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
-from estimator.experiments.runner import relative_error_pct
+from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
 from estimator.training.trainer import TrainOptions, train
 from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
 
@@ -165,3 +165,51 @@ def test_full_run_needs_data(capsys: pytest.CaptureFixture[str], tmp_path: Path)
     """Without --quick, --data is required: exit code 2 and a message saying so."""
     assert main(["experiments", "--out", str(tmp_path)]) == 2
     assert "--data is required" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("form", ["stem", ".json", ".safetensors"])
+def test_reuse_cnn_takes_every_path_form_of_train(
+    quick: QuickRun, tmp_path: Path, form: str
+) -> None:
+    """--reuse-cnn accepts the model's stem or either of its files, as `train --reuse-cnn`
+    does: the study reuses (and scores as "shipped") the same stem whichever is given."""
+    stem = Path(quick.results["models"]["III-A"]["path"])
+    given = stem if form == "stem" else stem.with_name(stem.name + form)
+    data = Path(quick.results["data"]["train"]["dir"])
+    opts = ExperimentOptions(
+        out_dir=tmp_path / "out", work_dir=tmp_path / "work", data_dir=data, reuse_cnn=given
+    )
+    study = Study(opts, log=lambda line: None)
+    assert study.cnn_from == stem
+    assert study.models["shipped"].path == stem and study.models["shipped"].meta["label"]
+
+
+def test_bad_arguments_are_refused_before_any_work(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    no_cuda: None,
+) -> None:
+    """An --out or --work that is a file exits 2 naming it, a negative seed, an unusable
+    device or zero threads exit 2 naming the option: before any episode is written or read."""
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("the study started before the arguments were checked")
+
+    monkeypatch.setattr(runner, "Study", not_reached)
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    ok = ["--out", str(tmp_path / "o"), "--work", str(tmp_path / "w")]
+    for flag in ("--out", "--work"):
+        argv = ["experiments", "--quick", *ok, flag, str(afile)]
+        assert main(argv) == 2
+        assert f"{flag} {afile}: exists and is not a folder" in capsys.readouterr().err
+    for words, message in (
+        ("--seed -1", "argument --seed: must be >= 0, got -1"),
+        ("--device cuda", "argument --device: 'cuda': CUDA is not available in this torch build"),
+        ("--threads 0", "argument --threads: must be >= 1, got 0"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(["experiments", "--quick", *ok, *words.split()])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert afile.read_text() == "keep" and not (tmp_path / "w").exists()

@@ -140,3 +140,26 @@ def test_refusals_exit_2_naming_the_file(
     data, _ = dataset
     assert "push_a.h5" in run_failing(["inspect", str(data), "--out", out, "--camera", "3"], capsys)
     assert not (tmp_path / "out").exists()  # nothing written on refusal
+
+
+def test_an_out_that_is_a_file_is_refused_before_reading(
+    dataset: tuple[Path, dict[str, npt.NDArray]],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """--out naming a file, or a folder inside one, exits 2 naming it before any episode is
+    read; the file is left as it was."""
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("episodes were read before --out was checked")
+
+    monkeypatch.setattr(inspection, "dataset_stats", not_reached)
+    monkeypatch.setattr(inspection, "episode_panels", not_reached)
+    data, _ = dataset
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    for out, reason in ((afile, "exists and is not a folder"), (afile / "sub", "is a file")):
+        err = run_failing(["inspect", str(data), "--out", str(out)], capsys)
+        assert f"--out {out}: " in err and reason in err
+    assert afile.read_text() == "keep"

@@ -1,4 +1,4 @@
-"""The estimator registry: what each estimator declares about its model file."""
+"""The estimator registry: what each estimator declares about its model file and options."""
 
 from typing import Any
 
@@ -44,3 +44,28 @@ def test_an_estimator_that_does_not_say_is_unknown_not_refused(
     assert registry.takes_model("plugin-function") is None
     with pytest.raises(UnknownEstimatorError, match="unknown estimator 'nope'"):
         registry.takes_model("nope")
+
+
+def test_option_names_come_from_the_factory_signature(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The built-ins read their named parameters (their ``**_`` ignores the rest); a factory
+    with a named ``**kwargs`` may read anything (None); an unknown name raises."""
+    assert registry.option_names("rcnn") == {"model", "device"}
+    assert registry.option_names("tool-lstm") == {"model", "device"}  # inherited __init__
+    assert registry.option_names("armax") == {"model"}
+    assert registry.option_names("zero") == frozenset()
+    assert "gain_per_s" in (registry.option_names("momentum") or ())
+
+    def reads_anything(**options: Any) -> Estimator:
+        raise AssertionError("not built")
+
+    def reads_two(gain: float = 1.0, *, mode: str = "a", **_: Any) -> Estimator:
+        raise AssertionError("not built")
+
+    registry.available()
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    registry.register("reads-anything")(reads_anything)
+    registry.register("reads-two")(reads_two)
+    assert registry.option_names("reads-anything") is None
+    assert registry.option_names("reads-two") == {"gain", "mode"}
+    with pytest.raises(UnknownEstimatorError, match="unknown estimator 'nope'"):
+        registry.option_names("nope")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,14 +14,15 @@ import numpy as np
 import pytest
 import torch
 
-from estimator.checkpoint import load_model, read_model_header
+from estimator.checkpoint import checkpoint_files, load_model, read_model_header
 from estimator.cli import main
+from estimator.estimators.armax import ARMAX_FORMAT
 from estimator.estimators.rcnn import load_rcnn
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.models import RCNN
 from estimator.models.recurrent import PAPER_TABLE3
 from estimator.preprocessing import PreprocessConfig
-from estimator.training import features
+from estimator.training import features, trainer
 from estimator.training.features import cached_features, cached_frames, extract_features
 from estimator.training.presets import (
     CPU_TOOL_INPUT_SCALE,
@@ -37,7 +39,9 @@ from estimator.training.trainer import (
     prepare_data,
     run_dir_of,
     train,
+    train_armax,
 )
+from tests.estimator.test_dataset import damage_frames
 
 CPU = torch.device("cpu")
 
@@ -493,16 +497,23 @@ def test_frame_cache_of_long_episodes_goes_through_disk(
     ]  # no temporary file left behind
 
 
-def test_resume_ends_with_the_same_weights(trained: Path, dataset: Path, tmp_path: Path) -> None:
+def test_resume_ends_with_the_same_weights(
+    trained: Path, dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Interrupted in each stage and resumed, training ends bit-identical to an uninterrupted
-    run (the `trained` fixture: the same options through the CLI)."""
+    run (the `trained` fixture: the same options through the CLI); each resume says the
+    stage and step it goes on from."""
     part = train(_options(dataset, tmp_path / "b" / "m", stop_after=5))
     assert not part.completed
     assert (part.run_dir / "cnn_state.json").is_file()
+    capsys.readouterr()
     again = train(_options(dataset, tmp_path / "b" / "m", stop_after=10, resume=True))
     assert not again.completed  # now interrupted in stage 2
+    assert "cnn: resuming at step 5 of " in capsys.readouterr().out
     done = train(_options(dataset, tmp_path / "b" / "m", resume=True))
     assert done.completed
+    said = capsys.readouterr().out
+    assert "cnn: finished in the run resumed" in said and "lstm: resuming at step " in said
     wa, wb = load_model(trained).model, load_model(done.model.tensors).model
     for (name, ta), tb in zip(wa.state_dict().items(), wb.state_dict().values(), strict=True):
         assert torch.equal(ta, tb), name
@@ -669,3 +680,131 @@ def test_the_data_record_names_the_tissue_look_of_the_training_frames(
             f.attrs["scenario_toml"] = scenario
     opts = _options(tmp_path, tmp_path / "model")
     assert prepare_data(opts).describe(opts)["tissue_textures"] == textures
+
+
+# ------------------------------------------------------------------------------ refusals
+
+
+def _argparse_exit(argv: list[str]) -> int:
+    """The exit code argparse gives `estimator ARGV` (it raises SystemExit on a bad value)."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    return int(stop.value.code or 0)
+
+
+@pytest.mark.parametrize(
+    ("words", "message"),
+    [
+        ("--seed -1", "argument --seed: must be >= 0, got -1"),
+        ("--case armax --seed -1", "argument --seed: must be >= 0, got -1"),
+        ("--threads 0", "argument --threads: must be >= 1, got 0"),
+        ("--threads -3", "argument --threads: must be >= 1, got -3"),
+        ("--max-train-episodes 0", "argument --max-train-episodes: must be >= 1"),
+        ("--device cuda", "argument --device: 'cuda': CUDA is not available in this torch build"),
+        ("--device bogus", "argument --device: 'bogus': not a torch device"),
+    ],
+    ids=["seed", "armax-seed", "threads-0", "threads-neg", "max-train", "cuda", "bogus"],
+)
+def test_bad_values_are_refused_at_parsing_naming_the_option(
+    dataset: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    no_cuda: None,
+    words: str,
+    message: str,
+) -> None:
+    """A negative seed, fewer than one thread or episode, and a device this torch build
+    cannot run on exit 2 at argument parsing, naming the option; no MODEL.run/ is made."""
+    out = tmp_path / "m"
+    argv = ["train", "--data", str(dataset), "--out", str(out), "--preset", "quick"]
+    assert _argparse_exit([*argv, *words.split()]) == 2
+    assert message in capsys.readouterr().err
+    assert not run_dir_of(out).exists() and not any(tmp_path.iterdir())
+
+
+def test_library_refuses_bad_values_before_reading_data(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, no_cuda: None
+) -> None:
+    """`train` and `train_armax` refuse a negative seed, zero threads and an unusable device
+    (naming the option) before any episode is read or a run directory made."""
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("episodes were read before the options were checked")
+
+    monkeypatch.setattr(trainer, "prepare_data", not_reached)
+    out = tmp_path / "m"
+    for bad, match in (
+        ({"seed": -1}, "--seed must be >= 0"),
+        ({"threads": 0}, "--threads must be >= 1"),
+        ({"device": "cuda"}, "--device 'cuda': CUDA is not available in this torch build"),
+        ({"device": "bogus"}, "--device 'bogus': not a torch device"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            train(_options(dataset, out, **bad))
+        with pytest.raises(ValueError, match=match):
+            train_armax(_options(dataset, out, case="armax", **bad))
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("case", ["III", "armax"])
+def test_out_under_a_file_is_refused_before_reading_data(
+    dataset: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    case: str,
+) -> None:
+    """--out inside a file exits 2 naming --out and the file, before any episode is read."""
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("episodes were read before --out was checked")
+
+    monkeypatch.setattr(trainer, "prepare_data", not_reached)
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    rc = cli(f"train --case {case} --preset quick --no-progress", data=dataset, out=afile / "m")
+    err = capsys.readouterr().err
+    assert rc == 2 and f"--out {afile / 'm'}: the model's folder {afile} exists and is not" in err
+    assert afile.read_text() == "keep"
+
+
+def test_damaged_frames_fail_train_by_name_and_leave_no_run(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Damaged frames end `train` with exit 2 naming the file; the MODEL.run/ this attempt
+    made is removed (it would block the corrected rerun), one it did not make is kept."""
+    data = tmp_path / "data"
+    shutil.copytree(dataset, data)
+    damage_frames(data / "ep01.h5")
+    out = tmp_path / "m"
+    rc = cli("train --case III --preset quick --no-progress", data=data, out=out)
+    assert rc == 2 and "ep01.h5: damaged frames of camera 0" in capsys.readouterr().err
+    assert not run_dir_of(out).exists() and not out.with_suffix(".json").exists()
+    kept = run_dir_of(out)
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    rc = cli("train --case III --preset quick --no-progress --overwrite", data=data, out=out)
+    assert rc == 2 and "ep01.h5: damaged frames" in capsys.readouterr().err
+    assert (kept / "notes.txt").read_text() == "mine"
+
+
+def test_a_model_at_out_is_replaced_only_with_overwrite(
+    trained: Path, dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Training (RCNN or ARMAX) into a stem that holds a model but no run exits 2 naming
+    --overwrite and leaves the model as it was; ARMAX with --overwrite replaces an RCNN's
+    JSON and removes its now orphaned .safetensors."""
+    stem = tmp_path / "x"
+    for f in checkpoint_files(trained):
+        shutil.copy(f, stem.with_name(stem.name + f.suffix))
+    rcnn = checkpoint_files(stem)
+    before = rcnn.config.read_text()
+    for case in ("armax", "III"):
+        rc = cli(f"train --case {case} --preset quick --no-progress", data=dataset, out=stem)
+        err = capsys.readouterr().err
+        assert rc == 2 and "already hold a model" in err and "--overwrite" in err, case
+        assert rcnn.config.read_text() == before and rcnn.tensors.is_file()
+    assert not run_dir_of(stem).exists()
+    assert cli("train --case armax --overwrite", data=dataset, out=stem) == 0
+    assert json.loads(rcnn.config.read_text())["format"] == ARMAX_FORMAT
+    assert not rcnn.tensors.exists()

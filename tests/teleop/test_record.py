@@ -7,7 +7,11 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 import tomllib
+import weakref
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +19,12 @@ import pytest
 
 from estimator.dataset import list_episodes, read_episode
 from teleop.record import (
+    LOCK_NAME,
     EpisodeDraw,
     RecordError,
     RecordRequest,
     draw_episode,
+    lock_out_dir,
     outside_bands,
     parse_size,
     plan_episodes,
@@ -375,8 +381,8 @@ sys.exit(main(sys.argv[2:]))
 
 def test_sigkilled_recorder_leaves_only_whole_episodes(tmp_path: Path) -> None:
     """`teleop record` killed (-9) inside episode 1: episode 0 is complete, episode 1 only a
-    .tmp that list_episodes ignores; the next run deletes it, completes the set, and
-    `estimator inspect` reads the result."""
+    .tmp that list_episodes ignores; the lock file it leaves stops no one: the next run
+    deletes the .tmp, completes the set, and `estimator inspect` reads the result."""
     scns, out = tiny(tmp_path), tmp_path / "d"
     args = [*map(str, scns), "--episodes", "2", "--out", str(out), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -389,7 +395,11 @@ def test_sigkilled_recorder_leaves_only_whole_episodes(tmp_path: Path) -> None:
         timeout=120,
     )
     assert proc.returncode == -signal.SIGKILL, proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["pull_s0_e0001.h5.tmp", "push_s0_e0000.h5"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        LOCK_NAME,
+        "pull_s0_e0001.h5.tmp",
+        "push_s0_e0000.h5",
+    ]
     assert [p.name for p in list_episodes(out)] == ["push_s0_e0000.h5"]
 
     from estimator.cli import main as estimator_main
@@ -427,3 +437,228 @@ def test_sigterm_unwinds_the_episode_being_written(
         signal.signal(signal.SIGTERM, previous)
     assert exc.value.code == 128 + signal.SIGTERM
     assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]
+
+
+def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGTERM landing in a weakref callback, where Python drops the handler's SystemExit
+    ("Exception ignored"), still ends the recording with 143 at the next observation and
+    leaves no file of that episode (the audit's hang: the episode ran on and was renamed)."""
+    from estimator.dataset import EpisodeWriter
+    from teleop.record import exit_on_sigterm
+
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    real_append = EpisodeWriter.append_observation
+
+    class Referent:
+        pass
+
+    def in_callback(_ref: object) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):  # the handler runs here, inside the callback
+            pass
+
+    def append(self: EpisodeWriter, obs: object) -> None:
+        if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
+            ref = weakref.ref(Referent(), in_callback)  # noqa: F841  (the referent dies now)
+        real_append(self, obs)  # type: ignore[arg-type]
+
+    dropped: list[object] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_value))
+    monkeypatch.setattr(EpisodeWriter, "append_observation", append)
+    previous = signal.getsignal(signal.SIGTERM)
+    exit_on_sigterm()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            record_dataset(RecordRequest(scns, out, episodes=2, progress=False))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert [type(e) for e in dropped] == [SystemExit]  # the first one was swallowed
+    assert exc.value.code == 128 + signal.SIGTERM
+    assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]
+
+
+def test_a_second_recorder_into_the_same_out_is_refused_naming_the_first(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """While a recorder holds --out, `teleop record` into it exits 2 naming the holder's pid
+    and writes nothing; a lock file whose holders are gone (left by kill -9) stops no one."""
+    from teleop import record
+    from teleop.cli import main as teleop_main
+
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    out.mkdir()
+    monkeypatch.setattr(record, "LOCK_WAIT_S", 0.0)
+    args = ["record", *map(str, scns), "--episodes", "1", "--out", str(out), "--quiet"]
+    with lock_out_dir(out, wait_s=0.0):
+        assert teleop_main(args) == 2
+    err = capsys.readouterr().err
+    assert f"another teleop record appears to be writing into {out} (pid {os.getpid()} " in err
+    assert list(out.iterdir()) == []  # the holder removed its lock file on leaving
+    (out / LOCK_NAME).write_text("999999999 teleop record\n")  # stale: no one holds it
+    with lock_out_dir(out, wait_s=0.0) as path:
+        assert path.read_text() == f"{os.getpid()} teleop record\n"
+
+
+# --- stopping a multi-worker recorder from outside (real `teleop record` processes) ---------
+
+# Loaded by every interpreter of a recorder started with PYTHONPATH pointing at it: with
+# RECORD_FAULT set, each worker's episode misbehaves at its third sample.
+FAULTS = """
+import os
+fault = os.environ.get("RECORD_FAULT")
+if fault:
+    import time, weakref
+    from pathlib import Path
+    from estimator.dataset import EpisodeWriter
+    real = EpisodeWriter.append_observation
+
+    class Referent:
+        pass
+
+    def spin(_ref):  # a weakref callback: Python drops an exception raised in here
+        Path(os.environ["RECORD_FAULT_MARKS"], str(os.getpid())).touch()
+        t = time.monotonic()
+        while time.monotonic() - t < 30.0:
+            pass
+
+    def append(self, obs):
+        if self.n_samples == 2:
+            if fault == "die":
+                os._exit(3)
+            ref = weakref.ref(Referent(), spin)  # "swallow": spin until a signal comes
+        real(self, obs)
+
+    EpisodeWriter.append_observation = append
+"""
+
+
+def group_pids(pgid: int) -> set[int]:
+    """The live (not zombie) processes of process group `pgid`, from /proc."""
+    pids = set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.add(int(d.name))
+    return pids
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float, what: str) -> None:
+    """Poll `cond` until it holds; fail naming `what` after `timeout_s` [s]."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"still waiting after {timeout_s} s for {what}")
+        time.sleep(0.05)
+
+
+@contextmanager
+def recorder(
+    tmp_path: Path, out: Path, fault: str = "", duration_s: float = 2.0
+) -> Iterator[tuple[subprocess.Popen[bytes], Path, Path]]:
+    """`teleop record` of 2 tiny episodes on 2 workers, in a session of its own (as a shell
+    starts it); yields the process, its stderr file and the fault marks folder. Whatever is
+    left of its process group is killed on leaving."""
+    inject, marks = tmp_path / "inject", tmp_path / "marks"
+    inject.mkdir(exist_ok=True)
+    marks.mkdir(exist_ok=True)
+    (inject / "sitecustomize.py").write_text(FAULTS)
+    env = dict(
+        os.environ,
+        PYTHONPATH=f"{inject}{os.pathsep}{ROOT}",
+        RECORD_FAULT=fault,
+        RECORD_FAULT_MARKS=str(marks),
+    )
+    scns = tiny(tmp_path)
+    args = [*map(str, scns), "--episodes", "2", "--workers", "2", "--out", str(out)]
+    stderr = tmp_path / f"stderr_{out.name}.txt"
+    with stderr.open("wb") as err:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "teleop.cli",
+                "record",
+                *args,
+                "--set",
+                f"duration_s={duration_s}",
+            ],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=True,
+        )
+    try:
+        yield proc, stderr, marks
+    finally:
+        for pid in group_pids(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+        proc.wait(10)
+
+
+def both_mid_episode(out: Path) -> bool:
+    return len(list(out.glob("*.h5.tmp"))) == 2
+
+
+@pytest.mark.parametrize("fault", ["", "swallow"])
+def test_ctrl_c_stops_every_worker_and_exits_130(tmp_path: Path, fault: str) -> None:
+    """SIGINT to the process group (Ctrl-C) while both workers record: exit 130 within
+    seconds, every process of the group gone, no episode under its final name and no .tmp;
+    also when both workers sit in a weakref callback that drops their SIGTERM ("swallow")."""
+    out = tmp_path / "d"
+    with recorder(tmp_path, out, fault) as (proc, stderr, marks):
+        wait_until(
+            lambda: "0/2" in stderr.read_text(errors="replace"), 45, "the first progress line"
+        )
+        if fault:
+            wait_until(lambda: len(list(marks.iterdir())) == 2, 45, "both workers to spin")
+        else:
+            wait_until(lambda: both_mid_episode(out), 45, "both workers to start writing")
+        assert len(group_pids(proc.pid)) >= 3  # the recorder and its two workers
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(20) == 130, stderr.read_text(errors="replace")
+        wait_until(lambda: not group_pids(proc.pid), 10, "the workers to exit")
+    assert "interrupted" in stderr.read_text(errors="replace")
+    assert sorted(p.name for p in out.iterdir()) == []
+
+
+def test_sigkilled_recorder_takes_its_workers_along_and_a_rerun_completes(
+    tmp_path: Path,
+) -> None:
+    """`kill -9` of a recorder while both workers record: the workers notice, unwind and
+    exit without renaming their episodes into place; the same command rerun at once records
+    both episodes and exits 0."""
+    out = tmp_path / "d"
+    with recorder(tmp_path, out) as (proc, stderr, _):
+        wait_until(lambda: both_mid_episode(out), 45, "both workers to start writing")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        wait_until(lambda: not group_pids(proc.pid), 15, "the orphaned workers to exit")
+        assert not list(out.glob("*.h5")), stderr.read_text(errors="replace")
+        assert not list(out.glob("*.tmp"))  # they unwound (SIGTERM) rather than died
+    with recorder(tmp_path, out) as (rerun, stderr, _):
+        assert rerun.wait(60) == 0, stderr.read_text(errors="replace")
+    assert [p.name for p in list_episodes(out)] == ["pull_s0_e0001.h5", "push_s0_e0000.h5"]
+    assert not (out / LOCK_NAME).exists()
+
+
+def test_a_worker_that_dies_stops_the_recorder_naming_it(tmp_path: Path) -> None:
+    """A worker that dies without a word (os._exit in its episode) makes `teleop record`
+    exit 1 at once with an error naming the worker's pid, episode and exit code, instead
+    of waiting for its episode forever; the other worker is stopped too."""
+    out = tmp_path / "d"
+    with recorder(tmp_path, out, fault="die") as (proc, stderr, _):
+        rc = proc.wait(60)
+        wait_until(lambda: not group_pids(proc.pid), 10, "the other worker to exit")
+    err = stderr.read_text(errors="replace")
+    assert rc == 1, err
+    assert "error: worker pid " in err and "died while recording " in err, err
+    assert "(exit code 3)" in err
+    assert not list(out.glob("*.h5")) and not (out / LOCK_NAME).exists()
