@@ -46,13 +46,16 @@ data: setup
 	  --episodes 16 --seed 1 --workers 2 --test-set --out data/test
 
 # The shipped models (docs/training.md): compact RCNN III-A, and the baselines it is compared to.
+# --overwrite: they replace the shipped files (an interrupted RCNN run goes on with the same
+# command and --resume in place of --overwrite).
 model: setup
 	$(VENV)/bin/estimator train --data data/train --case III --loss A --backbone compact \
 	  --preset cpu --train-preprocessing realtime --tool-position-jitter 0.004 --seed 0 \
-	  --threads 2 --out models/rcnn_compact_IIIA
+	  --threads 2 --overwrite --out models/rcnn_compact_IIIA
 	$(VENV)/bin/estimator train --data data/train --case I --loss A --preset cpu \
-	  --train-preprocessing realtime --seed 0 --threads 2 --out models/tool_lstm_IA
-	$(VENV)/bin/estimator train --data data/train --case armax --seed 0 --out models/armax
+	  --train-preprocessing realtime --seed 0 --threads 2 --overwrite --out models/tool_lstm_IA
+	$(VENV)/bin/estimator train --data data/train --case armax --seed 0 --overwrite \
+	  --out models/armax
 
 test: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . && $(VENV)/bin/mypy

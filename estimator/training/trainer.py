@@ -705,8 +705,9 @@ def check_train_options(opts: TrainOptions) -> None:
     existing = [f for f in files if f.exists()]
     if existing:
         raise ValueError(
-            f"--out {opts.out}: {' and '.join(map(str, existing))} already hold a model; "
-            "pass --overwrite to replace it"
+            f"--out {opts.out}: {' and '.join(map(str, existing))} "
+            f"{'hold' if len(existing) > 1 else 'holds'} a model already; pass --overwrite to "
+            "replace it"
         )
 
 

@@ -802,7 +802,7 @@ def test_a_model_at_out_is_replaced_only_with_overwrite(
     for case in ("armax", "III"):
         rc = cli(f"train --case {case} --preset quick --no-progress", data=dataset, out=stem)
         err = capsys.readouterr().err
-        assert rc == 2 and "already hold a model" in err and "--overwrite" in err, case
+        assert rc == 2 and "a model already" in err and "--overwrite" in err, case
         assert rcnn.config.read_text() == before and rcnn.tensors.is_file()
     assert not run_dir_of(stem).exists()
     assert cli("train --case armax --overwrite", data=dataset, out=stem) == 0
