@@ -411,13 +411,27 @@ def test_sigkilled_recorder_leaves_only_whole_episodes(tmp_path: Path) -> None:
     assert (tmp_path / "inspect" / "stats.json").is_file()
 
 
+def _record_under_sigterm_handler(scns: list[Path], out: Path) -> object:
+    """Record two episodes with the recorder's SIGTERM handler installed (as the CLI does);
+    returns the exit code of the SystemExit it must end with."""
+    from teleop.record import exit_on_sigterm
+
+    previous = signal.getsignal(signal.SIGTERM)
+    exit_on_sigterm()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            record_dataset(RecordRequest(scns, out, episodes=2, progress=False))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return exc.value.code
+
+
 def test_sigterm_unwinds_the_episode_being_written(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """With exit_on_sigterm (the CLI and every worker install it), SIGTERM inside an episode
     exits with 143 and deletes that episode's .tmp: `kill` and Pool.terminate leave no debris."""
     from estimator.dataset import EpisodeWriter
-    from teleop.record import exit_on_sigterm
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     real_append = EpisodeWriter.append_observation
@@ -428,14 +442,8 @@ def test_sigterm_unwinds_the_episode_being_written(
         real_append(self, obs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(EpisodeWriter, "append_observation", append)
-    previous = signal.getsignal(signal.SIGTERM)
-    exit_on_sigterm()
-    try:
-        with pytest.raises(SystemExit) as exc:
-            record_dataset(RecordRequest(scns, out, episodes=2, progress=False))
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    assert exc.value.code == 128 + signal.SIGTERM
+    code = _record_under_sigterm_handler(scns, out)
+    assert code == 128 + signal.SIGTERM
     assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]
 
 
@@ -446,7 +454,6 @@ def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
     ("Exception ignored"), still ends the recording with 143 at the next observation and
     leaves no file of that episode (the audit's hang: the episode ran on and was renamed)."""
     from estimator.dataset import EpisodeWriter
-    from teleop.record import exit_on_sigterm
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     real_append = EpisodeWriter.append_observation
@@ -467,15 +474,9 @@ def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
     dropped: list[object] = []
     monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_value))
     monkeypatch.setattr(EpisodeWriter, "append_observation", append)
-    previous = signal.getsignal(signal.SIGTERM)
-    exit_on_sigterm()
-    try:
-        with pytest.raises(SystemExit) as exc:
-            record_dataset(RecordRequest(scns, out, episodes=2, progress=False))
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    code = _record_under_sigterm_handler(scns, out)
     assert [type(e) for e in dropped] == [SystemExit]  # the first one was swallowed
-    assert exc.value.code == 128 + signal.SIGTERM
+    assert code == 128 + signal.SIGTERM
     assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5"]
 
 
