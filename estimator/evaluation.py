@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from estimator.base import Estimator
-from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
+from estimator.bootstrap import MIN_EPISODES, episode_moments, pcc_interval, pooled_pcc
 from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
 from estimator.checks import check_device, check_out_dir
 from estimator.dataset import (
@@ -252,7 +252,8 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     """Metrics of the concatenated samples of `preds` (physical and normalized RMSE),
     `pcc_episode_mean`: the mean over episodes of each episode's PCC (episodes where a
     component is constant are left out of that component's mean), and `pcc_ci95`: per
-    component the 95 % episode-bootstrap interval of the pooled PCC (estimator.bootstrap)."""
+    component the 95 % episode-bootstrap interval of the pooled PCC (estimator.bootstrap), null
+    for a group of fewer than `bootstrap.MIN_EPISODES` episodes."""
     if not preds:
         return {"n_episodes": 0, "n_samples": 0}
     y = np.concatenate([p.target for p in preds])
@@ -272,8 +273,12 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     out["pcc_episode_mean"] = json_floats(
         np.where(counted > 0, sums / np.maximum(counted, 1), np.nan)
     )
-    # How much the pooled PCC depends on which episodes were drawn (estimator.bootstrap).
-    out["pcc_ci95"] = [json_floats(row) for row in pcc_interval(moments)]
+    # How much the pooled PCC depends on which episodes were drawn (estimator.bootstrap);
+    # with fewer than MIN_EPISODES there is nothing to resample: null, as in `compare`.
+    if len(moments) >= MIN_EPISODES:
+        out["pcc_ci95"] = [json_floats(row) for row in pcc_interval(moments)]
+    else:
+        out["pcc_ci95"] = [[None, None] for _ in WRENCH_COMPONENTS]
     out["rmse"] = json_floats(rmse(y, yh))
     out["rmse_normalized"] = norm["rmse_normalized"]
     out["rmse_normalized_mean"] = norm["rmse_normalized_mean"]

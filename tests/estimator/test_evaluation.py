@@ -361,3 +361,24 @@ def test_compare_gives_no_interval_for_a_group_of_too_few_episodes(
     pull = out.split("pull (1 episodes)")[1].split("all (")[0]
     assert "%" not in pull and pull.count("n/a") == 12 and "note: 1 episode(s)" in pull
     assert len(res["pull"]["difference"]) == 6  # the point difference is still given
+
+
+def test_pcc_interval_is_null_below_the_bootstrap_minimum() -> None:
+    """A group of fewer than bootstrap.MIN_EPISODES episodes has nothing to resample: its
+    pcc_ci95 is null (as compare's interval), not a zero-width interval that claims
+    certainty; from the minimum on, the interval holds the pooled PCC."""
+    from estimator.bootstrap import MIN_EPISODES
+    from estimator.evaluation import EpisodePrediction, group_metrics
+
+    rng = np.random.default_rng(0)
+
+    def episode(k: int) -> EpisodePrediction:
+        y = rng.normal(size=(50, 6)) * (1 + k)
+        yh = y + rng.normal(scale=0.5, size=y.shape)
+        return EpisodePrediction(f"e{k}", "push", np.arange(50) * 0.02, y, yh, y / 5, yh / 5)
+
+    few = group_metrics([episode(k) for k in range(MIN_EPISODES - 1)])
+    assert few["pcc_ci95"] == [[None, None]] * 6
+    enough = group_metrics([episode(k) for k in range(MIN_EPISODES + 3)])
+    for (lo, hi), r in zip(enough["pcc_ci95"], enough["pcc"], strict=True):
+        assert lo is not None and hi is not None and lo <= r <= hi
