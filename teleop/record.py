@@ -670,7 +670,7 @@ def _stop_signals() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _signals_deferred() -> Iterator[None]:
+def _signals_only_remembered() -> Iterator[None]:
     """SIGINT and SIGTERM only remembered, not raised: a second Ctrl-C must not cut short the
     stopping of the workers (which is bounded by STOP_WAIT_S)."""
     if threading.current_thread() is not threading.main_thread():
@@ -866,7 +866,7 @@ def _stop_workers(pool: list[_Worker], terminate: bool) -> None:
     """Wait for the workers to exit, after SIGTERM if `terminate` (they unwind their episodes,
     deleting the .tmp); SIGKILL those still there after STOP_WAIT_S (a .tmp stays, which the
     next run deletes)."""
-    with _signals_deferred():
+    with _signals_only_remembered():
         started = [w for w in pool if w.process.pid is not None]
         if terminate:
             for w in started:

@@ -35,8 +35,9 @@ class RunRequest:
     progress: bool = True
 
 
-def resolve(req: RunRequest) -> Scenario:
-    """The scenario with the command line applied (command-line flags win over --set)."""
+def resolve(req: RunRequest, say: bool = True) -> Scenario:
+    """The scenario with the command line applied (command-line flags win over --set); with
+    `say`, a note on stderr when a learned estimator falls back to its shipped model."""
     extra = list(req.overrides)
     if req.estimator:
         extra.append(f'estimator.name="{req.estimator}"')
@@ -51,11 +52,12 @@ def resolve(req: RunRequest) -> Scenario:
     scn = load_scenario(req.scenario, extra)
     shipped = default_model(scn)
     if shipped is not None:
-        print(
-            f"teleop: {scn.estimator.name} uses {shipped} (the shipped model; --model picks "
-            "another)",
-            file=sys.stderr,
-        )
+        if say:
+            print(
+                f"teleop: {scn.estimator.name} uses {shipped} (the shipped model; --model "
+                "picks another)",
+                file=sys.stderr,
+            )
         scn = load_scenario(req.scenario, [*extra, f'estimator.model="{shipped.as_posix()}"'])
     return scn
 
@@ -137,16 +139,16 @@ def check_estimator(scn: Scenario) -> None:
         )
 
 
-def prepare(req: RunRequest) -> Scenario:
+def prepare(req: RunRequest, say: bool = True) -> Scenario:
     """The resolved scenario of `req` once everything that can be checked without running
     has been: the scenario and overrides, the estimator and model, the output folder.
-    Starts and writes nothing.
+    Starts and writes nothing; `say` as in `resolve`.
 
     Raises:
         ConfigError, FileNotFoundError, UnknownEstimatorError: see `check_estimator`,
             `check_out_dir` and `load_scenario`.
     """
-    scn = resolve(req)
+    scn = resolve(req, say)
     check_estimator(scn)
     check_out_dir(req.out)
     return scn

@@ -84,7 +84,7 @@ def check_study(req: StudyRequest) -> None:
     for scenario in req.scenarios:
         for est in req.estimators:
             for seed in range(req.seeds):
-                prepare(run_request(req, scenario, est, seed))
+                prepare(run_request(req, scenario, est, seed), say=False)  # runs say it
 
 
 def run_study(req: StudyRequest) -> dict[str, Any]:
