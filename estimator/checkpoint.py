@@ -154,15 +154,29 @@ _DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 @contextlib.contextmanager
 def signals_deferred() -> Iterator[None]:
     """Hold SIGINT and SIGTERM until the block ends (main thread; a no-op elsewhere): a
-    KeyboardInterrupt then comes after both files of a pair are written, not between them."""
+    KeyboardInterrupt then comes after both files of a pair are written, not between them.
+
+    The signals are not masked but caught by a handler that remembers them, and raised again
+    once the block is over: a process-directed signal may be delivered to any thread that
+    does not block it (torch's worker threads), and Python runs its handler in the main
+    thread whichever thread received it, so a mask on the main thread alone does not hold it.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED_SIGNALS)
+    caught: list[int] = []
+
+    def remember(signum: int, _frame: object) -> None:
+        caught.append(signum)
+
+    before = {s: signal.signal(s, remember) for s in _DEFERRED_SIGNALS}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, handler in before.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        for s in dict.fromkeys(caught):  # each once, in the order they came
+            signal.raise_signal(s)
 
 
 def _write_pair(

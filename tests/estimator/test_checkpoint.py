@@ -276,3 +276,23 @@ def test_ctrl_c_during_a_save_lands_after_it() -> None:
             os.kill(os.getpid(), signal.SIGINT)
             reached = True  # no KeyboardInterrupt inside the block
     assert reached
+
+
+def test_ctrl_c_received_by_another_thread_during_a_save_lands_after_it() -> None:
+    """A process-directed signal may reach any thread (torch's workers, not the main one);
+    it is held back all the same, and the handlers in place before the block are back
+    after it."""
+    import threading
+
+    before = signal.getsignal(signal.SIGINT)
+    reached = False
+    with pytest.raises(KeyboardInterrupt):
+        with signals_deferred():
+            sender = threading.Thread(target=signal.raise_signal, args=(signal.SIGINT,))
+            sender.start()
+            sender.join()
+            for _ in range(1000):  # bytecodes in the main thread: where a handler would run
+                reached = not reached
+            reached = True
+    assert reached
+    assert signal.getsignal(signal.SIGINT) is before
