@@ -175,8 +175,8 @@ def signals_deferred() -> Iterator[None]:
     finally:
         for s, handler in before.items():
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
-        for s in dict.fromkeys(caught):  # each once, in the order they came
-            signal.raise_signal(s)
+        for signum in dict.fromkeys(caught):  # each once, in the order they came
+            signal.raise_signal(signum)
 
 
 def _write_pair(
