@@ -123,6 +123,14 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="stage 2: window length T of the training sequences (default: the preset's, "
         "the paper's 64); the trained model runs over whole episodes whatever T",
     )
+    p.add_argument(
+        "--tool-readout",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="case I/III: add a head term linear in the tool inputs, its gains set by the "
+        "LSTM state, so estimates can exceed the forces of training (not the paper's; "
+        "default: the preset's, off; see docs/training.md)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in MODEL.run/")
     p.add_argument(
         "--overwrite",
@@ -229,6 +237,7 @@ def _run(args: argparse.Namespace) -> int:
             stored_state_share=args.stored_state_share,
             tool_position_jitter_m=args.tool_position_jitter_m,
             time_steps=args.time_steps,
+            tool_readout=args.tool_readout,
             max_train_episodes=args.max_train_episodes,
             max_heldout_episodes=args.max_heldout_episodes,
             resume=args.resume,

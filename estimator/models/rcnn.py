@@ -77,6 +77,10 @@ class RCNNConfig:
             first layer's input, and the video-first fit learned the pulling forces' lateral
             components (which the tool path determines, in world axes, whatever the view)
             poorly; see docs/training.md.
+        tool_readout: False (the paper): the wrench is a linear function of the last
+            recurrent layer's output. True (case I and III): plus phi_tool times a matrix
+            that output sets (`RecurrentRegressor`'s `readout_inputs`), so the estimate can
+            grow with the tool's travel beyond the forces of training; see docs/training.md.
         normalization: Placeholder for the scales the estimator applies outside the model,
             normalized = (physical - offset) * scale, per key in `NORMALIZATION_KEYS`
             (tool_* of length tool_dim, wrench_* of length 6). Empty: identity.
@@ -98,6 +102,7 @@ class RCNNConfig:
     time_steps: int = 64
     tool_velocity_gain: float = 0.0
     tool_input_scale: float = 1.0
+    tool_readout: bool = False
     normalization: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -134,6 +139,10 @@ class RCNNConfig:
             )
         if not isinstance(self.peephole, bool):
             raise ValueError(f"peephole: must be true or false, got {self.peephole!r}")
+        if not isinstance(self.tool_readout, bool):
+            raise ValueError(f"tool_readout: must be true or false, got {self.tool_readout!r}")
+        if self.tool_readout and not self.uses_tool:
+            raise ValueError(f"tool_readout: case {self.case} has no tool data to read out")
         lengths = {"tool": self.tool_dim, "wrench": 6}
         for key, values in self.normalization.items():
             if key not in NORMALIZATION_KEYS:
@@ -285,6 +294,7 @@ class RCNN(nn.Module):
             cell=config.cell,
             dropout=config.dropout,
             peephole=config.peephole,
+            readout_inputs=config.tool_input_dim if config.tool_readout else 0,
         )
         self._state: RecurrentState | None = None
         self._prev_tool: Tensor | None = None  # last streamed tool vector (velocity inputs)

@@ -163,6 +163,14 @@ CELLS: dict[str, Callable[[int, int, bool], nn.Module]] = {
 class RecurrentRegressor(nn.Module):
     """Stacked recurrent layers with dropout at each layer's output and a linear wrench head.
 
+    With `readout_inputs` = m > 0 the head has a second, input-linear term (not in the
+    paper): the last m input columns z_t (phi_tool) enter the output through a matrix the
+    last layer's output sets, y_t = W h_t + b + G(h_t) z_t, G(h) = reshape(W_g h + b_g) of
+    (6, m). The paper's head is bounded by |h| <= 1, so it cannot give forces beyond those it
+    was trained on; this term grows linearly with the tool's travel where the state says the
+    tool is in contact, i.e. it can read a press deeper than any in training as a stiffer
+    spring. W_g and b_g start at zero, so training starts from the paper's model.
+
     Args:
         input_dim: Features per time step D (4 or 8 tool, 4096 video, 4100 both in the paper).
         hidden: Cells per layer (paper: 64 for case I, 256 for II and III).
@@ -170,6 +178,8 @@ class RecurrentRegressor(nn.Module):
         cell: "cifg" (paper), "lstm" or "gru".
         dropout: Dropout probability at the output of every layer (paper: 0.75 / 0.25).
         peephole: Peephole connections (CIFG only).
+        readout_inputs: m, the trailing input columns of the input-linear head term
+            (0: the paper's linear head only).
 
     The network is causal: the output at t depends on inputs up to t only.
     """
@@ -182,8 +192,11 @@ class RecurrentRegressor(nn.Module):
         cell: str = "cifg",
         dropout: float = 0.0,
         peephole: bool = False,
+        readout_inputs: int = 0,
     ) -> None:
         super().__init__()
+        if not 0 <= readout_inputs <= input_dim:
+            raise ValueError(f"readout_inputs must be in [0, {input_dim}], got {readout_inputs}")
         if cell not in CELLS:
             raise ValueError(f"unknown cell {cell!r}; choose one of {sorted(CELLS)}")
         if layers < 1:
@@ -199,6 +212,13 @@ class RecurrentRegressor(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
         self.head = nn.Linear(hidden, WRENCH_DIM)
+        self.readout_inputs = readout_inputs
+        #: G(h) of the input-linear head term, (6 * m) outputs; None without it.
+        self.readout_gain: nn.Linear | None = None
+        if readout_inputs:
+            self.readout_gain = nn.Linear(hidden, WRENCH_DIM * readout_inputs)
+            nn.init.zeros_(self.readout_gain.weight)
+            nn.init.zeros_(self.readout_gain.bias)
 
     def initial_state(
         self, batch: int, device: torch.device | None = None, dtype: torch.dtype | None = None
@@ -231,6 +251,10 @@ class RecurrentRegressor(nn.Module):
             cs.append(c)
             layer_in = self.drop(h)
         y = self.head(layer_in)  # (B, 6)
+        if self.readout_gain is not None:
+            gain = self.readout_gain(layer_in).view(-1, WRENCH_DIM, self.readout_inputs)
+            z = x_t[:, -self.readout_inputs :, None]  # (B, m, 1)
+            y = y + torch.bmm(gain, z)[..., 0]
         return y, RecurrentState(h=torch.stack(hs), c=torch.stack(cs))
 
     def forward(self, x: Tensor, state: RecurrentState | None = None) -> Tensor:
@@ -250,6 +274,7 @@ class RecurrentRegressor(nn.Module):
             "cell": self.cell_type,
             "dropout": self.drop.p,
             "peephole": self.peephole,
+            "readout_inputs": self.readout_inputs,
         }
 
     @classmethod

@@ -269,6 +269,11 @@ class TrainingPlan:
             raise ValueError(f"time steps: must be an integer of at least 2, got {steps!r}")
         return dataclasses.replace(self, model=dataclasses.replace(self.model, time_steps=steps))
 
+    def with_tool_readout(self, on: bool) -> TrainingPlan:
+        """This plan with (or without) the input-linear head term on phi_tool
+        (`RCNNConfig.tool_readout`); refused for case II, which has no tool data."""
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, tool_readout=on))
+
     def with_cell(self, cell: str) -> TrainingPlan:
         """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`)."""
         return dataclasses.replace(self, model=dataclasses.replace(self.model, cell=cell))

@@ -583,6 +583,8 @@ class TrainOptions:
         tool_position_jitter_m: Stage 2's translation augmentation of the tool positions
             (`LSTMStageConfig.tool_position_jitter_m`; None: the preset's).
         time_steps: Stage 2's window length T (`RCNNConfig.time_steps`; None: the preset's).
+        tool_readout: The input-linear head term on phi_tool (`RCNNConfig.tool_readout`;
+            None: the preset's, off).
         max_train_episodes, max_heldout_episodes: Use at most this many episodes of each side
             of the split (None: the preset's limit, if any).
         resume: Continue the run in ``<out>.run/``.
@@ -618,6 +620,7 @@ class TrainOptions:
     stored_state_share: float | None = None
     tool_position_jitter_m: float | None = None
     time_steps: int | None = None
+    tool_readout: bool | None = None
     max_train_episodes: int | None = None
     max_heldout_episodes: int | None = None
     resume: bool = False
@@ -929,6 +932,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan = plan.with_tool_position_jitter(opts.tool_position_jitter_m)
     if opts.time_steps is not None:
         plan = plan.with_time_steps(opts.time_steps)
+    if opts.tool_readout is not None:
+        plan = plan.with_tool_readout(opts.tool_readout)
     if opts.stored_state is not None or opts.stored_state_share is not None:
         plan = plan.with_stored_state(
             plan.lstm.stored_state if opts.stored_state is None else opts.stored_state,
@@ -960,6 +965,8 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         plan_record["lstm"].pop("stored_state_share", None)
     if not plan.lstm.tool_position_jitter_m:  # the same: absent when off
         plan_record["lstm"].pop("tool_position_jitter_m", None)
+    if not plan.model.tool_readout:  # the same: absent when off
+        plan_record["model"].pop("tool_readout", None)
     record = {
         "plan": plan_record,
         "seed": opts.seed,

@@ -470,3 +470,61 @@ def test_rcnn_config_rejects_invalid_values(changes: dict[str, object], key: str
     """Invalid or unknown config values raise ValueError naming the key."""
     with pytest.raises(ValueError, match=f"^{key}"):
         RCNNConfig.from_dict({**RCNNConfig().to_dict(), **changes})
+
+
+def test_tool_readout_starts_as_the_paper_head_and_adds_state_set_gains_on_the_tool() -> None:
+    """With `readout_inputs` m the head adds G(h) z over the last m input columns: zero at
+    initialization (the paper's model exactly); after it, y = W h + b + G(h) z at every step,
+    which grows with z without bound, where the paper's head stays within |W| |h| + |b|."""
+    torch.manual_seed(0)
+    paper = RecurrentRegressor(5, 8, layers=2, readout_inputs=0).eval()
+    gated = RecurrentRegressor(5, 8, layers=2, readout_inputs=2).eval()
+    gated.load_state_dict(paper.state_dict(), strict=False)
+    x = torch.randn(3, 7, 5)
+    with torch.no_grad():
+        assert torch.equal(paper(x), gated(x))  # G = 0 at initialization
+        assert gated.readout_gain is not None
+        gated.readout_gain.weight.normal_()
+        gated.readout_gain.bias.normal_()
+        state = None
+        for t in range(7):
+            y, state = gated.step(x[:, t], state)
+            h = state.h[-1]  # the last layer's output (eval: no dropout)
+            gain = gated.readout_gain(h).view(3, 6, 2)
+            expected = gated.head(h) + (gain @ x[:, t, 3:, None])[..., 0]
+            torch.testing.assert_close(y, expected)
+        bound = paper.head.weight.abs().sum(1) + paper.head.bias.abs()
+        huge = 1e4 * torch.randn(2, 5, 5)
+        assert (paper(huge).abs() <= bound + 1e-5).all()
+        assert (gated(huge).abs() > 10 * bound).any()
+    with pytest.raises(ValueError, match="readout_inputs"):
+        RecurrentRegressor(3, 4, readout_inputs=4)
+
+
+def test_rcnn_tool_readout_streams_like_the_sequence_and_round_trips() -> None:
+    """An RCNN with tool_readout reads phi_tool (the trailing columns of Phi, velocity
+    inputs included) in its head; forward and streaming agree, the config rebuilds it, and
+    a case without tool data refuses it."""
+    torch.manual_seed(1)
+    cfg = RCNNConfig(case="III", hidden=8, layers=1, input_size_px=32, feature_dim=16,
+                     tool_velocity_gain=20.0, tool_input_scale=4.0, tool_readout=True)  # fmt: skip
+    model = RCNN(cfg).eval()
+    assert model.recurrent.readout_inputs == 8 + 3
+    assert model.recurrent.readout_gain is not None
+    with torch.no_grad():
+        model.recurrent.readout_gain.weight.normal_()
+    frames, tool = torch.randn(1, 6, 3, 32, 32), torch.randn(1, 6, 8)
+    with torch.no_grad():
+        batch = model(frames, tool)[0]
+    model.reset_state()
+    streamed = torch.stack([model.step(frames[0, t], tool[0, t]) for t in range(6)])
+    torch.testing.assert_close(batch, streamed)
+    again = RCNN.from_config(model.config_dict())
+    assert again.config.tool_readout and again.recurrent.readout_inputs == 11
+    assert "readout_gain.weight" in dict(again.recurrent.named_parameters())
+    paper = RCNN(RCNNConfig(case="III", input_size_px=32, feature_dim=16))
+    assert paper.recurrent.readout_inputs == 0 and paper.recurrent.readout_gain is None
+    with pytest.raises(ValueError, match="tool_readout: case II"):
+        RCNNConfig(case="II", tool_readout=True)
+    with pytest.raises(ValueError, match="tool_readout: must be true or false"):
+        RCNNConfig.from_dict({"tool_readout": "yes"})

@@ -298,6 +298,29 @@ def test_time_steps_set_the_training_window_and_are_checked(
         assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
+def test_tool_readout_trains_into_the_model_and_is_refused_without_tool_data(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--tool-readout trains the input-linear head term (its gains leave their zero start and
+    the model file says so, so the estimator rebuilds it); case II, which has no tool data,
+    is refused with exit 2 before anything is written."""
+    words = "train --case I --preset quick --no-progress --tool-readout"
+    assert cli(words, data=dataset, out=tmp_path / "ro" / "m") == 0
+    header = read_model_header(tmp_path / "ro" / "m.json")
+    assert header["config"]["tool_readout"] is True
+    assert header["meta"]["training"]["plan"]["model"]["tool_readout"] is True
+    model = load_rcnn(tmp_path / "ro" / "m.json").model
+    gain = model.recurrent.readout_gain
+    assert gain is not None and gain.weight.abs().max() > 0
+    plain = train(_options(dataset, tmp_path / "plain" / "m", case="I"))
+    assert not plain.plan.model.tool_readout
+    assert load_rcnn(plain.model.config).model.recurrent.readout_gain is None
+    out = tmp_path / "video" / "m"
+    rc = cli("train --case II --preset quick --no-progress --tool-readout", data=dataset, out=out)
+    assert rc == 2 and "tool_readout: case II" in capsys.readouterr().err
+    assert not out.parent.exists() or not any(out.parent.iterdir())
+
+
 def test_stored_states_see_the_episode_as_moved_this_epoch() -> None:
     """With stored_state and tool_position_jitter_m, a window starts from the state the net
     reaches over its episode moved by this epoch's offset, the offset its own steps carry:
