@@ -3,11 +3,13 @@
 Usage: python bench/fault_recovery.py [--scenario push] [--estimator rcnn] [--model PATH]
        [--kill-at 3.42] [--clock lockstep|realtime] [--seed 0]
 
-Runs the scenario three times with the estimator in its own zenoh process (as `teleop run`
+Runs the scenario four times with the estimator in its own zenoh process (as `teleop run`
 does): undisturbed; with the service SIGKILLed just before the first observation at or after
 `--kill-at` seconds of simulated time, restarted and replayed the episode so far
-(docs/protocol.md, "What the teleop loop does"); and the same kill with the replay off
-(`replay_budget_bytes = 0`: the new estimator resumes cold, from a reset). Prints per run the force
+(docs/protocol.md, "What the teleop loop does"); the same kill with a warm standby service
+taking over (`estimator.standby = true`), replayed as well; and the kill with the replay off
+(`replay_budget_bytes = 0`: the new estimator resumes cold, from a reset). Prints per run the
+simulated time the feedback came back, the force
 NRMSE and PCC of the whole run, and the RMSE of the estimate against the true Fx, Fy, Fz
 over the window after the resumption (both runs over the same window; the hand moves
 differently while it feels nothing, so their inputs differ there), plus the replay's
@@ -58,9 +60,10 @@ class KillAt:
 
 
 def run(
-    args: argparse.Namespace, kill_at: float | None, replay: bool = True
+    args: argparse.Namespace, kill_at: float | None, replay: bool = True, standby: bool = False
 ) -> tuple[RunLog, dict[str, Any], float]:
     overrides = [f'estimator.name="{args.estimator}"', f'clock.kind="{args.clock}"']
+    overrides.append(f"estimator.standby={str(standby).lower()}")
     if args.model:
         overrides.append(f'estimator.model="{args.model}"')
     scn = load_scenario(ROOT / "scenarios" / f"{args.scenario}.toml", overrides)
@@ -101,6 +104,7 @@ def main() -> int:
 
     clean, r_clean, w_clean = run(args, None)
     killed, r_kill, w_kill = run(args, args.kill_at)
+    warm, r_warm, w_warm = run(args, args.kill_at, standby=True)
     cold, r_cold, w_cold = run(args, args.kill_at, replay=False)
     fa = r_kill["faults"]
     if not fa["resume_times_s"]:
@@ -110,22 +114,29 @@ def main() -> int:
     rows = {
         "clean": (r_clean, rmse_after(clean, t_back), w_clean),
         "killed": (r_kill, rmse_after(killed, t_back), w_kill),
+        "standby": (r_warm, rmse_after(warm, t_back), w_warm),
         "cold": (r_cold, rmse_after(cold, t_back), w_cold),
     }
+    back = {k: (v[0]["faults"]["resume_times_s"] or [None])[0] for k, v in rows.items()}
     print(
         f"{args.scenario} / {args.estimator} / {args.clock}: SIGKILL at t = {args.kill_at} s, "
         f"feedback back at {t_back:.2f} s after replaying {fa['replayed_observations']} "
         f"observations ({fa['cold_restarts']} cold restarts)"
     )
-    print("clean: no fault; killed: SIGKILL, restart, replay; cold: the same kill, no replay")
     print(
-        f"{'run':8s} {'NRMSE':>7s} {'PCC':>7s}  RMSE after resumption Fx Fy Fz [N]  "
-        f"{'min E [mJ]':>10s} passive  wall [s]"
+        "clean: no fault; killed: SIGKILL, restart, replay; standby: the same, a warm standby "
+        "service takes over; cold: the kill, no replay"
+    )
+    print(
+        f"{'run':8s} {'back [s]':>8s} {'NRMSE':>7s} {'PCC':>7s}  RMSE after resumption Fx Fy "
+        f"Fz [N]  {'min E [mJ]':>10s} passive  wall [s]"
     )
     for name, (rep, rmse, wall) in rows.items():
         tr, st = rep["transparency"], rep["stability"]
+        t = back[name]
         print(
-            f"{name:8s} {tr['force_nrmse']:7.3f} {tr['force_pcc']:7.3f}  "
+            f"{name:8s} {'-' if t is None else f'{t:.2f}':>8s} "
+            f"{tr['force_nrmse']:7.3f} {tr['force_pcc']:7.3f}  "
             f"{rmse[0]:.3f} {rmse[1]:.3f} {rmse[2]:.3f}{'':18s} "
             f"{st['min_energy_J'] * 1e3:10.2f} {str(st['passive']):7s} {wall:8.1f}"
         )
@@ -137,6 +148,8 @@ def main() -> int:
                 "clock": args.clock,
                 "kill_at_s": args.kill_at,
                 "resume_s": t_back,
+                "resume_s_by_run": back,
+                "standby_takeovers": r_warm["faults"]["standby_takeovers"],
                 "replayed_observations": fa["replayed_observations"],
                 "cold_restarts": fa["cold_restarts"],
                 "nrmse": {k: v[0]["transparency"]["force_nrmse"] for k, v in rows.items()},

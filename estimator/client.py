@@ -90,6 +90,7 @@ class ClientStats:
     lost: int = 0  # wait_for calls answered None early: outage, service refusal or error
     outages: int = 0  # times the service went from alive to gone
     restarts: int = 0
+    standby_takeovers: int = 0  # restarts that took over the warm standby service
     service_rejections: int = 0  # our messages the service reported as refused
     estimator_errors: int = 0  # observations whose update() raised in the service
     last_rejection: str = ""  # reason of the last refusal, either side
@@ -140,6 +141,16 @@ class _ChildOutput:
         return "\n".join(self.tail) or "(no output)"
 
 
+@dataclass
+class _Child:
+    """A spawned service: its process, its output, where it listens, its keys."""
+
+    process: subprocess.Popen[str]
+    output: _ChildOutput
+    endpoint: str
+    keys: Keys
+
+
 class EstimatorClient:
     """Talks to one estimator service; build it with `spawn` or `connect`.
 
@@ -154,6 +165,7 @@ class EstimatorClient:
         spawn_command: list[str] | None = None,
         spawn_env: Mapping[str, str] | None = None,
         start_timeout_s: float = START_TIMEOUT_S,
+        standby: bool = False,
     ) -> None:
         """Use `spawn` or `connect`; this only records the arguments."""
         self.keys = keys
@@ -163,6 +175,9 @@ class EstimatorClient:
         self._spawn_command = spawn_command
         self._spawn_env = dict(spawn_env) if spawn_env is not None else None
         self._start_timeout_s = start_timeout_s
+        #: Keep a second service started, model loaded, for `restart` to take over.
+        self._standby_wanted = standby and spawn_command is not None
+        self._standby: _Child | None = None
         self._output: _ChildOutput | None = None
         self._session: zenoh.Session | None = None
         self._obs_pub: zenoh.Publisher | None = None
@@ -193,8 +208,13 @@ class EstimatorClient:
         run_id: str | None = None,
         start_timeout_s: float = START_TIMEOUT_S,
         env: Mapping[str, str] | None = None,
+        standby: bool = False,
     ) -> EstimatorClient:
         """Start `estimator serve` as a child on a free 127.0.0.1 port and connect to it.
+
+        With `standby`, a second child (its own port and run id) is started beside it and
+        kept idle; `restart` takes it over instead of starting a service from scratch (the
+        interpreter, torch and the model are already loaded), then starts the next standby.
 
         Args:
             estimator_name: Registered name (built-in or entry point).
@@ -204,6 +224,7 @@ class EstimatorClient:
             run_id: Key namespace; random by default, so runs on one host never meet.
             start_timeout_s: How long the child may take to come up [s].
             env: Environment of the child (default: ours).
+            standby: Keep a warm standby child for `restart` (above).
 
         Raises:
             ServiceUnavailableError: The child exited or did not come up in time; the message
@@ -211,15 +232,23 @@ class EstimatorClient:
         """
         keys = Keys(prefix, run_id or secrets.token_hex(6))
         cmd = [sys.executable, "-m", "estimator.cli", "serve", "--estimator", estimator_name]
-        cmd += ["--prefix", keys.prefix, "--run-id", keys.run_id, "--parent-pid", str(os.getpid())]
+        cmd += ["--prefix", keys.prefix, "--parent-pid", str(os.getpid())]
         if model_path is not None:
             cmd += ["--model", str(Path(model_path))]
         for key, value in (options or {}).items():
             cmd += ["--option", f"{key}={json.dumps(value)}"]
-        client = cls(keys, [], spawn_command=cmd, spawn_env=env, start_timeout_s=start_timeout_s)
+        client = cls(
+            keys,
+            [],
+            spawn_command=cmd,
+            spawn_env=env,
+            start_timeout_s=start_timeout_s,
+            standby=standby,
+        )
         _LIVE_CLIENTS.add(client)
         try:
             client._start()
+            client._launch_standby()
         except BaseException:
             client.close()
             raise
@@ -254,11 +283,14 @@ class EstimatorClient:
             raise
         return client
 
-    def _start(self) -> None:
+    def _start(self, standby: _Child | None = None) -> None:
+        """Start (or, given `standby`, take over) the child and open the session."""
         deadline = time.monotonic() + self._start_timeout_s
         self._starting = True
         try:
-            if self._spawn_command is not None:
+            if standby is not None:
+                self._adopt(standby, deadline)
+            elif self._spawn_command is not None:
                 self._start_child(deadline)
             self._open_session()
             while not self._token_alive:
@@ -273,21 +305,52 @@ class EstimatorClient:
             self._starting = False
         self._alive = True
 
-    def _start_child(self, deadline: float) -> None:
+    def _popen(self, keys: Keys) -> _Child:
+        """Start one `estimator serve` child under `keys` on a free loopback port."""
         assert self._spawn_command is not None
         env = dict(self._spawn_env if self._spawn_env is not None else os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        for _ in range(_SPAWN_ATTEMPTS):
-            endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-            proc = subprocess.Popen(
-                [*self._spawn_command, "--listen", endpoint],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-                env=env,
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        proc = subprocess.Popen(
+            [*self._spawn_command, "--run-id", keys.run_id, "--listen", endpoint],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+        return _Child(proc, _ChildOutput(proc), endpoint, keys)
+
+    def _launch_standby(self) -> None:
+        """Start the standby child, if wanted and none runs; returns at once (it loads in
+        the background, and `restart` waits for it if it is not ready yet)."""
+        if self._standby_wanted and self._standby is None:
+            self._standby = self._popen(Keys(self.keys.prefix, secrets.token_hex(6)))
+
+    def _stop_standby(self) -> None:
+        standby, self._standby = self._standby, None
+        if standby is not None:
+            _stop_process(standby.process, 0.0)
+            standby.output.join(1.0)
+
+    def _adopt(self, standby: _Child, deadline: float) -> None:
+        """Make the standby child this client's service (its keys and endpoint)."""
+        self.process, self._output = standby.process, standby.output
+        self.keys, self.endpoints = standby.keys, [standby.endpoint]
+        standby.output.ready_event.wait(max(0.0, deadline - time.monotonic()))
+        if standby.output.ready is None:
+            code = standby.process.poll()
+            raise ServiceUnavailableError(
+                "the standby estimator service "
+                + (f"exited with code {code}" if code is not None else "was not ready in time")
+                + self._output_note()
             )
-            self.process, self._output = proc, _ChildOutput(proc)
+
+    def _start_child(self, deadline: float) -> None:
+        for _ in range(_SPAWN_ATTEMPTS):
+            child = self._popen(self.keys)
+            self.process, self._output = child.process, child.output
+            endpoint, proc = child.endpoint, child.process
             self._output.ready_event.wait(max(0.0, deadline - time.monotonic()))
             if self._output.ready is not None:
                 self.endpoints = [endpoint]
@@ -434,6 +497,11 @@ class EstimatorClient:
     def restart(self, timeout_s: float | None = None) -> None:
         """Kill and respawn the child (or reconnect), then reset; counts in `stats.restarts`.
 
+        With a standby (`spawn`), the killed child's place goes to the standby (counted in
+        `stats.standby_takeovers`; `run_id` and `endpoints` become its own) and a new standby
+        starts; a standby that exited or does not come up in time fails this restart (the
+        next one starts a child from scratch).
+
         Raises:
             ServiceUnavailableError: The new service did not come up or confirm its reset.
         """
@@ -447,15 +515,20 @@ class EstimatorClient:
         if self._spawn_command is not None:
             self.endpoints = []
         _LIVE_CLIENTS.add(self)
-        self._start()
+        standby, self._standby = self._standby, None
+        self._start(standby)
         self.stats.restarts += 1
+        self.stats.standby_takeovers += standby is not None
         self.reset(timeout_s if timeout_s is not None else RESET_TIMEOUT_S)
+        self._launch_standby()
 
     def close(self) -> None:
         """Stop the child (SHUTDOWN, then SIGTERM, then SIGKILL) and close the session.
 
-        Idempotent; also run at interpreter exit for every client not closed.
+        Idempotent; also run at interpreter exit for every client not closed. A standby
+        child is killed (it holds no work).
         """
+        self._stop_standby()
         self._teardown(graceful=True)
         _LIVE_CLIENTS.discard(self)
 

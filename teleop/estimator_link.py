@@ -481,6 +481,7 @@ class Supervisor:
             "restart_wall_s": s.restart_wall_s,
             "replayed_observations": s.replayed,
             "cold_restarts": s.cold_restarts,
+            "standby_takeovers": self.link.stats.standby_takeovers,
             "gave_up_at_s": s.gave_up_at_s,
             "last_error": s.last_error,
         }

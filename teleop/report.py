@@ -140,6 +140,7 @@ def build_report(
         "resume_times_s": [round(t, 6) for t in sup.get("resume_times_s", [])],
         "replayed_observations": sup.get("replayed_observations", 0),
         "cold_restarts": sup.get("cold_restarts", 0),
+        "standby_takeovers": sup.get("standby_takeovers", 0),
         "gave_up_at_s": sup.get("gave_up_at_s"),
         "feedback_lost_s": feedback_lost_s(sup, float(len(log.t_s) * dt)),
         "last_error": sup.get("last_error", ""),

@@ -41,8 +41,15 @@ class EstimatorSelection:
     options: dict[str, Any] = field(default_factory=dict)  # extra keyword options
     endpoint: str = ""  # connect to a running service here instead of spawning one
     camera: int = field(0, min=0)  # which camera's frames the estimator sees
+    # keep a second service loaded, idle, for a restart to take over (spawned services only)
+    standby: bool = False
 
     def validate(self) -> None:
+        if self.standby and self.endpoint:
+            raise ValueError(
+                "standby: a standby service is spawned beside ours; it cannot be used with "
+                f"endpoint = {self.endpoint!r} (a service running elsewhere)"
+            )
         if self.endpoint:
             from estimator.zenoh_session import check_endpoint
 

@@ -206,7 +206,9 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
     if sel.endpoint:
         client = EstimatorClient.connect(sel.endpoint)
     else:
-        client = EstimatorClient.spawn(sel.name, model_path=model, options=opts)
+        client = EstimatorClient.spawn(
+            sel.name, model_path=model, options=opts, standby=sel.standby
+        )
     info.update(
         process="zenoh",
         pid=client.pid,

@@ -142,6 +142,47 @@ def test_killed_service_is_an_outage_and_restart_resets(
     assert (client.stats.restarts, client.stats.outages) == (1, 1)
 
 
+def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
+    clients: list[EstimatorClient], plugin_env: dict
+) -> None:
+    """With `standby`, a second service runs beside the first (its own run id and port,
+    idle); after a SIGKILL, restart() makes it the service (its pid, already running before
+    the kill), resets it, and starts another standby; a standby that died meanwhile fails
+    that restart by name and the next restart starts from scratch; close() stops both."""
+    client = spawn(clients, "counter-estimator", env=plugin_env, standby=True)
+    first = client._standby
+    assert first is not None and first.process.poll() is None
+    assert first.keys.run_id != client.run_id and [first.endpoint] != client.endpoints
+    assert [w[0] for w in lockstep(client, range(3))] == [1.0, 2.0, 3.0]
+    old_pid = client.pid
+    assert old_pid is not None
+    os.kill(old_pid, signal.SIGKILL)
+    client.publish(make_obs(3))
+    assert client.wait_for(3, timeout_s=10.0) is None
+    client.restart()
+    assert client.pid == first.process.pid and client.run_id == first.keys.run_id
+    assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
+    assert (client.stats.restarts, client.stats.standby_takeovers) == (1, 1)
+    second = client._standby
+    assert second is not None and second.process.pid not in (old_pid, first.process.pid)
+
+    second.process.kill()  # the standby dies, then the service
+    second.process.wait(timeout=10.0)
+    os.kill(first.process.pid, signal.SIGKILL)
+    with pytest.raises(ServiceUnavailableError, match="standby estimator service exited"):
+        client.restart()
+    client.restart()  # from scratch
+    assert client.pid not in (old_pid, first.process.pid, second.process.pid)
+    assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
+    assert (client.stats.restarts, client.stats.standby_takeovers) == (2, 1)
+    third = client._standby
+    assert third is not None and third.process.poll() is None
+    service = client.process
+    client.close()
+    assert third.process.returncode is not None and service is not None
+    assert service.returncode is not None
+
+
 def test_hung_estimator_times_out_and_close_still_stops_it(
     clients: list[EstimatorClient], plugin_env: dict
 ) -> None:

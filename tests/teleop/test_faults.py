@@ -168,16 +168,25 @@ def check_fade_and_resume(
 # --------------------------------------------------------------------------- 1, 2: kill, hang
 
 
-def test_killed_service_fades_restarts_and_replays(tmp_path: Path, plugins: None) -> None:
+@pytest.mark.parametrize("standby", [False, True])
+def test_killed_service_fades_restarts_and_replays(
+    tmp_path: Path, plugins: None, standby: bool
+) -> None:
     """SIGKILL of the estimator process at t = 0.3 s: the force fades to zero within
-    fade_time_s, the loop runs on, the service is respawned, reset and fed the episode so far
-    (the counter goes on from where a fault-free run would be: Fx = seq + 1 throughout, the
-    observations of the outage included), feedback comes back, and report.json counts the
-    outage, the restart and the replay."""
+    fade_time_s, the loop runs on, the service is respawned (with `estimator.standby`: the
+    warm standby takes over), reset and fed the episode so far (the counter goes on from
+    where a fault-free run would be: Fx = seq + 1 throughout, the observations of the outage
+    included), feedback comes back, and report.json counts the outage, the restart, the
+    takeover and the replay."""
     t_kill = 0.3
     scn, log, report, link = run_loop(
         tmp_path,
-        ['estimator.name="counter-estimator"', "duration_s=0.8", NO_PC],
+        [
+            'estimator.name="counter-estimator"',
+            "duration_s=0.8",
+            NO_PC,
+            f"estimator.standby={str(standby).lower()}",
+        ],
         [(t_kill, sigkill)],
     )
     assert link.fired_at_s == [t_kill]
@@ -196,6 +205,7 @@ def test_killed_service_fades_restarts_and_replays(tmp_path: Path, plugins: None
     np.testing.assert_array_equal(fx[resumed], resumed + 1)  # replayed: as if never killed
     assert faults["replayed_observations"] == resumed[0]  # seq 0 .. the one before resuming
     assert faults["cold_restarts"] == 0 and faults["gave_up_at_s"] is None
+    assert faults["standby_takeovers"] == int(standby)
     assert link.fired_pids and report["estimator"]["first_pid"] == link.fired_pids[0]
     assert report["estimator"]["pid"] not in (None, link.fired_pids[0])  # the new process
     assert report["link"]["restarts"] >= 1

@@ -160,8 +160,15 @@ def test_set_without_equals_is_refused():
         ("[master]\nmass = 0.2\n", "master.mass", "unknown key"),
         ("source = 'x'\n", "source", "unknown key"),
         ("[tissue\n", "<toml>", "not valid TOML"),
+        (
+            '[estimator]\nstandby = true\nendpoint = "tcp/127.0.0.1:7447"\n',
+            "estimator",
+            "cannot be used with endpoint",
+        ),
+        ('[estimator]\nstandby = "yes"\n', "estimator.standby", "true or false"),
     ],
-    ids=["robot", "stiffness", "resolution", "primitive", "press", "key", "source", "toml"],
+    ids="robot stiffness resolution primitive press key source toml standby-endpoint "
+    "standby-type".split(),
 )
 def test_bad_file_names_file_key_and_reason(tmp_path, text, key, reason):
     """Errors in the file itself name that file, the offending key and the reason."""
