@@ -499,8 +499,9 @@ class EstimatorClient:
 
         With a standby (`spawn`), the killed child's place goes to the standby (counted in
         `stats.standby_takeovers`; `run_id` and `endpoints` become its own) and a new standby
-        starts; a standby that exited or does not come up in time fails this restart (the
-        next one starts a child from scratch).
+        starts. A standby that has exited is passed over (a child starts from scratch); one
+        that exits or does not come up in time while this waits for it fails this restart
+        (the next one starts from scratch).
 
         Raises:
             ServiceUnavailableError: The new service did not come up or confirm its reset.
@@ -516,6 +517,9 @@ class EstimatorClient:
             self.endpoints = []
         _LIVE_CLIENTS.add(self)
         standby, self._standby = self._standby, None
+        if standby is not None and standby.process.poll() is not None:
+            standby.output.join(1.0)  # it died idle: start one from scratch instead
+            standby = None
         self._start(standby)
         self.stats.restarts += 1
         self.stats.standby_takeovers += standby is not None

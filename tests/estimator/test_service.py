@@ -147,8 +147,8 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
 ) -> None:
     """With `standby`, a second service runs beside the first (its own run id and port,
     idle); after a SIGKILL, restart() makes it the service (its pid, already running before
-    the kill), resets it, and starts another standby; a standby that died meanwhile fails
-    that restart by name and the next restart starts from scratch; close() stops both."""
+    the kill), resets it, and starts another standby; a standby that died meanwhile is
+    passed over (the restart starts a service from scratch); close() stops both."""
     client = spawn(clients, "counter-estimator", env=plugin_env, standby=True)
     first = client._standby
     assert first is not None and first.process.poll() is None
@@ -169,9 +169,7 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
     second.process.kill()  # the standby dies, then the service
     second.process.wait(timeout=10.0)
     os.kill(first.process.pid, signal.SIGKILL)
-    with pytest.raises(ServiceUnavailableError, match="standby estimator service exited"):
-        client.restart()
-    client.restart()  # from scratch
+    client.restart()  # the dead standby is passed over: from scratch
     assert client.pid not in (old_pid, first.process.pid, second.process.pid)
     assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
     assert (client.stats.restarts, client.stats.standby_takeovers) == (2, 1)
