@@ -187,8 +187,10 @@ class EpisodeInfo(NamedTuple):
     n_samples: int
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(path.name + ".tmp")
+def temporary_path(path: str | os.PathLike[str]) -> Path:
+    """Where `EpisodeWriter` writes the episode `path` until it is complete (``<path>.tmp``)."""
+    p = Path(path)
+    return p.with_name(p.name + ".tmp")
 
 
 class EpisodeWriter:
@@ -222,8 +224,12 @@ class EpisodeWriter:
         self.meta = meta
         self._compression = compression
         self._level = compression_level if compression == "gzip" else None
-        self._tmp = _tmp_path(self.path)
-        self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        self._tmp = temporary_path(self.path)
+        try:
+            self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        except BaseException:  # Ctrl-C or SIGTERM as it opens: no .tmp is left either
+            self._tmp.unlink(missing_ok=True)
+            raise
         self._frames: list[Any] = []  # h5py datasets, one per camera
         self._frame_shapes: list[tuple[int, ...]] = []
         self._series: dict[str, list[FloatArray]] = {k: [] for k in _SERIES_UNITS}

@@ -49,6 +49,7 @@ from estimator.dataset import (
     EpisodeWriter,
     episode_info,
     software_versions,
+    temporary_path,
 )
 from estimator.exceptions import DatasetError
 from robots.config import to_dict
@@ -535,10 +536,6 @@ class EpisodeResult:
 
 def record_episode(plan: EpisodePlan) -> EpisodeResult:
     """Run one planned episode and write it atomically to `plan.path`."""
-    from estimator.estimators.zero import ZeroEstimator
-    from teleop.estimator_link import InProcessLink
-    from teleop.runner import TeleopLoop
-
     t0 = time.perf_counter()
     scn = scenario_from_dict(tomllib.loads(plan.scenario_toml), str(plan.path))
     meta = EpisodeMeta(
@@ -550,6 +547,21 @@ def record_episode(plan: EpisodePlan) -> EpisodeResult:
         scenario_toml=plan.scenario_toml,
         software_versions=plan.versions,
     )
+    try:
+        return _write_episode(plan, scn, meta, t0)
+    except BaseException:
+        # A stop that came after the writer made its .tmp but before its `with` block was
+        # entered (SIGTERM from a recorder killed at once) unwinds past the writer's own
+        # clean-up: no .tmp may stay behind whatever the moment.
+        temporary_path(plan.path).unlink(missing_ok=True)
+        raise
+
+
+def _write_episode(plan: EpisodePlan, scn: Scenario, meta: EpisodeMeta, t0: float) -> EpisodeResult:
+    from estimator.estimators.zero import ZeroEstimator
+    from teleop.estimator_link import InProcessLink
+    from teleop.runner import TeleopLoop
+
     peak = 0.0
     # The writer opens first and closes last: an exception anywhere in between (SIGTERM and
     # Ctrl-C included, see check_stop) deletes the .tmp and leaves no episode file.

@@ -130,6 +130,23 @@ def test_exception_mid_write_leaves_no_file(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_stop_while_the_writer_opens_leaves_no_tmp(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C (or a SIGTERM turned into SystemExit) that lands inside h5py's File after it
+    created the .tmp, before the writer exists: the .tmp is deleted all the same."""
+    real_file = h5py.File
+
+    def interrupted(name: Any, mode: str) -> None:
+        real_file(name, mode).close()  # the file now exists on disk
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(h5py, "File", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        EpisodeWriter(tmp_path / "ep.h5", meta())
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_tmp_leftovers_are_ignored_and_existing_files_kept(tmp_path: Path) -> None:
     """A crashed writer's .tmp is not listed; an existing episode is not overwritten."""
     write_episode(tmp_path / "a.h5")

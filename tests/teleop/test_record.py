@@ -29,6 +29,7 @@ from teleop.record import (
     parse_size,
     plan_episodes,
     record_dataset,
+    record_episode,
 )
 from teleop.scenario import Range, load_scenario
 
@@ -162,6 +163,26 @@ def test_training_draws_vary_within_the_ranges() -> None:
     shift = np.subtract(cam["pos_m"], nominal_cam.pos_m)
     assert np.linalg.norm(shift) == pytest.approx(d.cameras[0].jitter_m)
     assert scn["estimator"]["name"] == "zero" and scn["clock"]["kind"] == "lockstep"
+
+
+def test_a_stop_before_the_writer_block_is_entered_leaves_no_tmp(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A worker's SIGTERM (SystemExit) between the writer creating its .tmp and its `with`
+    block being entered (a recorder killed the moment its workers started) is past the
+    writer's own clean-up: record_episode deletes the .tmp itself."""
+    from estimator.dataset import EpisodeWriter
+
+    plan = plan_episodes(RecordRequest(RECORD_SCENARIOS[:1], tmp_path, episodes=1))[0]
+
+    def stopped(self: EpisodeWriter) -> EpisodeWriter:
+        assert self._tmp.exists()
+        raise SystemExit(128 + signal.SIGTERM)
+
+    monkeypatch.setattr(EpisodeWriter, "__enter__", stopped)
+    with pytest.raises(SystemExit):
+        record_episode(plan)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_task_randomization() -> None:
