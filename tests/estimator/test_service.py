@@ -121,17 +121,24 @@ def test_reset_clears_estimator_state(clients: list[EstimatorClient], plugin_env
     assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
 
 
+def count_then_kill(client: EstimatorClient) -> int:
+    """Three counted estimates, then SIGKILL of the service: the next wait returns None at
+    once. Returns the killed pid."""
+    assert [w[0] for w in lockstep(client, range(3))] == [1.0, 2.0, 3.0]
+    pid = client.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    client.publish(make_obs(3))
+    assert client.wait_for(3, timeout_s=10.0) is None
+    return pid
+
+
 def test_killed_service_is_an_outage_and_restart_resets(
     clients: list[EstimatorClient], plugin_env: dict
 ) -> None:
     """SIGKILL of the service: wait_for returns early as lost; restart() gives a fresh estimator."""
     client = spawn(clients, "counter-estimator", env=plugin_env)
-    assert [w[0] for w in lockstep(client, range(3))] == [1.0, 2.0, 3.0]
-    old_pid = client.pid
-    assert old_pid is not None
-    os.kill(old_pid, signal.SIGKILL)
-    client.publish(make_obs(3))
-    assert client.wait_for(3, timeout_s=10.0) is None
+    old_pid = count_then_kill(client)
     assert not client.alive
     s = client.stats
     assert (s.outages, s.lost, s.timeouts) == (1, 1, 0)  # detected as an outage, not a timeout
@@ -153,12 +160,7 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
     first = client._standby
     assert first is not None and first.process.poll() is None
     assert first.keys.run_id != client.run_id and [first.endpoint] != client.endpoints
-    assert [w[0] for w in lockstep(client, range(3))] == [1.0, 2.0, 3.0]
-    old_pid = client.pid
-    assert old_pid is not None
-    os.kill(old_pid, signal.SIGKILL)
-    client.publish(make_obs(3))
-    assert client.wait_for(3, timeout_s=10.0) is None
+    old_pid = count_then_kill(client)
     client.restart()
     assert client.pid == first.process.pid and client.run_id == first.keys.run_id
     assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
