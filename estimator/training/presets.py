@@ -208,7 +208,7 @@ class TrainingPlan:
         if m.cell != "cifg":
             run += f", {CELL_NAMES[m.cell]} cell instead of the paper's LSTM-CIFG"
         if m.tool_readout:
-            run += ", a head term linear in the tool data (not the paper's)"
+            run += ", with a head term linear in the tool data, not the paper's"
         budget = "" if lstm.iterations is None else f", LSTM {lstm.iterations} it"
         if c is None:
             return f"{CELL_NAMES[m.cell]} on tool data ({run}{budget})"

@@ -308,7 +308,7 @@ def test_tool_readout_trains_into_the_model_and_is_refused_without_tool_data(
     assert cli(words, data=dataset, out=tmp_path / "ro" / "m") == 0
     header = read_model_header(tmp_path / "ro" / "m.json")
     assert header["config"]["tool_readout"] is True
-    assert "linear in the tool data (not the paper's)" in header["meta"]["training"]["label"]
+    assert "linear in the tool data, not the paper's" in header["meta"]["training"]["label"]
     assert header["meta"]["training"]["plan"]["model"]["tool_readout"] is True
     model = load_rcnn(tmp_path / "ro" / "m.json").model
     gain = model.recurrent.readout_gain
