@@ -139,8 +139,8 @@ def summary_text(report: dict[str, Any]) -> str:
         lines.append(
             f"  faults:       outages {fa['estimator_outages']}, restarts "
             f"{fa['estimator_restarts']} ({fa.get('cold_restarts', 0)} cold, "
-            f"{fa.get('standby_takeovers', 0)} by the standby, "
-            f"{fa.get('replayed_observations', 0)} observations replayed), rejected messages "
+            + (f"{n} by the standby, " if (n := fa.get("standby_takeovers", 0)) else "")
+            + f"{fa.get('replayed_observations', 0)} observations replayed), rejected messages "
             f"{fa['rejected_messages']}, lost in transit {fa.get('lost_in_transit', 0)}; "
             f"no feedback for {fa.get('feedback_lost_s', 0.0):.2f} s"
         )

@@ -117,6 +117,9 @@ def test_summary_prints_undefined_values_as_na():
     assert "NRMSE n/a" in text and "lag n/a" in text and "position RMSE n/a" in text
     assert "real-time factor n/a" in text
     assert "outages 1" in text  # faults get their own line when there were any
+    assert "by the standby" not in text  # named only when a standby took over
+    report["faults"]["standby_takeovers"] = 1
+    assert "(0 cold, 1 by the standby, 0 observations replayed)" in summary_text(report)
     report["faults"] = {
         "estimator_outages": 0,
         "estimator_restarts": 0,
