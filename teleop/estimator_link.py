@@ -205,7 +205,7 @@ class Supervisor:
         self._restart_started = 0.0
         self._outstanding: dict[int, float] = {}  # seq -> wall time published (realtime)
         self._refused_in_row = 0
-        self._seen_takeovers = 0  # link.stats.standby_takeovers at the last resumption
+        self._takeovers_at_outage = 0  # link.stats.standby_takeovers when the outage began
         self._seen_answers = _answers(link.stats)  # at the last check (realtime)
         self._seen_refusals = _refusals(link.stats)
         self._last_answer_at = time.perf_counter()
@@ -343,6 +343,7 @@ class Supervisor:
         self.stats.outage_reasons.append(why)
         self.stats.last_error = why
         self._down_since = t_s
+        self._takeovers_at_outage = self.link.stats.standby_takeovers
         self._outstanding.clear()
         self._refused_in_row = 0
         self._say(
@@ -426,18 +427,16 @@ class Supervisor:
                 if self._cold
                 else f"after replaying {self._replayed_upto} observations"
             )
-            + (" (the standby service took over)" if self._took_over() else "")
+            + (
+                " (the standby service took over)"
+                if self.link.stats.standby_takeovers > self._takeovers_at_outage
+                else ""
+            )
         )
         self._down_since = None
         st = self.link.stats
         self._seen_answers, self._seen_refusals = _answers(st), _refusals(st)
         self._last_answer_at = time.perf_counter()
-
-    def _took_over(self) -> bool:
-        """Whether the last restart took over the standby service (and books it)."""
-        n = self.link.stats.standby_takeovers
-        took, self._seen_takeovers = n > self._seen_takeovers, n
-        return took
 
     def _catch_up(self) -> bool:
         """Replay on the loop's thread what the history gained after the restart thread's
