@@ -126,6 +126,18 @@ def checkpoint_files(path: str | Path) -> CheckpointFiles:
     return CheckpointFiles(p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json"))
 
 
+def missing_file(given: str | os.PathLike[str], expected: Path) -> ModelFileError:
+    """The error for a model file `expected` (derived from the path `given`) that is not
+    there; it says so when `given` is itself a file, which is then not a model file."""
+    g = Path(given)
+    if g.is_file() and g != expected:
+        return ModelFileError(
+            f"{g}: not a model file (a model is <name>.json, with <name>.safetensors for a "
+            f"network; looked for {expected}, which does not exist)"
+        )
+    return ModelFileError(f"{expected}: file not found")
+
+
 def _listed(names: list[str]) -> str:
     more = "..." if len(names) > _MAX_LISTED else ""
     return ", ".join(names[:_MAX_LISTED]) + more
@@ -213,7 +225,7 @@ def _read_pair(
     files = checkpoint_files(path)
     for f in files:
         if not f.is_file():
-            raise ModelFileError(f"{f}: file not found")
+            raise missing_file(path, f)
     try:
         header = json.loads(files.config.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -320,7 +332,7 @@ def read_model_header(path: str | Path) -> dict[str, Any]:
     """
     files = checkpoint_files(path)
     if not files.config.is_file():
-        raise ModelFileError(f"{files.config}: file not found")
+        raise missing_file(path, files.config)
     try:
         header = json.loads(files.config.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

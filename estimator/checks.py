@@ -10,6 +10,17 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+
+def path_arg(text: str) -> Path:
+    """argparse type of an output path: an empty one is refused (Path("") is the current
+    folder, where outputs would land unasked)."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must name a path, got an empty string")
+    return Path(text)
+
+
 #: Device types a model can be trained or run on here.
 DEVICE_TYPES = ("cpu", "cuda", "mps")
 

@@ -93,6 +93,11 @@ class CameraConfig:
     height: int = field(240, min=1, max=4096)  # [px]
     fps: float = field(50.0, gt=0.0, max=1000.0)  # frames per second [Hz]
 
+    def validate(self) -> None:
+        gap = sum((a - b) ** 2 for a, b in zip(self.look_at_m, self.pos_m, strict=True)) ** 0.5
+        if gap < 1e-6:
+            raise ValueError(f"camera {self.name}: look_at_m must differ from pos_m")
+
 
 @dataclass
 class LightConfig:
@@ -102,6 +107,10 @@ class LightConfig:
     dir: tuple[float, float, float] = (0.0, -0.3, -1.0)  # direction [-]
     diffuse: float = field(0.7, min=0.0, max=2.0)  # intensity [-]
     specular: float = field(0.4, min=0.0, max=2.0)  # [-]
+
+    def validate(self) -> None:
+        if not any(self.dir):
+            raise ValueError("dir must not be zero (MuJoCo needs a direction)")
 
 
 @dataclass
@@ -116,7 +125,9 @@ class SensorConfig:
 class SceneConfig:
     """Everything the slave scene needs."""
 
-    timestep_s: float = field(0.001, gt=0.0, max=0.01)  # physics step [s]
+    timestep_s: float = field(
+        0.001, gt=0.0, max=0.002
+    )  # physics step [s] (larger: contact chatters)
     arm: ArmConfig = field(default_factory=ArmConfig)
     instrument: InstrumentConfig = field(default_factory=InstrumentConfig)
     tissue: TissueConfig = field(default_factory=TissueConfig)

@@ -9,6 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from estimator.checks import path_arg
+
 EXIT_USAGE = 2  # bad arguments, scenario or model file
 EXIT_ESTIMATOR_LOST = 3  # the run finished, but the estimator was lost for good (report written)
 
@@ -75,6 +77,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         required=True,
+        type=path_arg,
         metavar="DIR",
         help="output folder, made if missing; a run replaces the report.json, scenario.toml, "
         "plots and video.mp4 of an earlier run there and leaves other files alone",

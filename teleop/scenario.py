@@ -8,6 +8,7 @@ out-of-range values are refused with the file, the key and the reason.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,6 +90,38 @@ class RecordConfig:
     drag_yaw_rad: Range = field(default_factory=lambda: Range(0.0, 0.0))
     task: str = field("", choices=("", "push", "pull"))  # label; "" takes the scenario name
 
+    def validate(self) -> None:
+        # a range may only draw values the scenario itself accepts, so that a bad range is
+        # refused under its own key instead of as a drawn value of another key
+        for name, low, strict in _RECORD_RANGE_FLOORS:
+            r = getattr(self, name)
+            if r.lo < low or (strict and r.lo == low):
+                sign = ">" if strict else ">="
+                raise ValueError(f"{name}.lo must be {sign} {low:g}, got {r.lo!r}")
+        for name in _RECORD_TISSUE_KEYS:
+            bounds = _tissue_bounds(name)
+            r = getattr(self, name)
+            for end, v in (("lo", r.lo), ("hi", r.hi)):
+                if "gt" in bounds and v <= bounds["gt"]:
+                    raise ValueError(f"{name}.{end} must be > {bounds['gt']:g}, got {v!r}")
+                if "max" in bounds and v > bounds["max"]:
+                    raise ValueError(f"{name}.{end} must be <= {bounds['max']:g}, got {v!r}")
+
+
+# (range, lowest lo, lo must exceed it): durations are divided by speed_scale
+_RECORD_RANGE_FLOORS = (
+    ("camera_jitter_m", 0.0, False),
+    ("light_scale", 0.0, False),
+    ("depth_scale", 0.0, True),
+    ("speed_scale", 0.0, True),
+)
+# record ranges drawn as the tissue key of the same name: they obey its bounds
+_RECORD_TISSUE_KEYS = ("youngs_modulus_Pa", "thickness_m")
+
+
+def _tissue_bounds(key: str) -> dict[str, Any]:
+    return dict(next(f.metadata for f in dataclasses.fields(TissueConfig) if f.name == key))
+
 
 @dataclass
 class Scenario:
@@ -98,7 +131,9 @@ class Scenario:
     description: str = ""
     duration_s: float = field(0.0, min=0.0)  # 0: the task's length plus 0.5 s
     seed: int = field(0, min=0)  # numpy's generators take non-negative seeds only
-    timestep_s: float = field(0.001, gt=0.0, max=0.01)  # physics and haptic tick [s]
+    # physics and haptic tick [s]; measured (push, pull with oracle): 0.002 s tracks 1 ms within
+    # 0.01 NRMSE, at 0.003 s the tool chatters on the tissue (NRMSE 0.98, peak force 2.7x)
+    timestep_s: float = field(0.001, gt=0.0, max=0.002)
     arm: ArmConfig = field(default_factory=ArmConfig)
     instrument: InstrumentConfig = field(default_factory=InstrumentConfig)
     tissue: TissueConfig = field(default_factory=TissueConfig)
@@ -263,10 +298,14 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         FileNotFoundError: if the file does not exist.
     """
     p = Path(path)
+    if p.is_dir():
+        raise FileNotFoundError(f"{p} is a folder, not a scenario file")
     if not p.is_file():
         raise FileNotFoundError(f"scenario file not found: {p}")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(str(p), "<toml>", f"not UTF-8 text (TOML must be): {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(str(p), "<toml>", f"not valid TOML: {e}") from None
     return scenario_from_dict(data, str(p), overrides)

@@ -98,6 +98,19 @@ def check_out_dir(out: Path, flag: str = "--out") -> None:
         raise ConfigError(flag, str(out), why)
 
 
+def check_run_outputs(out: Path, flag: str = "--out") -> None:
+    """Refuse an output folder where a RUN_OUTPUTS name is taken by something that is not a
+    file (which the run could neither remove nor write), before anything runs.
+
+    Raises:
+        ConfigError: Naming the path in the way.
+    """
+    for name in RUN_OUTPUTS:
+        path = out / name
+        if path.exists() and not (path.is_file() or path.is_symlink()):
+            raise ConfigError(flag, str(path), "is in the way: the run writes a file of that name")
+
+
 def clear_outputs(out: Path) -> list[Path]:
     """Remove the RUN_OUTPUTS files in `out` (no other file); returns those removed.
 
@@ -151,19 +164,30 @@ def prepare(req: RunRequest, say: bool = True) -> Scenario:
     scn = resolve(req, say)
     check_estimator(scn)
     check_out_dir(req.out)
+    check_run_outputs(req.out)
     return scn
 
 
-def default_model(scn: Scenario, models_dir: Path = Path("models")) -> Path | None:
-    """The shipped model file of a learned estimator that names none, if it is there.
+#: The checkout's models/ (beside the teleop package), where the shipped models lie.
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+
+
+def default_model(scn: Scenario, models_dir: Path | None = None) -> Path | None:
+    """The shipped model file of a learned estimator that names none, if it is there: in
+    `models_dir`, by default in models/ of the current folder, else in the checkout's
+    models/, so a run started from another folder finds it too.
 
     None when the scenario names a model or an endpoint, or the estimator needs no model.
     """
     sel = scn.estimator
     if sel.model or sel.endpoint or sel.name not in DEFAULT_MODEL_FILES:
         return None
-    path = models_dir / DEFAULT_MODEL_FILES[sel.name]
-    return path if path.is_file() else None
+    folders = (Path("models"), SHIPPED_MODELS_DIR) if models_dir is None else (models_dir,)
+    for folder in folders:
+        path = folder / DEFAULT_MODEL_FILES[sel.name]
+        if path.is_file():
+            return path
+    return None
 
 
 def scene_mismatch(model: str, texture: str) -> str | None:

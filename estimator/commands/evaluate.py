@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from estimator.checks import path_arg
 from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int, register_command, torch_device
 from estimator.exceptions import EstimatorError
 
@@ -22,7 +23,7 @@ from estimator.exceptions import EstimatorError
 def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, metavar="MODEL", help="model file or stem")
     p.add_argument("--data", required=True, type=Path, metavar="DIR", help="episode directory")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
+    p.add_argument("--out", required=True, type=path_arg, metavar="DIR", help="output directory")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument(
         "--realtime",

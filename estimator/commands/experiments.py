@@ -18,6 +18,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from estimator.checks import path_arg
 from estimator.cli import (
     EXIT_OK,
     EXIT_USAGE,
@@ -41,7 +42,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="training episodes (required unless --quick, which writes synthetic ones)",
     )
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="report directory")
+    p.add_argument("--out", required=True, type=path_arg, metavar="DIR", help="report directory")
     p.add_argument(
         "--test-data",
         type=Path,

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from estimator.checks import path_arg
 from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int, register_command
 
 #: Files written into --out.
@@ -32,7 +33,11 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("data", metavar="DATA", type=Path, help="directory of episode files (*.h5)")
     p.add_argument(
-        "--out", required=True, type=Path, metavar="DIR", help="where to write the figure and stats"
+        "--out",
+        required=True,
+        type=path_arg,
+        metavar="DIR",
+        help="where to write the figure and stats",
     )
     p.add_argument(
         "--camera",

@@ -17,6 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from estimator.checks import path_arg
 from estimator.cli import (
     EXIT_OK,
     EXIT_USAGE,
@@ -40,7 +41,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         required=True,
-        type=Path,
+        type=path_arg,
         metavar="MODEL",
         help="model path stem: writes MODEL.safetensors + MODEL.json, run in MODEL.run/",
     )

@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.base import Estimator
+from estimator.checkpoint import missing_file
 from estimator.estimators.rcnn import SignalScaling
 from estimator.exceptions import ModelFileError
 from estimator.observation import TOOL_DIM, FloatArray, Observation
@@ -324,7 +325,7 @@ class ArmaxModel:
         """
         p = armax_file(path)
         if not p.is_file():
-            raise ModelFileError(f"{p}: file not found")
+            raise missing_file(path, p)
         try:
             data = json.loads(p.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

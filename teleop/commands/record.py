@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from estimator.checks import path_arg
 from teleop.cli import UsageError, register_command
 
 
@@ -34,6 +35,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         required=True,
+        type=path_arg,
         metavar="DIR",
         help="directory of the episode files; complete episodes already there are skipped (resume)",
     )
@@ -133,8 +135,8 @@ def _run(args: argparse.Namespace) -> int:
     if summary.recorded:
         peaks = sorted(r.peak_force_N for r in summary.recorded)
         print(
-            f"  peak force per episode: min {peaks[0]:.2f} N, median "
-            f"{peaks[len(peaks) // 2]:.2f} N, max {peaks[-1]:.2f} N"
+            f"  peak force per episode recorded now ({len(peaks)}): min {peaks[0]:.2f} N, "
+            f"median {peaks[len(peaks) // 2]:.2f} N, max {peaks[-1]:.2f} N"
         )
     print(json.dumps(d))
     return 0

@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from estimator.checks import path_arg
 from teleop.cli import UsageError, _dump, register_command  # noqa: F401
-from teleop.session import DEFAULT_MODEL_FILES
+from teleop.session import DEFAULT_MODEL_FILES, SHIPPED_MODELS_DIR
 from teleop.study import StudyRequest, run_study
 
 
@@ -27,15 +28,16 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         required=True,
+        type=path_arg,
         metavar="DIR",
         help="output folder: study.json, study.md, plots, and runs/<scenario>/<estimator>/"
         "seed<k>/ per run",
     )
     p.add_argument(
         "--models-dir",
-        default="models",
         metavar="DIR",
-        help="where learned estimators' models are looked up (default: models/)",
+        help="where learned estimators' models are looked up (default: models/ of the "
+        "current folder if there is one, else the checkout's models/, where the shipped ones lie)",
     )
     p.add_argument(
         "--model-for",
@@ -62,6 +64,8 @@ def _run(args: argparse.Namespace) -> int:
     if not estimators:
         raise UsageError("--estimators names none")
     models: dict[str, str] = {}
+    if args.models_dir is None:
+        args.models_dir = "models" if Path("models").is_dir() else str(SHIPPED_MODELS_DIR)
     for name, fname in DEFAULT_MODEL_FILES.items():
         path = Path(args.models_dir) / fname
         if name in estimators and path.exists():
@@ -78,9 +82,20 @@ def _run(args: argparse.Namespace) -> int:
                 f"{DEFAULT_MODEL_FILES[name]} in {args.models_dir} or pass "
                 f"--model-for {name}=PATH"
             )
+    if len(set(estimators)) != len(estimators):
+        raise UsageError(f"--estimators names one twice: {args.estimators}")
+    by_name: dict[str, str] = {}
     for s in args.scenarios:
         if not Path(s).is_file():
             raise UsageError(f"scenario file not found: {s}")
+        # runs, rows and study.json are keyed by the file's stem
+        stem = Path(s).stem
+        if stem in by_name:
+            raise UsageError(
+                f"scenarios {by_name[stem]} and {s} share the name {stem!r}, which keys their "
+                "runs and rows: give each scenario once, under a name of its own"
+            )
+        by_name[stem] = s
     study = run_study(
         StudyRequest(
             scenarios=list(args.scenarios),

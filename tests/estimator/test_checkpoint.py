@@ -296,3 +296,18 @@ def test_ctrl_c_received_by_another_thread_during_a_save_lands_after_it() -> Non
             reached = True
     assert reached
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_file_that_is_not_a_model_is_named_as_such(tmp_path: Path) -> None:
+    """Loading an existing file that is not a model (no .json beside it) says that file is
+    not a model file and which one was looked for; a missing path says file not found."""
+    from estimator.checkpoint import read_model_header
+    from estimator.estimators.armax import ArmaxModel
+
+    other = tmp_path / "passwd"
+    other.write_text("root:x:0:0")
+    for load in (read_model_header, ArmaxModel.load):
+        with pytest.raises(ModelFileError, match=r"passwd: not a model file .*passwd\.json"):
+            load(other)
+        with pytest.raises(ModelFileError, match=r"nothing\.json: file not found"):
+            load(tmp_path / "nothing")

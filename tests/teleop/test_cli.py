@@ -291,6 +291,57 @@ def test_study_checks_every_cell_before_the_first_run(
     assert not out.exists()
 
 
+def test_study_refuses_two_scenarios_of_one_name_and_an_estimator_twice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_simulation: None
+) -> None:
+    """Two scenario files with the same stem (which keys the runs and rows) or an estimator
+    named twice exit 2 naming them; nothing is written."""
+    other = tmp_path / "elsewhere" / PUSH.name
+    other.parent.mkdir()
+    other.write_text(PUSH.read_text())
+    out = tmp_path / "study"
+    argv = ["study", str(PUSH), str(other), "--estimators", "oracle", "--quiet", "--out"]
+    refused([*argv, str(out)], capsys, str(PUSH), str(other), "share the name 'push'")
+    argv = ["study", str(PUSH), "--estimators", "oracle,zero,oracle", "--quiet", "--out"]
+    refused([*argv, str(out)], capsys, "names one twice")
+    assert not out.exists()
+
+
+def test_a_folder_where_a_run_writes_a_file_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], no_simulation: None
+) -> None:
+    """A folder named report.json (or any run output) in --out exits 2 naming it, before the
+    run, and the folder is left as is."""
+    out = tmp_path / "out"
+    (out / "report.json").mkdir(parents=True)
+    refused(["run", str(PUSH), "--quiet", "--out", str(out)], capsys, "report.json", "in the way")
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+
+
+@pytest.mark.parametrize("command", ["run", "study", "record"])
+def test_an_empty_out_is_refused(
+    capsys: pytest.CaptureFixture[str], no_simulation: None, command: str
+) -> None:
+    """--out "" (which would write into the current folder) exits 2 naming --out."""
+    with pytest.raises(SystemExit) as info:
+        main([command, str(PUSH), "--quiet", "--out", ""])
+    assert info.value.code == EXIT_USAGE
+    assert "argument --out: must name a path" in capsys.readouterr().err
+
+
+def test_the_shipped_model_is_found_from_another_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Run from a folder without models/, a learned estimator still gets the checkout's
+    shipped model."""
+    from teleop.scenario import load_scenario
+    from teleop.session import default_model
+
+    monkeypatch.chdir(tmp_path)
+    rcnn = load_scenario(PUSH, ['estimator.name="rcnn"'])
+    assert default_model(rcnn) == ROOT / "models" / "rcnn_compact_IIIA.json"
+
+
 def test_record_refuses_a_scenario_without_record_ranges(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

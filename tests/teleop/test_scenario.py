@@ -166,9 +166,42 @@ def test_set_without_equals_is_refused():
             "cannot be used with endpoint",
         ),
         ('[estimator]\nstandby = "yes"\n', "estimator.standby", "true or false"),
+        (
+            "[[cameras]]\npos_m = [0.5, 0.0, 0.1]\nlook_at_m = [0.5, 0.0, 0.1]\n",
+            "cameras[0]",
+            "look_at_m must differ from pos_m",
+        ),
+        ("[[lights]]\ndir = [0.0, 0.0, 0.0]\n", "lights[0]", "dir must not be zero"),
+        ("timestep_s = 0.003\n", "timestep_s", "must be <= 0.002"),
+        (
+            "[record]\nspeed_scale = { lo = 0.0, hi = 1.0 }\n",
+            "record",
+            "speed_scale.lo must be > 0",
+        ),
+        (
+            "[record]\ndepth_scale = { lo = -1.0, hi = 1.0 }\n",
+            "record",
+            "depth_scale.lo must be > 0",
+        ),
+        (
+            "[record]\nyoungs_modulus_Pa = { lo = -5.0, hi = -1.0 }\n",
+            "record",
+            "youngs_modulus_Pa.lo must be > 0",
+        ),
+        (
+            "[record]\nthickness_m = { lo = 0.01, hi = 0.5 }\n",
+            "record",
+            "thickness_m.hi must be <= 0.2",
+        ),
+        (
+            "[record]\ncamera_jitter_m = { lo = -0.01, hi = 0.0 }\n",
+            "record",
+            "camera_jitter_m.lo must be >= 0",
+        ),
     ],
     ids="robot stiffness resolution primitive press key source toml standby-endpoint "
-    "standby-type".split(),
+    "standby-type camera-look-at light-dir timestep record-speed record-depth record-modulus "
+    "record-thickness record-jitter".split(),
 )
 def test_bad_file_names_file_key_and_reason(tmp_path, text, key, reason):
     """Errors in the file itself name that file, the offending key and the reason."""
@@ -182,9 +215,21 @@ def test_bad_file_names_file_key_and_reason(tmp_path, text, key, reason):
 
 
 def test_missing_file_is_file_not_found(tmp_path):
-    """A path that does not exist is a FileNotFoundError naming it."""
+    """A path that does not exist, or a folder, is a FileNotFoundError naming it."""
     with pytest.raises(FileNotFoundError, match="nope.toml"):
         load_scenario(tmp_path / "nope.toml")
+    with pytest.raises(FileNotFoundError, match="is a folder, not a scenario file"):
+        load_scenario(tmp_path)
+
+
+def test_a_file_that_is_not_utf8_is_a_config_error(tmp_path):
+    """Bytes that are not UTF-8 (TOML's encoding) are refused as a ConfigError naming the file,
+    not a UnicodeDecodeError."""
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\xff\xfe garbage")
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    assert info.value.source == str(path) and "not UTF-8" in info.value.reason
 
 
 @pytest.mark.parametrize(
