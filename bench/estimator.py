@@ -32,6 +32,7 @@ import torch
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
+from estimator.cli import positive_int  # noqa: E402
 from estimator.models import RCNN, RCNNConfig  # noqa: E402
 from estimator.training.presets import resolve_plan  # noqa: E402
 
@@ -143,9 +144,11 @@ def _row(name: str, size_px: int, r: dict[str, Any]) -> str:
 def main() -> None:
     """Run both models, print the table and the JSON summary line."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--compact-frames", type=int, default=500)
-    parser.add_argument("--vgg16-frames", type=int, default=5)
-    parser.add_argument("--raw-hw", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
+    parser.add_argument("--compact-frames", type=positive_int, default=500)
+    parser.add_argument("--vgg16-frames", type=positive_int, default=5)
+    parser.add_argument(
+        "--raw-hw", type=positive_int, nargs=2, default=(240, 320), metavar=("H", "W")
+    )
     parser.add_argument("--no-preprocessing", action="store_true", help="time the models alone")
     args = parser.parse_args()
 

@@ -31,6 +31,7 @@ import numpy as np
 
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(__file__)]
 
+from estimator.cli import positive_float  # noqa: E402
 from estimator.observation import Observation  # noqa: E402
 from teleop.estimator_link import REPLAY_BUDGET_BYTES  # noqa: E402
 from teleop.report import build_report  # noqa: E402
@@ -97,10 +98,14 @@ def main() -> int:
         default=str(ROOT / "models" / "rcnn_compact_IIIA.json"),
         help="model file (default: the shipped RCNN); '' for estimators without one",
     )
-    ap.add_argument("--kill-at", type=float, default=3.42, help="simulated time of the kill [s]")
+    ap.add_argument(
+        "--kill-at", type=positive_float, default=3.42, help="simulated time of the kill [s]"
+    )
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if not (ROOT / "scenarios" / f"{args.scenario}.toml").is_file():
+        ap.error(f"--scenario: no scenarios/{args.scenario}.toml")
 
     clean, r_clean, w_clean = run(args, None)
     killed, r_kill, w_kill = run(args, args.kill_at)

@@ -21,6 +21,7 @@ from pathlib import Path
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(__file__)]
 
 from estimator import registry  # noqa: E402
+from estimator.cli import positive_float  # noqa: E402
 from teleop.estimator_link import InProcessLink  # noqa: E402
 from teleop.runner import TeleopLoop  # noqa: E402
 from teleop.scenario import load_scenario  # noqa: E402
@@ -88,7 +89,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument(
         "--seconds",
-        type=float,
+        type=positive_float,
         default=None,
         help="simulated seconds per scenario (default: each scenario's own length)",
     )
@@ -105,6 +106,9 @@ def main() -> None:
     except ImportError:
         pass
     names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
+    missing = [n for n in names if not (ROOT / "scenarios" / f"{n}.toml").is_file()]
+    if missing or not names:
+        ap.error(f"--scenarios: no scenarios/{(missing or [''])[0]}.toml (names: {SCENARIOS})")
     results = {}
     for name in names:
         results[name] = bench_one(name, args.seconds)

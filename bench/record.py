@@ -21,6 +21,7 @@ from pathlib import Path
 
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(__file__)]
 
+from estimator.cli import positive_float, positive_int  # noqa: E402
 from teleop.record import RecordRequest, parse_size, record_dataset  # noqa: E402
 from teleop.scenario import load_scenario  # noqa: E402
 
@@ -40,9 +41,13 @@ def _cpu_s() -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=4, help="episodes to record (default 4)")
-    ap.add_argument("--seconds", type=float, default=2.0, help="simulated s each (default 2)")
-    ap.add_argument("--workers", type=int, default=1, help="parallel workers (default 1)")
+    ap.add_argument(
+        "--episodes", type=positive_int, default=4, help="episodes to record (default 4)"
+    )
+    ap.add_argument(
+        "--seconds", type=positive_float, default=2.0, help="simulated s each (default 2)"
+    )
+    ap.add_argument("--workers", type=positive_int, default=1, help="parallel workers (default 1)")
     ap.add_argument("--camera-size", default=None, help="WxH (default: the scenarios', 320x240)")
     args = ap.parse_args()
     full_s = load_scenario(SCENARIOS[0]).run_duration_s()

@@ -17,6 +17,7 @@ sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(
 
 import numpy as np  # noqa: E402
 
+from estimator.cli import positive_float  # noqa: E402
 from robots.impedance_controller import CartesianImpedanceController, PoseReference  # noqa: E402
 from robots.scene_config import CameraConfig, SceneConfig  # noqa: E402
 from robots.simulation import SlaveSimulation  # noqa: E402
@@ -30,7 +31,9 @@ def _pct(x: list[float], q: float) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per measurement")
+    ap.add_argument(
+        "--seconds", type=positive_float, default=4.0, help="simulated seconds per measurement"
+    )
     args = ap.parse_args()
     try:
         import torch  # noqa: F401  (one core, like the loop's)

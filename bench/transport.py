@@ -28,6 +28,7 @@ import zenoh
 # package (bench/estimator.py) would shadow it.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
+from estimator.cli import positive_int  # noqa: E402
 from estimator.client import EstimatorClient  # noqa: E402
 from estimator.observation import Observation, WrenchEstimate  # noqa: E402
 from estimator.protocol import (  # noqa: E402
@@ -151,7 +152,7 @@ def codec_times_us(obs: Observation, n: int = 2000) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=2000, help="round trips per path")
+    parser.add_argument("--n", type=positive_int, default=2000, help="round trips per path")
     parser.add_argument("--echo", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--pong-size", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -197,7 +197,7 @@ def read_directory(directory: str | Path) -> list[EpisodeGeometry]:
     """Geometry of every episode in `directory` (raises DatasetError if there are none)."""
     paths = list_episodes(directory)
     if not paths:
-        raise DatasetError(f"{directory}: no episode files (*.h5)")
+        raise DatasetError(f"{directory}: no episode files (*.h5, *.hdf5)")
     return [read_geometry(p) for p in paths]
 
 

@@ -138,6 +138,13 @@ def missing_file(given: str | os.PathLike[str], expected: Path) -> ModelFileErro
     return ModelFileError(f"{expected}: file not found")
 
 
+def _mismatch(missing: list[str], extra: list[str], extra_word: str) -> str:
+    """"missing a, b; unexpected c" with the empty halves left out."""
+    parts = [f"missing {_listed(missing)}"] if missing else []
+    parts += [f"{extra_word} {_listed(extra)}"] if extra else []
+    return "; ".join(parts)
+
+
 def _listed(names: list[str]) -> str:
     more = "..." if len(names) > _MAX_LISTED else ""
     return ", ".join(names[:_MAX_LISTED]) + more
@@ -253,8 +260,8 @@ def _read_pair(
     missing, extra = sorted(set(listed) - set(tensors)), sorted(set(tensors) - set(listed))
     if missing or extra:
         raise ModelFileError(
-            f"{files.tensors}: does not match {files.config.name} (missing {_listed(missing)}; "
-            f"unlisted {_listed(extra)})"
+            f"{files.tensors}: does not match {files.config.name} "
+            f"({_mismatch(missing, extra, 'unlisted')})"
         )
     for name, t in tensors.items():
         shape = listed[name].get("shape") if isinstance(listed[name], dict) else None
@@ -379,7 +386,7 @@ def load_model(path: str | Path) -> LoadedModel:
     if missing or extra:
         raise ModelFileError(
             f"{files.tensors}: tensors do not fit the {type_name} of {files.config.name} "
-            f"(missing {_listed(missing)}; unexpected {_listed(extra)})"
+            f"({_mismatch(missing, extra, 'unexpected')})"
         )
     for name, t in tensors.items():
         if t.shape != own[name].shape:

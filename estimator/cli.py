@@ -89,6 +89,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (durations)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def torch_device(text: str) -> str:
     """argparse type: a torch device this torch build can run on (`checks.device_problem`)."""
     from estimator.checks import device_problem
@@ -181,6 +192,8 @@ def _option_problem(name: str, options: dict[str, Any]) -> str | None:
             hint = f"; did you mean {close[0]!r}?" if close else ""
             takes = ", ".join(sorted(known)) or "none"
             return f"{what}: estimator {name!r} takes no option {key!r} (it takes: {takes}){hint}"
+    if "model" in options and not isinstance(options["model"], str):
+        return f"--option model={options['model']!r}: a model path must be a string"
     if "device" in options:
         from estimator.checks import device_problem
 
@@ -331,10 +344,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args._run(args))
     except KeyboardInterrupt:
         hint = ""
-        if getattr(args, "command", None) == "train":
+        if getattr(args, "command", None) == "train" and getattr(args, "case", "") != "armax":
+            from estimator.training.trainer import run_dir_of
+
+            run_dir = run_dir_of(args.out)
             hint = (
-                "; the last checkpoint is in MODEL.run/: the same command with --resume goes on "
-                "from it"
+                f"; the run is in {run_dir}/: the same command with --resume goes on from its "
+                "last checkpoint (or from the start, with the caches made so far)"
             )
         print(f"estimator: interrupted{hint}", file=sys.stderr)
         return 130

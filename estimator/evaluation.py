@@ -51,7 +51,15 @@ from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
 from estimator.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
 from estimator.preprocessing import preprocess_offline
 from estimator.registry import create
-from estimator.signal_metrics import PAPER_MRE_DELTA, json_floats, mre, pcc, rmse, summary
+from estimator.signal_metrics import (
+    PAPER_MRE_DELTA,
+    json_floats,
+    json_safe,
+    mre,
+    pcc,
+    rmse,
+    summary,
+)
 from estimator.training.features import extract_features
 
 EvalMode = Literal["realtime", "offline"]
@@ -313,6 +321,24 @@ def paper_reference(tables: dict[str, Any], info: ModelInfo, mode: EvalMode) -> 
     return ref
 
 
+def read_paper_tables(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The paper's tables (``tables.json``) at `path`.
+
+    Raises:
+        ValueError: Naming the file: missing, not JSON, or not the paper's tables.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: paper tables not found")
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: paper tables: not a readable JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: not the paper's tables (a JSON object of tables)")
+    return data
+
+
 def paper_tables_candidates() -> list[Path]:
     """Where the paper's tables are looked for, first found wins: the repository's copy
     ``docs/paper_tables.json``, then ``shared/paper/tables.json`` beside the repository (a
@@ -374,12 +400,20 @@ def evaluate(
     check_device(device)
     check_out_dir(out_dir, "out_dir")
     info = describe_model(model)
+    offline = mode == "offline" and info.kind == "rcnn"
+    mode_name: EvalMode = "offline" if offline else "realtime"
+    paper: dict[str, Any] | None = None
+    tables_path = Path(paper_tables) if paper_tables else default_paper_tables()
+    if tables_path is not None:  # read before any scoring, so a bad file costs nothing
+        try:
+            paper = paper_reference(read_paper_tables(tables_path), info, mode_name)
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{tables_path}: paper tables of another layout ({exc!r})") from None
     paths, reason = select_episodes(data_dir, info, selection)
     estimator = create(info.estimator, model=str(model), device=device)
     if not isinstance(estimator, RCNNEstimator | ArmaxEstimator):
         raise ModelFileError(f"{model}: {info.estimator!r} is not an RCNN or ARMAX estimator")
     scaling = estimator.scaling
-    offline = mode == "offline" and info.kind == "rcnn"
     loaded = load_rcnn(model) if offline else None
     preds: list[EpisodePrediction] = []
     textures: set[str | None] = set()
@@ -409,7 +443,6 @@ def evaluate(
         preprocessing = "offline: mean of the whole sequence, space-time frames (t-k, t, t+k)"
     else:
         preprocessing = "realtime: causal, running mean of past frames, frames (t-2k, t-k, t)"
-    mode_name = "offline" if offline else "realtime"
     doc: dict[str, Any] = {
         "model": str(model),
         "estimator": info.estimator,
@@ -441,12 +474,11 @@ def evaluate(
         }
         for p in preds
     ]
-    tables_path = Path(paper_tables) if paper_tables else default_paper_tables()
-    if tables_path is not None:
-        tables = json.loads(Path(tables_path).read_text())
-        doc["paper"] = paper_reference(tables, info, doc["mode"])
+    if paper is not None:
+        doc["paper"] = paper
     doc["plots"] = _plots(preds, out, info, doc["mode"]) if plots else []
-    (out / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    # a non-finite estimate leaves NaN in per-episode numbers: null, as in the groups
+    (out / "metrics.json").write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")
     return doc
 
 

@@ -115,6 +115,18 @@ def json_floats(values: npt.ArrayLike) -> list[float | None]:
     return [json_float(v) for v in np.asarray(values, np.float64).ravel()]
 
 
+def json_safe(obj: Any) -> Any:
+    """`obj` (nested dicts, lists, tuples, floats) with every NaN or infinite float as None,
+    so that ``json.dumps(..., allow_nan=False)`` writes standard JSON."""
+    if isinstance(obj, float | np.floating):
+        return json_float(float(obj))
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def summary(
     y: npt.ArrayLike, y_hat: npt.ArrayLike, delta: float = PAPER_MRE_DELTA
 ) -> dict[str, Any]:

@@ -49,12 +49,21 @@ def _load(path: Path) -> dict[str, Any]:
     return doc
 
 
+def _moments(doc: dict[str, Any], row: dict[str, Any]) -> Any:
+    from estimator.bootstrap import EpisodeMoments
+
+    try:
+        return EpisodeMoments.from_dict(row["moments"])
+    except ValueError as e:
+        raise ValueError(f"{doc['_file']}: episode {row.get('episode_id')}: {e}") from None
+
+
 def _fmt(v: float) -> str:
     return "   n/a" if not math.isfinite(v) else f"{v:+6.3f}"
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator.bootstrap import MIN_EPISODES, EpisodeMoments, paired_difference
+    from estimator.bootstrap import MIN_EPISODES, paired_difference
     from estimator.signal_metrics import json_floats
 
     try:
@@ -72,8 +81,8 @@ def _run(args: argparse.Namespace) -> int:
             rows = [e for e in a["per_episode"] if group == "all" or e.get("task") == group]
             if not rows:
                 continue
-            ma = [EpisodeMoments.from_dict(e["moments"]) for e in rows]
-            mb = [EpisodeMoments.from_dict(ids_b[e["episode_id"]]["moments"]) for e in rows]
+            ma = [_moments(a, e) for e in rows]
+            mb = [_moments(b, ids_b[e["episode_id"]]) for e in rows]
             results[group] = paired_difference(ma, mb, args.resamples, args.seed)
     except ValueError as e:
         print(f"estimator compare: {e}", file=sys.stderr)

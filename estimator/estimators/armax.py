@@ -76,7 +76,10 @@ class ArmaxOrders:
         if self.nb < 1:
             raise ValueError(f"armax: nb must be >= 1, got {self.nb}")
         if self.long_ar < max(self.na, self.nc, 1):
-            raise ValueError(f"armax: long_ar must be >= max(na, nc, 1), got {self.long_ar}")
+            raise ValueError(
+                f"armax: na and nc must be at most {self.long_ar}, the order of the long ARX "
+                f"model that estimates the innovations; got na={self.na}, nc={self.nc}"
+            )
         if not 0.0 < self.max_root_radius < 1.0:
             raise ValueError(
                 f"armax: max_root_radius must lie in (0, 1), got {self.max_root_radius}"
@@ -296,6 +299,10 @@ class ArmaxModel:
         """
         if data.get("format") != ARMAX_FORMAT:
             raise ModelFileError(f"{source}: format {data.get('format')!r}, not {ARMAX_FORMAT!r}")
+        if data.get("model_type", "armax") != "armax":
+            raise ModelFileError(
+                f"{source}: model_type {data.get('model_type')!r} in an ARMAX file, not 'armax'"
+            )
         if data.get("format_version") != ARMAX_FORMAT_VERSION:
             raise ModelFileError(
                 f"{source}: format_version {data.get('format_version')!r}; this software reads "
@@ -308,8 +315,8 @@ class ArmaxModel:
             b = np.asarray(co["b"], np.float64).reshape(WRENCH_DIM, TOOL_DIM, o.nb)
             c = np.asarray(co["c"], np.float64).reshape(WRENCH_DIM, o.nc)
             d = np.asarray(co["d"], np.float64).reshape(WRENCH_DIM)
-            scaling = SignalScaling.from_mapping(data["normalization"])
-            stabilized = tuple(bool(s) for s in data.get("stabilized", [False] * WRENCH_DIM))
+            scaling = SignalScaling.from_stored(data.get("normalization"))
+            stabilized = _stabilized(data.get("stabilized", [False] * WRENCH_DIM))
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{source}: malformed ARMAX model ({exc})") from exc
         if not all(np.all(np.isfinite(v)) for v in (a, b, c, d)):
@@ -333,6 +340,14 @@ class ArmaxModel:
         if not isinstance(data, dict):
             raise ModelFileError(f"{p}: expected a JSON object")
         return cls.from_dict(data, str(p))
+
+
+def _stabilized(value: object) -> tuple[bool, ...]:
+    if not (isinstance(value, list) and len(value) == WRENCH_DIM):
+        raise ValueError(f"stabilized: needs a list of {WRENCH_DIM} true/false, got {value!r}")
+    if not all(isinstance(v, bool) for v in value):
+        raise ValueError(f"stabilized: needs true or false per component, got {value!r}")
+    return tuple(value)
 
 
 def armax_file(path: str | os.PathLike[str]) -> Path:

@@ -77,6 +77,33 @@ class SignalScaling(NamedTuple):
             wrench_scale=np.asarray(data.get("wrench_scale", np.ones(6)), np.float64),
         )
 
+    @classmethod
+    def from_stored(cls, data: object) -> SignalScaling:
+        """From a model file's normalization: every key there, of its length, finite, and
+        scales other than 0 (a model without them would run, silently wrong).
+
+        Raises:
+            ValueError: Naming the key and what is wrong with it.
+        """
+        if not isinstance(data, Mapping):
+            raise ValueError("normalization: missing or not an object (estimator train writes it)")
+        lengths = {"tool_offset": TOOL_DIM, "tool_scale": TOOL_DIM}
+        lengths |= {"wrench_offset": 6, "wrench_scale": 6}
+        for key, n in lengths.items():
+            if key not in data:
+                raise ValueError(f"normalization.{key}: missing (estimator train writes it)")
+            try:
+                v = np.asarray(data[key], np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"normalization.{key}: not a list of numbers") from None
+            if v.shape != (n,):
+                raise ValueError(f"normalization.{key}: needs {n} values, got shape {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"normalization.{key}: contains NaN or inf")
+            if key.endswith("_scale") and np.any(v == 0.0):
+                raise ValueError(f"normalization.{key}: a scale of 0 cannot be inverted")
+        return cls.from_mapping(data)
+
     def to_mapping(self) -> dict[str, list[float]]:
         """JSON-able dict in the layout of `RCNNConfig.normalization`."""
         return {k: [float(x) for x in v] for k, v in self._asdict().items()}
@@ -129,16 +156,21 @@ def load_rcnn(path: str | os.PathLike[str]) -> LoadedRCNN:
     meta = header.get("meta") or {}
     try:
         preprocess = PreprocessConfig.from_dict(dict(meta["preprocessing"]))
-        camera = int(meta.get("camera", 0))
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{path}: meta.preprocessing is missing or invalid ({exc})") from exc
+    camera = meta.get("camera", 0)
+    if isinstance(camera, bool) or not isinstance(camera, int) or camera < 0:
+        raise ModelFileError(f"{path}: meta.camera must be a camera index >= 0, got {camera!r}")
     model = loaded.model
     if model.config.uses_video and preprocess.out_size != model.config.input_size_px:
         raise ModelFileError(
             f"{path}: preprocessing out_size {preprocess.out_size} differs from the model's "
             f"input_size_px {model.config.input_size_px}"
         )
-    scaling = SignalScaling.from_mapping(model.config.normalization)
+    try:
+        scaling = SignalScaling.from_stored(model.config.normalization)
+    except ValueError as exc:
+        raise ModelFileError(f"{path}: config.{exc}") from None
     return LoadedRCNN(model, scaling, preprocess, camera, dict(meta))
 
 

@@ -39,7 +39,7 @@ import torch
 
 from estimator.checkpoint import checkpoint_files
 from estimator.checks import check_device, check_out_dir
-from estimator.dataset import Episode, list_episodes, read_episode
+from estimator.dataset import Episode, episode_info, list_episodes, read_episode
 from estimator.evaluation import (
     GROUPS,
     EpisodePrediction,
@@ -47,6 +47,7 @@ from estimator.evaluation import (
     describe_model,
     group_metrics,
     observations,
+    read_paper_tables,
 )
 from estimator.exceptions import ModelFileError
 from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget
@@ -165,6 +166,13 @@ class Study:
         self.clock = Clock()
         self.models: dict[str, TrainedModel] = {}
         self.data_dir, self.test_dir = self._data_dirs()
+        if self.test_dir is not None:  # before an hour of training: the report scores both
+            tasks = {episode_info(p).meta.task for p in list_episodes(self.test_dir)}
+            if not {"push", "pull"} <= tasks:
+                raise ValueError(
+                    f"--test-data {self.test_dir}: needs push and pull episodes (the report "
+                    f"scores both tasks); it has {', '.join(sorted(tasks)) or 'none'}"
+                )
         self.test_episodes: tuple[str, ...] | None = None
         self.cnn_from: Path | None = None
         if opts.reuse_cnn is not None:
@@ -529,13 +537,13 @@ def paper_tables(path: Path | None) -> tuple[dict[str, Any], Path]:
         ValueError: No file given or found, or it is not the tables' JSON.
     """
     p = Path(path) if path is not None else default_paper_tables()
-    if p is None or not p.is_file():
+    if p is None:
         raise ValueError(
-            f"paper tables: {path or 'docs/paper_tables.json or ../shared/paper/tables.json'} "
-            "not found (pass --paper-tables)"
+            "paper tables: neither docs/paper_tables.json nor ../shared/paper/tables.json "
+            "found (pass --paper-tables)"
         )
-    data = json.loads(p.read_text())
-    if not isinstance(data, dict) or "table4_metric_statistics" not in data:
+    data = read_paper_tables(p)
+    if not isinstance(data.get("table4_metric_statistics"), dict):
         raise ValueError(f"{p}: not the paper's tables (no table4_metric_statistics)")
     return data, p
 

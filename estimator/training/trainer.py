@@ -683,6 +683,8 @@ def check_train_options(opts: TrainOptions) -> None:
     """
     if opts.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {opts.seed}")
+    if opts.resume and opts.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other: go on, or start again")
     if opts.threads is not None and opts.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {opts.threads}")
     check_device(opts.device, "--device")

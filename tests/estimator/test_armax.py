@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -156,3 +157,33 @@ def test_train_and_evaluate_armax_from_the_cli(tmp_path: Path) -> None:
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["estimator"] == "armax" and metrics["preprocessing"].startswith("none")
     assert metrics["episodes"]["ids"] == held
+
+
+@pytest.mark.parametrize(
+    "edit,message",
+    [
+        (lambda d: d["normalization"].update(tool_scale=[1.0]), "tool_scale: needs 8 values"),
+        (lambda d: d["normalization"]["wrench_scale"].__setitem__(2, 0.0), "scale of 0"),
+        (lambda d: d["normalization"]["wrench_offset"].__setitem__(0, float("nan")), "NaN"),
+        (lambda d: d["normalization"].pop("tool_offset"), "tool_offset: missing"),
+        (lambda d: d.pop("normalization"), "normalization: missing"),
+        (lambda d: d.update(stabilized="yes"), "stabilized: needs a list of 6"),
+        (lambda d: d.update(stabilized=[1, 0, 0, 0, 0, 0]), "stabilized: needs true or false"),
+        (lambda d: d.update(model_type="rcnn"), "model_type 'rcnn' in an ARMAX file"),
+    ],
+    ids="short-scale zero-scale nan-offset no-offset no-normalization stabilized-str "
+    "stabilized-int model-type".split(),
+)
+def test_a_model_file_with_bad_normalization_or_fields_is_refused(
+    known: tuple[ArmaxModel, np.ndarray, object], tmp_path: Path, edit: Any, message: str
+) -> None:
+    """Normalization of the wrong length, not finite, a zero scale or missing, and malformed
+    `stabilized` or `model_type`, are refused when the file loads, naming the key (they
+    used to run, silently wrong)."""
+    model, _, _ = known
+    doc = model.to_dict()
+    edit(doc)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match=message):
+        ArmaxModel.load(path)

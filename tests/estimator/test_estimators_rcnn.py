@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -145,3 +146,31 @@ def test_missing_model_is_a_model_file_error(name: str, tmp_path: Path) -> None:
     (tmp_path / "bad.safetensors").write_bytes(b"")
     with pytest.raises(ModelFileError):
         create(name, model=str(tmp_path / "bad"))
+
+
+@pytest.mark.parametrize(
+    "key,value,message",
+    [
+        ("wrench_scale", [1.0, 1.0, 0.0, 1.0, 1.0, 1.0], "wrench_scale: a scale of 0"),
+        ("tool_scale", [float("inf")] * 8, "tool_scale: contains NaN or inf"),
+        ("tool_offset", None, "tool_offset: missing"),
+    ],
+    ids=["zero-scale", "inf-scale", "missing"],
+)
+def test_a_model_with_unusable_normalization_is_refused(
+    model_i: Path, tmp_path: Path, key: str, value: object, message: str
+) -> None:
+    """A model file whose normalization has a zero or non-finite scale, or lacks a key, is
+    refused at load naming the key (it used to run on, its estimates NaN or unscaled)."""
+    import shutil
+
+    for suffix in (".json", ".safetensors"):
+        shutil.copy(model_i.with_suffix(suffix), tmp_path / f"m{suffix}")
+    doc = json.loads((tmp_path / "m.json").read_text())
+    if value is None:
+        del doc["config"]["normalization"][key]
+    else:
+        doc["config"]["normalization"][key] = value
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match=f"config.normalization.{message}"):
+        create("tool-lstm", model=str(tmp_path / "m"))

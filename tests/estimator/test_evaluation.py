@@ -382,3 +382,61 @@ def test_pcc_interval_is_null_below_the_bootstrap_minimum() -> None:
     enough = group_metrics([episode(k) for k in range(MIN_EPISODES + 3)])
     for (lo, hi), r in zip(enough["pcc_ci95"], enough["pcc"], strict=True):
         assert lo is not None and hi is not None and lo <= r <= hi
+
+
+def test_evaluate_refuses_bad_paper_tables_before_scoring(
+    setup: tuple[Path, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A --paper-tables file that is missing, not JSON or not an object of tables exits 2
+    naming it, before any episode is scored; nothing is written."""
+    data, model = setup
+
+    def not_reached(*args: object, **kw: object) -> None:
+        raise AssertionError("an episode was scored before the tables were read")
+
+    monkeypatch.setattr(evaluation, "predict_streaming", not_reached)
+    (tmp_path / "list.json").write_text("[1]")
+    (tmp_path / "empty.json").write_text("")
+    for name, reason in (
+        ("none.json", "paper tables not found"),
+        ("list.json", "not the paper's tables"),
+        ("empty.json", "paper tables: not a readable JSON file"),
+    ):
+        tables = tmp_path / name
+        rc = cli(
+            "evaluate --no-progress",
+            model=model,
+            data=data,
+            out=tmp_path / "o",
+            paper_tables=tables,
+        )
+        assert rc == 2 and f"{tables}: {reason}" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_non_finite_estimates_leave_standard_json(
+    setup: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An estimator that returns NaN gives a metrics.json a strict JSON parser reads: every
+    undefined number, per episode too, is null."""
+    data, model = setup
+    real = evaluation.predict_streaming
+
+    def nan_estimates(*args: object, **kw: object) -> np.ndarray:
+        out = real(*args, **kw)  # type: ignore[arg-type]
+        out[len(out) // 2] = np.nan
+        return out
+
+    monkeypatch.setattr(evaluation, "predict_streaming", nan_estimates)
+    out = tmp_path / "eval"
+    assert cli("evaluate --no-progress --no-plots", model=model, data=data, out=out) == 0
+    text = (out / "metrics.json").read_text()
+
+    def refuse(token: str) -> None:
+        raise ValueError(f"non-standard JSON token {token}")
+
+    doc = json.loads(text, parse_constant=refuse)
+    assert doc["per_episode"][0]["mre"] is None and doc["push"]["mre"] is None

@@ -13,6 +13,7 @@ from PIL import Image
 from safetensors.numpy import load_file
 
 from estimator.cli import main
+from estimator.dataset import read_episode
 from estimator.evaluation import default_paper_tables
 from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
@@ -165,6 +166,29 @@ def test_full_run_needs_data(capsys: pytest.CaptureFixture[str], tmp_path: Path)
     """Without --quick, --data is required: exit code 2 and a message saying so."""
     assert main(["experiments", "--out", str(tmp_path)]) == 2
     assert "--data is required" in capsys.readouterr().err
+
+
+def test_test_data_without_both_tasks_is_refused_before_training(
+    quick: QuickRun, tmp_path: Path
+) -> None:
+    """A --test-data folder with no episodes, or with pushes only, is refused when the study
+    is set up, before any model is trained (the report scores both tasks)."""
+    data = Path(quick.results["data"]["train"]["dir"])
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "push").mkdir()
+    for path in data.glob("*.h5"):
+        if read_episode(path).meta.task == "push":
+            (tmp_path / "push" / path.name).symlink_to(path)
+    for folder, has in (("empty", "none"), ("push", "push")):
+        opts = ExperimentOptions(
+            out_dir=tmp_path / "out",
+            work_dir=tmp_path / "work",
+            data_dir=data,
+            test_dir=tmp_path / folder,
+        )
+        with pytest.raises(ValueError, match=f"needs push and pull episodes.*it has {has}$"):
+            Study(opts, log=lambda line: None)
+    assert not (tmp_path / "work").exists()
 
 
 @pytest.mark.parametrize("form", ["stem", ".json", ".safetensors"])

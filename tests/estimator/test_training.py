@@ -762,6 +762,7 @@ def test_library_refuses_bad_values_before_reading_data(
         ({"threads": 0}, "--threads must be >= 1"),
         ({"device": "cuda"}, "--device 'cuda': CUDA is not available in this torch build"),
         ({"device": "bogus"}, "--device 'bogus': not a torch device"),
+        ({"resume": True, "overwrite": True}, "--resume and --overwrite exclude each other"),
     ):
         with pytest.raises(ValueError, match=match):
             train(_options(dataset, out, **bad))
