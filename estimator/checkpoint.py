@@ -139,7 +139,7 @@ def missing_file(given: str | os.PathLike[str], expected: Path) -> ModelFileErro
 
 
 def _mismatch(missing: list[str], extra: list[str], extra_word: str) -> str:
-    """"missing a, b; unexpected c" with the empty halves left out."""
+    """ "missing a, b; unexpected c" with the empty halves left out."""
     parts = [f"missing {_listed(missing)}"] if missing else []
     parts += [f"{extra_word} {_listed(extra)}"] if extra else []
     return "; ".join(parts)
