@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from estimator.exceptions import ModelFileError
+from estimator.json_file import read_json_object
 from estimator.models.compact import CompactCNN
 from estimator.models.rcnn import RCNN
 from estimator.models.recurrent import RecurrentRegressor
@@ -233,12 +234,7 @@ def _read_pair(
     for f in files:
         if not f.is_file():
             raise missing_file(path, f)
-    try:
-        header = json.loads(files.config.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{files.config}: not a readable JSON file ({exc})") from exc
-    if not isinstance(header, dict):
-        raise ModelFileError(f"{files.config}: expected a JSON object at the top level")
+    header = read_json_object(files.config, ModelFileError)
     if header.get("format") != fmt:
         raise ModelFileError(
             f"{files.config}: format is {header.get('format')!r}, expected {fmt!r}"
@@ -340,11 +336,8 @@ def read_model_header(path: str | Path) -> dict[str, Any]:
     files = checkpoint_files(path)
     if not files.config.is_file():
         raise missing_file(path, files.config)
-    try:
-        header = json.loads(files.config.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{files.config}: not a readable JSON file ({exc})") from exc
-    if not isinstance(header, dict) or header.get("format") != MODEL_FORMAT:
+    header = read_json_object(files.config, ModelFileError)
+    if header.get("format") != MODEL_FORMAT:
         raise ModelFileError(f"{files.config}: not a {MODEL_FORMAT} file")
     if header.get("format_version") != FORMAT_VERSION:
         raise ModelFileError(

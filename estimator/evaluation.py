@@ -46,6 +46,7 @@ from estimator.estimators.rcnn import (
     load_rcnn,
 )
 from estimator.exceptions import ModelFileError
+from estimator.json_file import read_json_object
 from estimator.models.rcnn import tool_inputs
 from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
 from estimator.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
@@ -330,13 +331,7 @@ def read_paper_tables(path: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: paper tables not found")
-    try:
-        data = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: paper tables: not a readable JSON file ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{p}: not the paper's tables (a JSON object of tables)")
-    return data
+    return read_json_object(p)
 
 
 def paper_tables_candidates() -> list[Path]:

@@ -41,6 +41,7 @@ from estimator.base import Estimator
 from estimator.checkpoint import missing_file
 from estimator.estimators.rcnn import SignalScaling
 from estimator.exceptions import ModelFileError
+from estimator.json_file import read_json_object
 from estimator.observation import TOOL_DIM, FloatArray, Observation
 from estimator.registry import register
 
@@ -333,13 +334,7 @@ class ArmaxModel:
         p = armax_file(path)
         if not p.is_file():
             raise missing_file(path, p)
-        try:
-            data = json.loads(p.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ModelFileError(f"{p}: not a readable JSON file ({exc})") from exc
-        if not isinstance(data, dict):
-            raise ModelFileError(f"{p}: expected a JSON object")
-        return cls.from_dict(data, str(p))
+        return cls.from_dict(read_json_object(p, ModelFileError), str(p))
 
 
 def _stabilized(value: object) -> tuple[bool, ...]:

@@ -14,13 +14,13 @@ were training episodes of the CNN.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
 from estimator.checkpoint import checkpoint_files, read_model_header
 from estimator.exceptions import ModelFileError
+from estimator.json_file import read_json_object
 from estimator.models.rcnn import RCNNConfig
 from estimator.preprocessing import PreprocessConfig
 
@@ -59,13 +59,7 @@ class CNNSource(NamedTuple):
 
 
 def _json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{path}: not a readable JSON file ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ModelFileError(f"{path}: expected a JSON object")
-    return data
+    return read_json_object(path, ModelFileError)
 
 
 def read_cnn_source(path: str | os.PathLike[str]) -> CNNSource:

@@ -402,8 +402,8 @@ def test_evaluate_refuses_bad_paper_tables_before_scoring(
     (tmp_path / "empty.json").write_text("")
     for name, reason in (
         ("none.json", "paper tables not found"),
-        ("list.json", "not the paper's tables"),
-        ("empty.json", "paper tables: not a readable JSON file"),
+        ("list.json", "expected a JSON object"),
+        ("empty.json", "not a readable JSON file"),
     ):
         tables = tmp_path / name
         rc = cli(
