@@ -67,6 +67,8 @@ _MAX_PENDING = 4096
 #: Spawn attempts when the chosen port was taken between choosing and binding.
 _SPAWN_ATTEMPTS = 3
 _OUTPUT_TAIL_LINES = 40
+#: How long a client asks who else holds a service it connects to [s] (answers come at once).
+_CLAIM_S = 0.5
 #: connect() without a run id: pause between the two liveliness queries that must agree [s].
 _DISCOVERY_SETTLE_S = 0.1
 
@@ -194,6 +196,7 @@ class EstimatorClient:
         self._failed: OrderedDict[int, None] = OrderedDict()  # seqs refused or failed on
         self._answers: dict[tuple[StatusKind, int], float] = {}  # (PONG|RESET_DONE, token)
         self._token_counter = 0
+        self._client_id = secrets.token_hex(6)  # names this client's claim on a service
 
     # ------------------------------------------------------------------ construction
 
@@ -389,6 +392,8 @@ class EstimatorClient:
             session.declare_subscriber(self.keys.status, on_status),
             session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True),
         ]
+        if self._spawn_command is None:  # a service of its own needs no claim
+            self._claim(session)
         self._obs_pub = session.declare_publisher(self.keys.obs, express=True, priority=PRIORITY)
         self._control_pub = session.declare_publisher(
             self.keys.control,
@@ -396,6 +401,45 @@ class EstimatorClient:
             priority=PRIORITY,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
+
+    def _claim(self, session: zenoh.Session) -> None:
+        """Refuse a service another client is using, else hold this client's token on it.
+
+        A service hosts one estimator whose state (recurrent state, running means, resets)
+        belongs to one run: two runs on one service would get each other's estimates.
+        """
+        others = sorted(
+            key.rsplit("/", 1)[-1]
+            for key in (
+                str(r.ok.key_expr)
+                for r in session.liveliness().get(f"{self.keys.clients}/*", timeout=_CLAIM_S)
+                if r.ok is not None
+            )
+            if key.rsplit("/", 1)[-1] != self._client_id
+        )
+        if others:
+            raise ServiceUnavailableError(
+                f"the estimator service {self.keys.base} at {', '.join(self.endpoints)} "
+                f"already serves another client ({others[0]}): a service serves one run at a "
+                "time (its estimator's state is the run's); start a service of your own"
+            )
+        token = session.liveliness().declare_token(f"{self.keys.clients}/{self._client_id}")
+        self._declared.append(token)
+
+    def hosted(self, timeout_s: float = 1.0) -> dict[str, Any] | None:
+        """What the service hosts (`estimator`, `describe`, `pid`), or None if it does not
+        say within `timeout_s` [s] (a service of an older version)."""
+        if self._session is None:
+            return None
+        for reply in self._session.get(self.keys.info, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                doc = json.loads(reply.ok.payload.to_bytes())
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                return None
+            return doc if isinstance(doc, dict) else None
+        return None
 
     # ------------------------------------------------------------------ the loop's API
 

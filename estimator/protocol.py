@@ -169,6 +169,16 @@ class Keys:
         """The service's liveliness token."""
         return f"{self.base}/alive"
 
+    @property
+    def info(self) -> str:
+        """Queryable: what the service hosts, a JSON object (`estimator`, `describe`, `pid`)."""
+        return f"{self.base}/info"
+
+    @property
+    def clients(self) -> str:
+        """Liveliness tokens ``<clients>/<id>`` of the clients a service serves (one at a time)."""
+        return f"{self.base}/client"
+
 
 Buffer = bytes | bytearray | memoryview
 
@@ -305,6 +315,8 @@ def decode_observation(payload: Buffer) -> Observation:
         raise ProtocolError("observation body is shorter than its fixed part")
     seq, sim_time_s, wall_time_s, n_frames, nq, nv, task_len = _OBS_FIXED.unpack_from(payload, off)
     off += _OBS_FIXED.size
+    if seq >= UNKNOWN_SEQ:  # reserved: a rejection of an unreadable message carries it
+        raise ProtocolError(f"seq {seq} out of range (the largest is {UNKNOWN_SEQ - 1})")
     _finite_scalar("sim_time_s", sim_time_s)
     _finite_scalar("wall_time_s", wall_time_s)
     if n_frames > MAX_FRAMES or nq > MAX_JOINTS or nv > MAX_JOINTS or task_len > MAX_TEXT_BYTES:
@@ -364,6 +376,13 @@ def decode_observation(payload: Buffer) -> Observation:
             # A read-only view into the message: no copy of the largest part on the hot path.
             img = np.frombuffer(data, dtype=np.uint8).reshape(h, w, 3)
         elif encoding == FrameEncoding.JPEG:
+            # the size from the JPEG's own header, before decoding: a small message may
+            # decode to gigabytes
+            size = jpeg_size(data)
+            if size is None:
+                raise ProtocolError(f"frame {i} is not a JPEG (no start-of-frame header)")
+            if size != (h, w):
+                raise ProtocolError(f"JPEG frame {i} is {size[0]}x{size[1]}, header says {h}x{w}")
             img = _jpeg_decode(bytes(data), i)
             if img.shape != (h, w, 3):
                 raise ProtocolError(f"JPEG frame {i} decodes to {img.shape}, header says {h}x{w}x3")
@@ -409,6 +428,42 @@ def _jpeg_encode(rgb: ImageArray, quality: int) -> bytes:
     if not ok:
         raise ProtocolError("cv2.imencode failed to write a JPEG")
     return bytes(buf.tobytes())
+
+
+#: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic), which hold the size.
+_JPEG_SOF = frozenset(
+    {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+)
+#: Markers without a length field.
+_JPEG_BARE = frozenset({0x01, *range(0xD0, 0xD9)})
+
+
+def jpeg_size(data: Buffer) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's start-of-frame header, or None if `data` is not a JPEG
+    whose markers lead to one (nothing is decoded)."""
+    b = memoryview(data).cast("B")
+    if len(b) < 4 or b[0] != 0xFF or b[1] != 0xD8:
+        return None
+    i = 2
+    while i + 4 <= len(b):
+        if b[i] != 0xFF:
+            return None
+        marker = b[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_BARE:
+            i += 2
+            continue
+        length = (b[i + 2] << 8) | b[i + 3]
+        if marker in _JPEG_SOF:
+            if length < 7 or i + 9 > len(b):
+                return None
+            return (b[i + 5] << 8) | b[i + 6], (b[i + 7] << 8) | b[i + 8]
+        if marker == 0xDA or length < 2:  # scan data before any frame header: not a JPEG
+            return None
+        i += 2 + length
+    return None
 
 
 def _jpeg_decode(data: bytes, index: int) -> ImageArray:

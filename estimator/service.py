@@ -11,6 +11,7 @@ blocks zenoh.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import sys
@@ -94,6 +95,7 @@ class EstimatorService:
         self._status_pub: zenoh.Publisher | None = None
         self._subscribers: list[zenoh.Subscriber] = []
         self._token: zenoh.LivelinessToken | None = None
+        self._info: zenoh.Queryable | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -115,6 +117,7 @@ class EstimatorService:
             session.declare_subscriber(self.keys.obs, self._on_obs),
             session.declare_subscriber(self.keys.control, self._on_control),
         ]
+        self._info = session.declare_queryable(self.keys.info, self._on_info)
         # Declared last: once a client sees the token, everything above is in place.
         self._token = session.liveliness().declare_token(self.keys.alive)
 
@@ -180,6 +183,14 @@ class EstimatorService:
             return
         self._queue.put(("obs", payload, received_wall_s))
 
+    def _on_info(self, query: zenoh.Query) -> None:
+        try:
+            described = self.estimator.describe()
+        except Exception as e:  # a description is not worth a crash
+            described = {"error": f"{type(e).__name__}: {e}"}
+        doc = {"estimator": self.estimator.name, "describe": described, "pid": os.getpid()}
+        query.reply(self.keys.info, json.dumps(doc, default=str))
+
     def _on_control(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         try:
@@ -201,10 +212,14 @@ class EstimatorService:
                 break
             with self._lock:
                 self._backlog -= 1
-            if channel == "obs":
-                self._handle_obs(payload, received_wall_s)
-            else:
-                self._handle_control(payload)
+            try:
+                if channel == "obs":
+                    self._handle_obs(payload, received_wall_s)
+                else:
+                    self._handle_control(payload)
+            except Exception as e:  # whatever one message does, the next ones are served
+                token = peek_seq(payload) if channel == "obs" else UNKNOWN_SEQ
+                self._estimator_error(token, f"handling {channel} raised {type(e).__name__}: {e}")
 
     def _handle_obs(self, payload: bytes, received_wall_s: float) -> None:
         try:

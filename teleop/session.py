@@ -229,6 +229,17 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
 
     if sel.endpoint:
         client = EstimatorClient.connect(sel.endpoint)
+        hosted = client.hosted()
+        if hosted is not None and hosted.get("estimator") != sel.name:
+            # the service decides what estimates; the report names what it hosts
+            print(
+                f"teleop: note: the service at {sel.endpoint} hosts "
+                f"{hosted.get('estimator')!r}, not {sel.name!r}; the report names "
+                f"{hosted.get('estimator')!r}",
+                file=sys.stderr,
+            )
+            info.update(name=str(hosted.get("estimator")), requested=sel.name)
+        info["hosted"] = hosted
     else:
         client = EstimatorClient.spawn(
             sel.name, model_path=model, options=opts, standby=sel.standby

@@ -115,6 +115,37 @@ def test_jpeg_frames_round_trip_within_compression_error() -> None:
     assert np.abs(frame.astype(int) - smooth.astype(int)).mean() < 3.0
 
 
+@pytest.mark.parametrize("kind", ["larger", "png"])
+def test_a_jpeg_frame_is_sized_from_its_header_before_it_is_decoded(
+    monkeypatch: pytest.MonkeyPatch, kind: str
+) -> None:
+    """A JPEG whose own header gives another size than the frame header (a small message
+    can decode to gigabytes), or data that is no JPEG at all (a PNG), is refused without
+    being decoded."""
+    import cv2
+
+    from estimator import protocol
+
+    obs = make_obs(n_frames=1)
+    obs.frames = [np.zeros((48, 64, 3), dtype=np.uint8)]
+    ext, shape = (".jpg", (480, 640, 3)) if kind == "larger" else (".png", (48, 64, 3))
+    other = cv2.imencode(ext, np.zeros(shape, dtype=np.uint8))[1].tobytes()
+    monkeypatch.setattr(protocol, "_jpeg_encode", lambda rgb, quality: other)
+    payload = encode_observation(obs, jpeg_quality=90)
+
+    def no_decoding(data: bytes, index: int) -> None:
+        raise AssertionError("the frame was decoded")
+
+    monkeypatch.setattr(protocol, "_jpeg_decode", no_decoding)
+    message = "is 480x640, header says 48x64" if kind == "larger" else "is not a JPEG"
+    with pytest.raises(ProtocolError, match=message):
+        decode_observation(payload)
+    assert protocol.jpeg_size(cv2.imencode(".jpg", np.zeros((17, 5000, 3), np.uint8))[1]) == (
+        17,
+        5000,
+    )
+
+
 def test_wrench_control_status_round_trip() -> None:
     """Wrench, control and status messages decode to what was encoded."""
     est = WrenchEstimate(7, np.arange(6.0) - 2.5, 10.0, 10.001)

@@ -26,6 +26,7 @@ from estimator.client import EstimatorClient, ServiceUnavailableError
 from estimator.observation import Observation
 from estimator.protocol import (
     HEADER_SIZE,
+    UNKNOWN_SEQ,
     StatusKind,
     StatusMessage,
     decode_status,
@@ -210,7 +211,9 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
     struct.pack_into("<H", wrong_version, 4, 3)
     nan_tool = bytearray(good)
     struct.pack_into("<d", nan_tool, X_TOOL_OFFSET, float("nan"))
-    bad = [b"not a message", bytes(wrong_version), bytes(nan_tool)]
+    reserved_seq = bytearray(good)  # 2**64 - 1 marks rejections of unreadable messages
+    struct.pack_into("<Q", reserved_seq, HEADER_SIZE, UNKNOWN_SEQ)
+    bad = [b"not a message", bytes(wrong_version), bytes(nan_tool), bytes(reserved_seq)]
 
     notices: list[StatusMessage] = []
     with zenoh.open(session_config(connect=client.endpoints)) as intruder:
@@ -232,16 +235,17 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
         def refusals() -> list[StatusMessage]:
             return [n for n in list(notices) if n.kind == StatusKind.REJECTED]
 
-        while (client.stats.service_rejections < 3 or len(refusals()) < 3) and (
+        while (client.stats.service_rejections < 4 or len(refusals()) < 4) and (
             time.monotonic() < deadline
         ):
             client.ping(timeout_s=0.1)  # blocks until the notices are in
     rejected = refusals()
-    assert client.stats.service_rejections == 3
-    assert [n.rejected_total for n in rejected] == [1, 2, 3]
+    assert client.stats.service_rejections == 4
+    assert [n.rejected_total for n in rejected] == [1, 2, 3, 4]
     assert "bad magic" in rejected[0].text
     assert "protocol version 3, expected 1" in rejected[1].text
     assert "x_tool" in rejected[2].text and rejected[2].token == 0
+    assert f"seq {UNKNOWN_SEQ} out of range" in rejected[3].text  # once, it killed the worker
     assert client.stats.received == 0  # nothing was answered
     lockstep(client, range(1))  # and the service still works
 
@@ -354,6 +358,39 @@ def test_two_runs_on_one_router_do_not_hear_each_other(
         for proc in services:
             proc.terminate()
             proc.wait(timeout=10)
+
+
+def test_a_service_serves_one_client_and_says_what_it_hosts(
+    router: Router, clients: list[EstimatorClient]
+) -> None:
+    """A second client of a service in use is refused, naming the service; once the first
+    has closed, it connects. `hosted()` names the estimator the service runs."""
+    service = serve_via(router.endpoint, "oracle", "c")
+    try:
+        first = EstimatorClient.connect(router.endpoint, run_id="c", timeout_s=5.0)
+        clients.append(first)
+        hosted = first.hosted()
+        assert hosted is not None and hosted["estimator"] == "oracle"
+        assert hosted["pid"] == service.pid
+        with pytest.raises(ServiceUnavailableError, match="already serves another client"):
+            EstimatorClient.connect(router.endpoint, run_id="c", timeout_s=5.0)
+        first.close()
+        deadline = time.monotonic() + 5.0
+        while True:  # the first client's token takes a moment to go
+            try:
+                second = EstimatorClient.connect(router.endpoint, run_id="c", timeout_s=5.0)
+                break
+            except ServiceUnavailableError:
+                assert time.monotonic() < deadline, "the closed client's claim never went"
+                time.sleep(0.05)
+        clients.append(second)
+        truth = np.arange(1.0, 7.0)
+        second.publish(make_obs(0, true_wrench=truth))
+        answer = second.wait_for(0, 5.0)
+        assert answer is not None and np.array_equal(answer.wrench, truth)
+    finally:
+        service.terminate()
+        service.wait(timeout=10)
 
 
 def test_spawned_runs_get_distinct_run_ids(clients: list[EstimatorClient]) -> None:
