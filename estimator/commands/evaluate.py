@@ -54,7 +54,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--paper-tables",
         type=Path,
         metavar="PATH",
-        help="paper/tables.json for the paper's column (default: found if present)",
+        help="the paper's tables for its column (default: docs/paper_tables.json, else "
+        "../shared/paper/tables.json, else paper/tables.json, if one is there)",
     )
     p.add_argument("--no-plots", action="store_true", help="metrics.json only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -84,7 +84,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--compression",
         choices=("gzip", "lzf"),
         default="gzip",
-        help="frame compression (default gzip level 1; lzf: 30 %% larger files)",
+        help="frame compression (default gzip level 1; gzip files are about 30 %% smaller than "
+        "lzf, lzf reads back faster)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
