@@ -408,15 +408,9 @@ class EstimatorClient:
         A service hosts one estimator whose state (recurrent state, running means, resets)
         belongs to one run: two runs on one service would get each other's estimates.
         """
-        others = sorted(
-            key.rsplit("/", 1)[-1]
-            for key in (
-                str(r.ok.key_expr)
-                for r in session.liveliness().get(f"{self.keys.clients}/*", timeout=_CLAIM_S)
-                if r.ok is not None
-            )
-            if key.rsplit("/", 1)[-1] != self._client_id
-        )
+        replies = session.liveliness().get(f"{self.keys.clients}/*", timeout=_CLAIM_S)
+        holders = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+        others = sorted(holders - {self._client_id})  # its own, left from before a restart
         if others:
             raise ServiceUnavailableError(
                 f"the estimator service {self.keys.base} at {', '.join(self.endpoints)} "
