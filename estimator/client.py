@@ -67,8 +67,9 @@ _MAX_PENDING = 4096
 #: Spawn attempts when the chosen port was taken between choosing and binding.
 _SPAWN_ATTEMPTS = 3
 _OUTPUT_TAIL_LINES = 40
-#: How long a client asks who else holds a service it connects to [s] (answers come at once).
-_CLAIM_S = 0.5
+#: How long a client waits for another client's claim on a service to go before it refuses
+#: the service [s] (a client that has just closed may still be withdrawing it).
+_CLAIM_S = 1.0
 #: connect() without a run id: pause between the two liveliness queries that must agree [s].
 _DISCOVERY_SETTLE_S = 0.1
 
@@ -408,9 +409,14 @@ class EstimatorClient:
         A service hosts one estimator whose state (recurrent state, running means, resets)
         belongs to one run: two runs on one service would get each other's estimates.
         """
-        replies = session.liveliness().get(f"{self.keys.clients}/*", timeout=_CLAIM_S)
-        holders = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
-        others = sorted(holders - {self._client_id})  # its own, left from before a restart
+        deadline = time.monotonic() + _CLAIM_S
+        while True:  # a client that closed a moment ago may still be withdrawing its token
+            replies = session.liveliness().get(f"{self.keys.clients}/*", timeout=_CLAIM_S)
+            holders = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+            others = sorted(holders - {self._client_id})  # its own, left from before a restart
+            if not others or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
         if others:
             raise ServiceUnavailableError(
                 f"the estimator service {self.keys.base} at {', '.join(self.endpoints)} "

@@ -561,7 +561,26 @@ def test_estimator_endpoint_uses_a_running_service(
     fx_true = r["ground_truth"]["peak_wrench_sensor"][0]
     assert fx_true < (rms_no_reset - rms_reset) / 2
     assert abs(r["estimation"]["rmse"][0] - rms_reset) <= fx_true + 1e-9
+    assert r["estimator"]["hosted"]["estimator"] == "counter-estimator"
+    assert "requested" not in r["estimator"]
     assert proc.poll() is None  # the run closed its session, not the service
+
+
+def test_the_report_names_what_a_running_service_hosts(
+    tmp_path: Path,
+    served_counter: tuple[str, subprocess.Popen[str]],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A scenario naming another estimator than the service at --estimator-endpoint hosts
+    runs on what the service hosts, and the report and a note on stderr say so."""
+    endpoint, _ = served_counter
+    argv = ["run", str(PUSH), "--estimator", "oracle", "--estimator-endpoint", endpoint]
+    argv += ["--set", "duration_s=0.2", "--out", str(tmp_path), "--quiet"]
+    assert teleop_main(argv) == 0
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert r["estimator"]["name"] == "counter-estimator"
+    assert r["estimator"]["requested"] == "oracle"
+    assert "hosts 'counter-estimator', not 'oracle'" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- Supervisor policy

@@ -49,6 +49,8 @@ def documented_keys() -> list[str]:
 
 #: Documented keys an in-process run has no value for (the zenoh test checks them).
 ZENOH_ONLY_KEYS = {"estimator.run_id", "estimator.first_pid"}
+#: Keys of runs on a service started elsewhere (--estimator-endpoint) only.
+ENDPOINT_ONLY_KEYS = {"estimator.requested", "estimator.hosted"}
 
 
 def report_keys(report: dict, prefix: str = "") -> list[str]:
@@ -122,7 +124,7 @@ def test_report_has_every_documented_key(report):
     keys = documented_keys()
     assert len(keys) > 30
     for k in keys:
-        if k not in ZENOH_ONLY_KEYS:
+        if k not in ZENOH_ONLY_KEYS | ENDPOINT_ONLY_KEYS:
             get(report, k)
     assert undocumented(report) == []
     assert report["scenario"] == "push" and report["clock"] == "lockstep"
