@@ -177,6 +177,14 @@ def warnings(report: dict[str, Any]) -> list[str]:
             f"  WARNING: only {100 * answered:.0f} % of the observations got an estimate; "
             "estimation.rmse/pcc score those only"
         )
+    fb = report.get("feedback", {})
+    stale, accepted = fb.get("rejected_stale") or 0, fb.get("accepted") or 0
+    if stale and stale >= accepted:
+        out.append(
+            f"  WARNING: {stale} estimates arrived older than feedback.max_age_s and were not "
+            f"displayed, against {accepted} displayed (clock.latency_ms above max_age_s "
+            "leaves no feedback at all)"
+        )
     tm = report.get("timing", {})
     misses, ticks = tm.get("deadline_misses") or 0, tm.get("ticks") or 0
     if report.get("clock") == "realtime" and misses:

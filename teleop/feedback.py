@@ -256,7 +256,8 @@ class ForceFeedback:
         if not np.all(np.isfinite(w)):
             self._n["rejected_nonfinite"] += 1
             return False
-        if t_s - stamp_s > self.config.max_age_s or stamp_s < self._held_stamp_s:
+        # the slack of the delay line's: an estimate exactly max_age_s old is not stale
+        if t_s - stamp_s > self.config.max_age_s + 1e-9 or stamp_s < self._held_stamp_s:
             self._n["rejected_stale"] += 1
             return False
         self._from = self._held_now(t_s).copy()

@@ -358,10 +358,11 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
         f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ (passivity controller {pc_text})",
         pad=14,
     )
-    # What the hand feels of the controller: the damping force |alpha v_m|.
+    # The damping force the controller asks for, |alpha v_m|: the device applies it within
+    # its force limit and the feedback's rate limit, so the hand may feel less.
     f_pc = log.pc_damping * np.linalg.norm(log.v_master_m_s, axis=1)
     a1.plot(t, f_pc, color="tab:purple", lw=1)
-    a1.set_ylabel("PC damping\nforce [N]")
+    a1.set_ylabel("PC damping asked\n|α v_m| [N]")
     a1.set_xlabel("time [s]")
     a1.grid(alpha=0.3)
     fig.tight_layout()

@@ -163,6 +163,13 @@ class Scenario:
                 f"camera index {self.estimator.camera} but only {len(self.cameras)} camera(s)",
             )
         self.parsed_task()
+        if 0.0 < self.duration_s < self.timestep_s:
+            raise ConfigError(
+                self.source,
+                "duration_s",
+                f"{self.duration_s!r} s is shorter than one tick ({self.timestep_s} s); "
+                "0 runs the task's length",
+            )
 
     def parsed_task(self) -> Task:
         return Task.from_list(self.task, self.source, "task")

@@ -280,17 +280,26 @@ def run_scenario(req: RunRequest) -> dict[str, Any]:
     """
     scn = prepare(req)
     log, info = simulate(scn, req.in_process, video=req.video, progress=req.progress)
+    # the report before any file: a run it cannot describe leaves the folder as it was
+    report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     req.out.mkdir(parents=True, exist_ok=True)
     clear_outputs(req.out)
     (req.out / "scenario.toml").write_text(scn.to_toml())
-    return finish(scn, log, info, req.out, video=req.video)
+    return finish(scn, log, info, req.out, video=req.video, report=report)
 
 
 def finish(
-    scn: Scenario, log: RunLog, info: dict[str, Any], out: Path, video: bool = False
+    scn: Scenario,
+    log: RunLog,
+    info: dict[str, Any],
+    out: Path,
+    video: bool = False,
+    report: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write report.json, the plots (and video.mp4) of a finished run into `out`."""
-    report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
+    """Write report.json, the plots (and video.mp4) of a finished run into `out`
+    (`report`: the run's, if already built)."""
+    if report is None:
+        report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     write_report(out, report)
     write_plots(out, log, scn, scn.estimator.name, report["stability"]["epsilon_J"])
     if video:

@@ -409,6 +409,9 @@ def test_summary_warns_of_lost_estimators_partial_estimates_and_missed_deadlines
     assert "37 %" in text and "5300 deadline misses of 5300 ticks" in text and "0.56" in text
     cold = {"faults": {"cold_restarts": 1}, "estimation": {"answered_fraction": 0.97}}
     assert "reset estimator" in "\n".join(warnings(cold))
+    stale = {"feedback": {"accepted": 0, "rejected_stale": 135}}  # latency above max_age_s
+    assert "135 estimates arrived older than feedback.max_age_s" in "\n".join(warnings(stale))
+    assert warnings({"feedback": {"accepted": 266, "rejected_stale": 3}}) == []
 
 
 def test_a_run_whose_estimator_was_lost_for_good_exits_3(
@@ -424,3 +427,25 @@ def test_a_run_whose_estimator_was_lost_for_good_exits_3(
         monkeypatch.setattr(session, "run_scenario", lambda req, r=report: r)
         monkeypatch.setattr(cli, "summary_text", lambda r: "summary")
         assert cli.main(["run", str(PUSH), "--out", str(tmp_path / "o")]) == code
+
+
+def test_a_run_whose_report_cannot_be_built_leaves_the_folder_as_it_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The report is built before any file is touched: when that fails, an earlier run's
+    outputs in --out are still there and nothing new is written."""
+    from teleop import session
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("earlier")
+    monkeypatch.setattr(session, "simulate", lambda *a, **k: (object(), {}))
+
+    def no_report(*args: object, **kwargs: object) -> None:
+        raise ValueError("no samples")
+
+    monkeypatch.setattr(session, "build_report", no_report)
+    with pytest.raises(ValueError, match="no samples"):
+        session.run_scenario(session.RunRequest(scenario=PUSH, out=out, progress=False))
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+    assert (out / "report.json").read_text() == "earlier"

@@ -91,6 +91,19 @@ def test_stale_out_of_order_and_malformed_estimates_never_reach_master():
     assert s.to_dict()["rejected"] == 5
 
 
+def test_an_estimate_exactly_max_age_old_is_not_stale():
+    """An estimate applied exactly max_age_s after its stamp, as sums of ticks give it (a few
+    1e-17 s over), is displayed; one a tick older is refused."""
+    cfg = FeedbackConfig(max_age_s=0.25, passivity=NO_PC)
+    dt, stale = 0.001, 0
+    for n in range(250, 2000):  # t and stamp as the loop's tick arithmetic builds them
+        t_s = n * dt
+        fb = ForceFeedback(cfg, 1.0, 1.0)
+        assert fb.submit(wrench(fz=1.0), (n - 250) * dt, t_s), n
+        stale += not ForceFeedback(cfg, 1.0, 1.0).submit(wrench(fz=1.0), (n - 251) * dt, t_s)
+    assert stale == 2000 - 250
+
+
 def test_fades_to_zero_on_silence_within_fade_time_at_bounded_rate():
     """After fade_after_s of silence the force reaches 0 within fade_time_s, rate bounded."""
     cfg = FeedbackConfig(

@@ -173,6 +173,7 @@ def test_set_without_equals_is_refused():
         ),
         ("[[lights]]\ndir = [0.0, 0.0, 0.0]\n", "lights[0]", "dir must not be zero"),
         ("timestep_s = 0.003\n", "timestep_s", "must be <= 0.002"),
+        ("duration_s = 0.0004\n", "duration_s", "shorter than one tick"),
         (
             "[record]\nspeed_scale = { lo = 0.0, hi = 1.0 }\n",
             "record",
@@ -200,7 +201,7 @@ def test_set_without_equals_is_refused():
         ),
     ],
     ids="robot stiffness resolution primitive press key source toml standby-endpoint "
-    "standby-type camera-look-at light-dir timestep record-speed record-depth record-modulus "
+    "standby-type camera-look-at light-dir timestep duration record-speed record-depth record-modulus "
     "record-thickness record-jitter".split(),
 )
 def test_bad_file_names_file_key_and_reason(tmp_path, text, key, reason):
