@@ -201,8 +201,8 @@ def test_set_without_equals_is_refused():
         ),
     ],
     ids="robot stiffness resolution primitive press key source toml standby-endpoint "
-    "standby-type camera-look-at light-dir timestep duration record-speed record-depth record-modulus "
-    "record-thickness record-jitter".split(),
+    "standby-type camera-look-at light-dir timestep duration record-speed record-depth "
+    "record-modulus record-thickness record-jitter".split(),
 )
 def test_bad_file_names_file_key_and_reason(tmp_path, text, key, reason):
     """Errors in the file itself name that file, the offending key and the reason."""
