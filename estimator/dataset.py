@@ -473,6 +473,8 @@ def _check(f: h5py.File, path: Path) -> EpisodeInfo:
         raise DatasetError(f"{path}: attribute {e} is missing") from None
     except (ValueError, TypeError) as e:  # JSONDecodeError is a ValueError
         raise DatasetError(f"{path}: malformed attributes ({e})") from None
+    if n < 1:  # the writer refuses to close an episode without samples
+        raise DatasetError(f"{path}: n_samples is {n}: an episode has at least one sample")
     expected: dict[str, tuple[int | None, ...]] = {
         "x_tool": (n, TOOL_DIM),
         "q": (n, None),
@@ -616,13 +618,16 @@ def read_episode(path: PathLike) -> Episode:
 
     Raises:
         DatasetError: The file is not readable HDF5, is of another schema or version, or its
-            datasets are missing or inconsistent; the message names the file.
+            datasets are missing, inconsistent or not finite; the message names the file.
     """
     p = Path(path)
     with _open(p) as f:
         try:
             info = _check(f, p)
             arrays = {k: np.asarray(f[k][()], np.float64) for k in _SERIES_UNITS}
+            bad = [k for k, a in arrays.items() if not np.all(np.isfinite(a))]
+            if bad:  # appends refuse them: a file that has them was altered
+                raise DatasetError(f"{p}: {', '.join(bad)} contain NaN or inf")
             shapes: tuple[tuple[int, int, int], ...] = tuple(
                 (int(h), int(w), int(c))
                 for h, w, c in (
@@ -709,16 +714,26 @@ def split_by_episode(
     if len(set(ps)) != len(ps):
         raise ValueError("split_by_episode: the same episode file is listed twice")
     infos = [episode_info(p) for p in ps]
+    first_of: dict[str, Path] = {}
+    for info in infos:  # a copy under another name would sit on both sides of the split
+        other = first_of.setdefault(info.meta.episode_id, info.path)
+        if other != info.path:
+            raise ValueError(
+                f"{other} and {info.path} are the same episode {info.meta.episode_id!r} "
+                "(episode ids must be unique in a dataset: a copy, or two recordings merged?)"
+            )
     if test is not None:
-        wanted = {str(t) for t in test}
+        # each wanted name with the forms it may match: as given, and as a resolved path
+        wanted = {str(t): {str(t), str(Path(t).resolve())} for t in test}
         chosen: set[Path] = set()
         for info in infos:
             keys = {info.meta.episode_id, info.path.name, info.path.stem, str(info.path)}
-            if keys & wanted:
+            keys.add(str(info.path.resolve()))
+            for name in [n for n, forms in wanted.items() if forms & keys]:
                 chosen.add(info.path)
-                wanted -= keys
+                del wanted[name]
         if wanted:
-            raise ValueError(f"split_by_episode: unknown test episodes {sorted(wanted)}")
+            raise ValueError(f"unknown test episodes {sorted(wanted)} (ids, file names or paths)")
         return Split(tuple(p for p in ps if p not in chosen), tuple(p for p in ps if p in chosen))
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction}")

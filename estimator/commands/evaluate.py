@@ -103,6 +103,13 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{doc['estimator']}: {doc['label']}  [{doc['mode']} preprocessing]")
     if doc.get("preprocessing_mismatch"):
         print(f"estimator evaluate: note: {doc['preprocessing_mismatch']}", file=sys.stderr)
+    if "none of the model's held-out episodes" in doc["episodes"]["selection"]:
+        print(
+            "estimator evaluate: note: none of the model's held-out episodes is in --data, so "
+            "every episode there was scored; if the model trained on some, those scores are "
+            "not held-out ones (--split test insists on the held-out episodes)",
+            file=sys.stderr,
+        )
     if doc.get("scene_mismatch"):
         print(f"estimator evaluate: note: {doc['scene_mismatch']}", file=sys.stderr)
     print("components: Fx Fy Fz Tx Ty Tz")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -137,7 +138,7 @@ def _run(args: argparse.Namespace) -> int:
         peaks = sorted(r.peak_force_N for r in summary.recorded)
         print(
             f"  peak force per episode recorded now ({len(peaks)}): min {peaks[0]:.2f} N, "
-            f"median {peaks[len(peaks) // 2]:.2f} N, max {peaks[-1]:.2f} N"
+            f"median {statistics.median(peaks):.2f} N, max {peaks[-1]:.2f} N"
         )
     print(json.dumps(d))
     return 0

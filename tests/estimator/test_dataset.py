@@ -279,6 +279,46 @@ def test_explicit_split(tmp_path: Path) -> None:
         split_by_episode(paths, test=["e99"])
 
 
+def test_explicit_split_takes_paths_in_any_form(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A test episode named by an absolute or a relative path matches its file whatever
+    form the data folder was given in."""
+    paths = make_dataset(tmp_path, 3, 1)
+    monkeypatch.chdir(tmp_path)
+    relative = [Path(p.name) for p in paths]
+    for given in (str(paths[1]), f"./{paths[1].name}", paths[1].name):
+        split = split_by_episode(relative, test=[given])
+        assert split.test == (relative[1],), given
+
+
+def test_two_files_of_one_episode_are_refused(tmp_path: Path) -> None:
+    """A copy of an episode under another file name would sit in train and test at once:
+    refused, naming both files."""
+    paths = make_dataset(tmp_path, 3, 1)
+    copy = tmp_path / "copy.h5"
+    copy.write_bytes(paths[0].read_bytes())
+    with pytest.raises(ValueError, match=r"copy\.h5 and .*ep00\.h5 are the same episode 'e0'"):
+        split_by_episode([*paths, copy])
+
+
+@pytest.mark.parametrize("edit", ["nan-wrench", "inf-tool", "no-samples"])
+def test_altered_series_are_refused_on_read(tmp_path: Path, edit: str) -> None:
+    """NaN or inf in a series, or an episode of no samples (all refused by the writer), are
+    refused when the file is read, naming it."""
+    path = make_dataset(tmp_path, 1, 0)[0]
+    with h5py.File(path, "r+") as f:
+        if edit == "nan-wrench":
+            f["wrench"][0, 2] = np.nan
+        elif edit == "inf-tool":
+            f["x_tool"][1, 0] = np.inf
+        else:
+            f.attrs["n_samples"] = 0
+    message = "n_samples is 0" if edit == "no-samples" else "contain NaN or inf"
+    with pytest.raises(DatasetError, match=f"{path.name}: .*{message}"):
+        read_episode(path)
+
+
 def test_sequence_windows_stay_inside_episodes() -> None:
     """Windows are consecutive steps of one episode; short episodes give none."""
     eps = [
