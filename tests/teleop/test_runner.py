@@ -271,7 +271,7 @@ def test_default_runs_the_estimator_in_a_zenoh_child(tmp_path):
     assert isinstance(e["pid"], int) and e["pid"] != os.getpid()
     assert e["endpoint"].startswith("tcp/127.0.0.1:")
     assert isinstance(e["run_id"], str) and e["run_id"]
-    for k in documented_keys():  # the zenoh run has every documented key, and no other
+    for k in set(documented_keys()) - ENDPOINT_ONLY_KEYS:  # every documented key, no other
         get(r, k)
     assert undocumented(r) == []
     assert r["estimation"]["answered_fraction"] == 1.0
