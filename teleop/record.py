@@ -1009,9 +1009,23 @@ def record_dataset(
     with lock_out_dir(req.out, LOCK_WAIT_S) as lock_path, _stop_signals():
         todo = [p for p in plans if not existing_episode(p)]
         skipped = tuple(p.episode_id for p in plans if p not in todo)
-        for p in todo:  # leftovers of a killed run (no other recorder writes here: the lock)
+        for p in plans:  # leftovers of a killed run (no other recorder writes here: the lock)
             with contextlib.suppress(FileNotFoundError):
                 p.path.with_name(p.path.name + ".tmp").unlink()
+        planned = {p.path.name for p in plans}
+        foreign = sorted(
+            f.name
+            for f in req.out.iterdir()
+            if f.suffix in (".h5", ".hdf5") and f.name not in planned
+        )
+        if foreign:  # kept, and a dataset read of the folder takes them too
+            more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            print(
+                f"teleop record: note: {req.out} also holds {len(foreign)} episode file(s) this "
+                f"recording does not plan ({', '.join(foreign[:3])}{more}): another seed, "
+                "scenario order or episode count; training on the folder takes them all",
+                file=sys.stderr,
+            )
         t0 = time.perf_counter()
         bar = tqdm(
             total=len(plans),

@@ -386,6 +386,23 @@ def test_exception_mid_episode_leaves_only_whole_episodes_and_resume_finishes(
         record_dataset(plan)
 
 
+def test_a_rerun_removes_stale_tmp_files_and_notes_episodes_it_does_not_plan(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A .tmp left beside a complete episode is removed on the next run, and episode files of
+    another recording in the folder are kept and named on stderr."""
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    (out / "push_s0_e0000.h5.tmp").write_bytes(b"left by a killed run")
+    (out / "push_s7_e0000.h5").write_bytes((out / "push_s0_e0000.h5").read_bytes())
+    capsys.readouterr()
+    done = record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    assert done.skipped == ("push_s0_e0000",)
+    assert sorted(p.name for p in out.iterdir()) == ["push_s0_e0000.h5", "push_s7_e0000.h5"]
+    err = capsys.readouterr().err
+    assert "also holds 1 episode file(s) this recording does not plan (push_s7_e0000.h5)" in err
+
+
 KILL_SCRIPT = """
 import os, signal, sys
 from estimator.dataset import EpisodeWriter
