@@ -9,6 +9,7 @@ module of that package before parsing, so adding a verb never means editing this
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -252,25 +253,36 @@ def _run_serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_OPEN_FAILED
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: service.stop())
-    ready = {
-        "prefix": keys.prefix,
-        "run_id": keys.run_id,
-        "estimator": args.estimator,
-        "listen": listen,
-        "connect": connect,
-        "pid": os.getpid(),
-    }
-    print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
-    service.serve()
-    s = service.stats
-    print(
-        f"estimator serve: stopped; received {s.received}, published {s.published}, "
-        f"rejected {s.rejected}, estimator errors {s.estimator_errors}, resets {s.resets}",
-        file=sys.stderr,
-    )
-    return EXIT_OK
+    # From here the session is open: whatever ends this function closes it, or zenoh's
+    # callback threads keep the interpreter from exiting (a parent killed while this started
+    # left a service that never exited, writing the ready line into a broken pipe).
+    try:
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, lambda *_: service.stop())
+        ready = {
+            "prefix": keys.prefix,
+            "run_id": keys.run_id,
+            "estimator": args.estimator,
+            "listen": listen,
+            "connect": connect,
+            "pid": os.getpid(),
+        }
+        try:
+            print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
+        except OSError:  # whoever started it is gone: nobody will ever connect
+            return 141  # 128 + SIGPIPE, as a shell reports it
+        service.serve()
+        s = service.stats
+        with contextlib.suppress(OSError):
+            print(
+                f"estimator serve: stopped; received {s.received}, published {s.published}, "
+                f"rejected {s.rejected}, estimator errors {s.estimator_errors}, "
+                f"resets {s.resets}",
+                file=sys.stderr,
+            )
+        return EXIT_OK
+    finally:
+        service.close()
 
 
 # --------------------------------------------------------------------------- list

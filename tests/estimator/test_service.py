@@ -393,6 +393,23 @@ def test_a_service_serves_one_client_and_says_what_it_hosts(
         service.wait(timeout=10)
 
 
+def test_a_service_whose_starter_is_gone_before_it_is_ready_exits() -> None:
+    """The ready line written into a pipe nobody reads any more (the parent was killed while
+    the service started) ends the service: its session is closed and it exits by itself
+    (it used to hang for ever in zenoh's threads)."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    argv = [sys.executable, "-m", "estimator.cli", "serve", "--estimator", "zero"]
+    proc = subprocess.Popen([*argv, "--listen", endpoint], stdout=subprocess.PIPE)
+    assert proc.stdout is not None
+    proc.stdout.close()  # the reader is gone before the ready line
+    try:
+        assert proc.wait(timeout=60) == 141
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def test_spawned_runs_get_distinct_run_ids(clients: list[EstimatorClient]) -> None:
     """Two runs spawned at once on one host get their own run id and port."""
     a, b = spawn(clients, "zero"), spawn(clients, "zero")
