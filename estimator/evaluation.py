@@ -471,9 +471,14 @@ def evaluate(
     ]
     if paper is not None:
         doc["paper"] = paper
+    # an earlier metrics.json would stand beside this run's plots if it stopped now
+    (out / "metrics.json").unlink(missing_ok=True)
     doc["plots"] = _plots(preds, out, info, doc["mode"]) if plots else []
     # a non-finite estimate leaves NaN in per-episode numbers: null, as in the groups
-    (out / "metrics.json").write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")
+    text = json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n"
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, out / "metrics.json")  # whole or not at all
     return doc
 
 

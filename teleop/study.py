@@ -87,10 +87,17 @@ def check_study(req: StudyRequest) -> None:
                 prepare(run_request(req, scenario, est, seed), say=False)  # runs say it
 
 
+#: What a study writes into OUT when it has run every cell (removed when one starts).
+STUDY_OUTPUTS = ("study.json", "study.md", "study_nrmse.png", "study_energy.png")
+
+
 def run_study(req: StudyRequest) -> dict[str, Any]:
     """Check the grid (`check_study`), run it and write study.json, study.md and plots;
     returns the study dict."""
     check_study(req)
+    # an earlier study's summary would describe runs this one overwrites: gone until the end
+    for name in STUDY_OUTPUTS:
+        (req.out / name).unlink(missing_ok=True)
     results: dict[str, dict[str, Any]] = {}
     t0 = time.perf_counter()
     n_total = len(req.scenarios) * len(req.estimators) * req.seeds

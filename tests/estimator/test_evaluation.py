@@ -440,3 +440,22 @@ def test_non_finite_estimates_leave_standard_json(
 
     doc = json.loads(text, parse_constant=refuse)
     assert doc["per_episode"][0]["mre"] is None and doc["push"]["mre"] is None
+
+
+def test_an_interrupted_evaluation_leaves_no_earlier_metrics_beside_its_plots(
+    setup: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An evaluation stopped while it writes its plots leaves no metrics.json (an earlier
+    run's would describe another model than the plots beside it)."""
+    data, model = setup
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "metrics.json").write_text('{"estimator": "armax"}')
+
+    def stopped(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluation, "_plots", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate(model, data, out, progress=False)
+    assert not (out / "metrics.json").exists()

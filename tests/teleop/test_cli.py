@@ -449,3 +449,25 @@ def test_a_run_whose_report_cannot_be_built_leaves_the_folder_as_it_was(
         session.run_scenario(session.RunRequest(scenario=PUSH, out=out, progress=False))
     assert sorted(p.name for p in out.iterdir()) == ["report.json"]
     assert (out / "report.json").read_text() == "earlier"
+
+
+def test_a_study_that_stops_leaves_no_earlier_summary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A study removes an earlier study's study.json, study.md and plots when it starts, so
+    one stopped halfway leaves no summary of runs it has since overwritten."""
+    from teleop import study
+
+    out = tmp_path / "study"
+    out.mkdir()
+    for name in study.STUDY_OUTPUTS:
+        (out / name).write_text("earlier")
+
+    def stopped(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study, "run_scenario", stopped)
+    request = study.StudyRequest([str(PUSH)], ["oracle"], 1, out, {}, [], progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        study.run_study(request)
+    assert not any((out / name).exists() for name in study.STUDY_OUTPUTS)
