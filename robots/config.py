@@ -25,7 +25,12 @@ class ConfigError(ValueError):
         super().__init__(f"{source}: {key}: {reason}")
 
 
-def _check_bounds(source: str, key: str, value: Any, meta: typing.Mapping[str, Any]) -> None:
+def check_bounds(source: str, key: str, value: Any, meta: typing.Mapping[str, Any]) -> None:
+    """Enforce a field's bounds (`field`'s min, max, gt, choices, length) on `value`.
+
+    Raises:
+        ConfigError: Naming `source`, `key` and the bound broken.
+    """
     if "choices" in meta and value not in meta["choices"]:
         raise ConfigError(
             source, key, f"must be one of {', '.join(map(repr, meta['choices']))}, got {value!r}"
@@ -130,7 +135,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
             continue
         key = f"{prefix}.{name}" if prefix else name
         value = _convert(source, key, hints[name], data[name])
-        _check_bounds(source, key, value, f.metadata)
+        check_bounds(source, key, value, f.metadata)
         kwargs[name] = value
     try:
         obj = cls(**kwargs)
@@ -139,7 +144,7 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     for name, f in fields.items():  # defaults are checked too: they must obey the same bounds
         if name not in data:
             key = f"{prefix}.{name}" if prefix else name
-            _check_bounds(source, key, getattr(obj, name), f.metadata)
+            check_bounds(source, key, getattr(obj, name), f.metadata)
     post = getattr(obj, "validate", None)
     if callable(post):
         try:

@@ -125,9 +125,8 @@ class SensorConfig:
 class SceneConfig:
     """Everything the slave scene needs."""
 
-    timestep_s: float = field(
-        0.001, gt=0.0, max=0.002
-    )  # physics step [s] (larger: contact chatters)
+    # physics step [s]; above 0.002 s the tool chatters on the tissue (teleop.scenario)
+    timestep_s: float = field(0.001, gt=0.0, max=0.002)
     arm: ArmConfig = field(default_factory=ArmConfig)
     instrument: InstrumentConfig = field(default_factory=InstrumentConfig)
     tissue: TissueConfig = field(default_factory=TissueConfig)

@@ -44,6 +44,7 @@ from tqdm import tqdm
 
 from estimator.dataset import (
     DRAW_PREFIX,
+    EPISODE_SUFFIXES,
     TASKS,
     EpisodeMeta,
     EpisodeWriter,
@@ -1010,13 +1011,12 @@ def record_dataset(
         todo = [p for p in plans if not existing_episode(p)]
         skipped = tuple(p.episode_id for p in plans if p not in todo)
         for p in plans:  # leftovers of a killed run (no other recorder writes here: the lock)
-            with contextlib.suppress(FileNotFoundError):
-                p.path.with_name(p.path.name + ".tmp").unlink()
+            temporary_path(p.path).unlink(missing_ok=True)
         planned = {p.path.name for p in plans}
         foreign = sorted(
             f.name
             for f in req.out.iterdir()
-            if f.suffix in (".h5", ".hdf5") and f.name not in planned
+            if f.suffix in EPISODE_SUFFIXES and f.name not in planned
         )
         if foreign:  # kept, and a dataset read of the folder takes them too
             more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""

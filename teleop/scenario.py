@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robots.config import ConfigError, dumps_toml, field, from_dict, to_dict
+from robots.config import ConfigError, check_bounds, dumps_toml, field, from_dict, to_dict
 from robots.impedance_controller import ImpedanceGains
 from robots.scene_config import (
     ArmConfig,
@@ -93,34 +93,27 @@ class RecordConfig:
     def validate(self) -> None:
         # a range may only draw values the scenario itself accepts, so that a bad range is
         # refused under its own key instead of as a drawn value of another key
-        for name, low, strict in _RECORD_RANGE_FLOORS:
+        for name, bounds in _record_range_bounds().items():
             r = getattr(self, name)
-            if r.lo < low or (strict and r.lo == low):
-                sign = ">" if strict else ">="
-                raise ValueError(f"{name}.lo must be {sign} {low:g}, got {r.lo!r}")
-        for name in _RECORD_TISSUE_KEYS:
-            bounds = _tissue_bounds(name)
-            r = getattr(self, name)
-            for end, v in (("lo", r.lo), ("hi", r.hi)):
-                if "gt" in bounds and v <= bounds["gt"]:
-                    raise ValueError(f"{name}.{end} must be > {bounds['gt']:g}, got {v!r}")
-                if "max" in bounds and v > bounds["max"]:
-                    raise ValueError(f"{name}.{end} must be <= {bounds['max']:g}, got {v!r}")
+            for end, value in (("lo", r.lo), ("hi", r.hi)):
+                try:
+                    check_bounds("record", f"{name}.{end}", value, bounds)
+                except ConfigError as e:
+                    raise ValueError(f"{e.key} {e.reason}") from None
 
 
-# (range, lowest lo, lo must exceed it): durations are divided by speed_scale
-_RECORD_RANGE_FLOORS = (
-    ("camera_jitter_m", 0.0, False),
-    ("light_scale", 0.0, False),
-    ("depth_scale", 0.0, True),
-    ("speed_scale", 0.0, True),
-)
-# record ranges drawn as the tissue key of the same name: they obey its bounds
-_RECORD_TISSUE_KEYS = ("youngs_modulus_Pa", "thickness_m")
-
-
-def _tissue_bounds(key: str) -> dict[str, Any]:
-    return dict(next(f.metadata for f in dataclasses.fields(TissueConfig) if f.name == key))
+def _record_range_bounds() -> dict[str, dict[str, Any]]:
+    """Bounds of the values each [record] range draws: the tissue key's own for the moduli and
+    thicknesses drawn as that key; scales above 0 (durations are divided by speed_scale)."""
+    tissue = {f.name: dict(f.metadata) for f in dataclasses.fields(TissueConfig)}
+    return {
+        "youngs_modulus_Pa": tissue["youngs_modulus_Pa"],
+        "thickness_m": tissue["thickness_m"],
+        "camera_jitter_m": {"min": 0.0},
+        "light_scale": {"min": 0.0},
+        "depth_scale": {"gt": 0.0},
+        "speed_scale": {"gt": 0.0},
+    }
 
 
 @dataclass

@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from robots.config import ConfigError  # noqa: E402
 from teleop.session import RunRequest, check_out_dir, prepare, run_scenario  # noqa: E402
 
 #: (report section, key, label, unit) of the study's columns.
@@ -78,8 +79,22 @@ def check_study(req: StudyRequest) -> None:
     `teleop.session.prepare`), so a bad cell stops the study before its first run.
 
     Raises:
-        ConfigError, FileNotFoundError, UnknownEstimatorError: as `prepare` does.
+        ConfigError: Also for two scenarios of one file stem or an estimator named twice
+            (runs, rows and study.json are keyed by them).
+        FileNotFoundError, UnknownEstimatorError: as `prepare` does.
     """
+    if len(set(req.estimators)) != len(req.estimators):
+        raise ConfigError("--estimators", ",".join(req.estimators), "names one twice")
+    by_stem: dict[str, str] = {}
+    for scenario in req.scenarios:
+        other = by_stem.setdefault(Path(scenario).stem, scenario)
+        if other != scenario:
+            raise ConfigError(
+                "scenarios",
+                f"{other} and {scenario}",
+                f"share the name {Path(scenario).stem!r}, which keys their runs and rows: give "
+                "each scenario once, under a name of its own",
+            )
     check_out_dir(req.out)
     for scenario in req.scenarios:
         for est in req.estimators:

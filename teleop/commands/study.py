@@ -82,20 +82,9 @@ def _run(args: argparse.Namespace) -> int:
                 f"{DEFAULT_MODEL_FILES[name]} in {args.models_dir} or pass "
                 f"--model-for {name}=PATH"
             )
-    if len(set(estimators)) != len(estimators):
-        raise UsageError(f"--estimators names one twice: {args.estimators}")
-    by_name: dict[str, str] = {}
     for s in args.scenarios:
         if not Path(s).is_file():
             raise UsageError(f"scenario file not found: {s}")
-        # runs, rows and study.json are keyed by the file's stem
-        stem = Path(s).stem
-        if stem in by_name:
-            raise UsageError(
-                f"scenarios {by_name[stem]} and {s} share the name {stem!r}, which keys their "
-                "runs and rows: give each scenario once, under a name of its own"
-            )
-        by_name[stem] = s
     study = run_study(
         StudyRequest(
             scenarios=list(args.scenarios),
