@@ -185,6 +185,7 @@ class EpisodeInfo(NamedTuple):
     path: Path
     meta: EpisodeMeta
     n_samples: int
+    frame_shapes: tuple[tuple[int, int, int], ...] = ()  # (H, W, 3) per camera
 
 
 def temporary_path(path: str | os.PathLike[str]) -> Path:
@@ -498,7 +499,11 @@ def _check(f: h5py.File, path: Path) -> EpisodeInfo:
     for i in range(len(names)):
         if f[f"frames/cam{i}"].dtype != np.uint8:
             raise DatasetError(f"{path}: frames/cam{i} is {f[f'frames/cam{i}'].dtype}, not uint8")
-    return EpisodeInfo(path, meta, n)
+    shapes = tuple(
+        (int(h), int(w), int(c))
+        for h, w, c in (f[f"frames/cam{i}"].shape[1:] for i in range(len(names)))
+    )
+    return EpisodeInfo(path, meta, n, shapes)
 
 
 def episode_info(path: PathLike) -> EpisodeInfo:
@@ -628,12 +633,6 @@ def read_episode(path: PathLike) -> Episode:
             bad = [k for k, a in arrays.items() if not np.all(np.isfinite(a))]
             if bad:  # appends refuse them: a file that has them was altered
                 raise DatasetError(f"{p}: {', '.join(bad)} contain NaN or inf")
-            shapes: tuple[tuple[int, int, int], ...] = tuple(
-                (int(h), int(w), int(c))
-                for h, w, c in (
-                    f[f"frames/cam{i}"].shape[1:] for i in range(len(info.meta.camera_names))
-                )
-            )
         except DatasetError:
             raise
         except Exception as e:
@@ -648,7 +647,7 @@ def read_episode(path: PathLike) -> Episode:
         wrench=arrays["wrench"],
         sim_time_s=arrays["sim_time_s"],
         wall_time_s=arrays["wall_time_s"],
-        frame_shapes=shapes,
+        frame_shapes=info.frame_shapes,
     )
 
 
@@ -675,6 +674,75 @@ def list_episodes(directory: PathLike, task: str | None = None) -> list[Path]:
         if task is None or info.meta.task == task:
             out.append(p)
     return out
+
+
+# -- frame sizes ----------------------------------------------------------------------------
+
+
+def frame_size(info: EpisodeInfo, camera: int) -> tuple[int, int]:
+    """(width, height) [px] of camera `camera`'s frames, from the dataset's shape (no frame
+    is read); width first, as ``teleop record --camera-size`` takes it.
+
+    Raises:
+        DatasetError: The episode has no camera `camera`.
+    """
+    if not 0 <= camera < len(info.frame_shapes):
+        raise DatasetError(f"{info.path}: no camera {camera} (cameras {info.meta.camera_names})")
+    h, w, _ = info.frame_shapes[camera]
+    return (w, h)
+
+
+def common_frame_size(infos: Sequence[EpisodeInfo], camera: int) -> tuple[int, int]:
+    """The (width, height) [px] camera `camera` has in every episode of `infos`.
+
+    A model learns from frames of one size; a folder that mixes sizes (recordings of another
+    ``--camera-size`` merged in) would fail deep inside training or be learned as one.
+
+    Raises:
+        DatasetError: No episodes, an episode without that camera, or two sizes (the message
+            names a file of each).
+    """
+    if not infos:
+        raise DatasetError("no episodes to take the frame size from")
+    first: dict[tuple[int, int], EpisodeInfo] = {}
+    count: dict[tuple[int, int], int] = {}
+    for info in infos:
+        size = frame_size(info, camera)
+        first.setdefault(size, info)
+        count[size] = count.get(size, 0) + 1
+    if len(first) > 1:
+        (a, ia), (b, ib) = list(first.items())[:2]
+        counts = ", ".join(f"{n} at {w}x{h}" for (w, h), n in count.items())
+        raise DatasetError(
+            f"episodes of camera {camera} have frames of different sizes: {ia.path} is "
+            f"{a[0]}x{a[1]} and {ib.path} is {b[0]}x{b[1]} (width x height; {counts}); a "
+            "model learns one size: keep each --camera-size in a folder of its own"
+        )
+    return next(iter(first))
+
+
+def frame_size_mismatch(
+    trained: Sequence[int] | None, shown: Iterable[tuple[int, int]]
+) -> str | None:
+    """Why a video model that learned from (width, height) [px] frames `trained` is not judged
+    on its own terms when shown frames of the sizes `shown`, or None (also when `trained` is
+    unknown: models trained before it was recorded).
+
+    Not an error: the preprocessing resizes any frame to the model's input, so the estimates
+    come, but the tissue and tool appear at another scale than the CNN learned.
+    """
+    if trained is None:
+        return None
+    t = (int(trained[0]), int(trained[1]))
+    other = sorted({(int(w), int(h)) for w, h in shown} - {t})
+    if not other:
+        return None
+    sizes = ", ".join(f"{w}x{h}" for w, h in other)
+    return (
+        f"the model learned from {t[0]}x{t[1]} frames and is shown {sizes} (width x height): "
+        "its estimates include that mismatch (record with --camera-size "
+        f"{t[0]}x{t[1]}, or train on this size)"
+    )
 
 
 # -- splitting ------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
 from estimator.checks import check_device, check_out_dir
 from estimator.dataset import (
     Episode,
+    frame_size_mismatch,
     list_episodes,
     read_episode,
     texture_mismatch,
@@ -88,6 +89,9 @@ class ModelInfo:
             ("" when unknown or the model reads no video).
         tissue_textures: The `tissue.texture` of its training episodes (() when unknown or
             the model reads no video).
+        camera: Index of the camera whose frames it reads.
+        frame_size: (width, height) [px] of the frames it learned from (None when unknown or
+            the model reads no video).
     """
 
     path: str
@@ -101,6 +105,8 @@ class ModelInfo:
     heldout: tuple[str, ...]
     trained_on: str = ""
     tissue_textures: tuple[str, ...] = ()
+    camera: int = 0
+    frame_size: tuple[int, int] | None = None
 
 
 def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
@@ -150,7 +156,17 @@ def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
         tissue_textures=tuple(str(t) for t in (meta.get("data") or {}).get("tissue_textures", []))
         if case in ("II", "III")
         else (),
+        camera=int(meta.get("camera") or 0),
+        frame_size=_frame_size(meta.get("frame_size")) if case in ("II", "III") else None,
     )
+
+
+def _frame_size(value: Any) -> tuple[int, int] | None:
+    """A model file's ``frame_size`` [width, height] (None when absent or malformed)."""
+    if isinstance(value, list | tuple) and len(value) == 2:
+        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+            return (value[0], value[1])
+    return None
 
 
 def scene_mismatch(info: ModelInfo, textures: Iterable[str | None]) -> str | None:
@@ -158,6 +174,12 @@ def scene_mismatch(info: ModelInfo, textures: Iterable[str | None]) -> str | Non
     None: a CNN that learned from one tissue look is shown another (docs/dataset.md, "The
     tissue's look")."""
     return texture_mismatch(info.tissue_textures, textures) if info.uses_video else None
+
+
+def size_mismatch(info: ModelInfo, sizes: Iterable[tuple[int, int]]) -> str | None:
+    """Why a video model's scores on frames of (width, height) `sizes` are not its own, or
+    None."""
+    return frame_size_mismatch(info.frame_size, sizes) if info.uses_video else None
 
 
 def select_episodes(
@@ -412,9 +434,13 @@ def evaluate(
     loaded = load_rcnn(model) if offline else None
     preds: list[EpisodePrediction] = []
     textures: set[str | None] = set()
+    sizes: set[tuple[int, int]] = set()
     for path in tqdm(paths, desc=f"evaluate ({mode})", unit="episode", disable=not progress):
         ep = read_episode(path)
         textures.add(tissue_texture(ep.meta.scenario_toml))
+        if info.uses_video and info.camera < len(ep.frame_shapes):
+            h, w, _ = ep.frame_shapes[info.camera]
+            sizes.add((w, h))
         if loaded is not None:
             est = predict_offline(loaded, ep, device)
         else:
@@ -453,6 +479,7 @@ def evaluate(
         "mre_delta": PAPER_MRE_DELTA,
         "preprocessing_mismatch": preprocessing_mismatch(info, mode_name),
         "scene_mismatch": scene_mismatch(info, textures),
+        "frame_size_mismatch": size_mismatch(info, sizes),
     }
     for group in GROUPS:
         doc[group] = group_metrics([p for p in preds if group == "all" or p.task == group])

@@ -4,19 +4,39 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from estimator.checks import path_arg
 
 EXIT_USAGE = 2  # bad arguments, scenario or model file
 EXIT_ESTIMATOR_LOST = 3  # the run finished, but the estimator was lost for good (report written)
+EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT)
 
 
 class UsageError(Exception):
     """A user error: printed without a traceback, exit code 2."""
+
+
+class Stopped(BaseException):
+    """SIGTERM (`kill`), raised in the main thread to unwind a command as Ctrl-C's
+    KeyboardInterrupt does: a BaseException, so no `except Exception` swallows it."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stopped(signum: int, frame: FrameType | None) -> None:
+    # Once only: a second `kill` must not cut short the unwinding (closing the estimator
+    # child, removing partial outputs) that the first one started; SIGKILL is for that.
+    signal.signal(signum, signal.SIG_IGN)
+    raise Stopped(signum)
 
 
 def _add_common_run_args(p: argparse.ArgumentParser) -> None:
@@ -222,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: teleop run scenarios/push.toml --estimator oracle --out out/push\n\n"
         "Exit codes: 0 done; 2 bad arguments, scenario or model file (nothing run or written); "
         "3 the run finished and wrote its report, but the estimator was lost for good (no "
-        "force feedback from faults.gave_up_at_s on); 130 interrupted.",
+        "force feedback from faults.gave_up_at_s on); 130 interrupted (Ctrl-C); 143 stopped "
+        "by SIGTERM (`kill`). Interrupted or stopped, a run leaves none of its outputs "
+        "half-written and closes the estimator service it started.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -239,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     from estimator.exceptions import EstimatorError
     from robots.config import ConfigError
 
+    # SIGTERM's default action kills at once: no `finally`, no exit hook, so the estimator
+    # child and half-written outputs stayed behind. `teleop record` installs its own handler.
+    ours = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_stopped) if ours else None
     try:
         return COMMANDS[args.command][1](args)
     except (ConfigError, UsageError, FileNotFoundError, EstimatorError) as e:
@@ -246,7 +272,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Stopped as e:
+        print(f"stopped by {signal.Signals(e.signum).name}", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        if ours:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _dump(obj: Any) -> str:

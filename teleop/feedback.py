@@ -47,6 +47,10 @@ from robots.config import field
 from teleop.master_device import clip_norm
 from teleop.passivity import PassivityAction, PassivityConfig, PassivityController
 
+#: Float slack on `max_age_s` [s], the delay line's: an estimate exactly max_age_s old is not
+#: stale (the report's `faults.feedback_stale_s` judges the held estimate's age the same way).
+MAX_AGE_SLACK_S = 1e-9
+
 
 @dataclass(frozen=True)
 class FeedbackConfig:
@@ -256,8 +260,8 @@ class ForceFeedback:
         if not np.all(np.isfinite(w)):
             self._n["rejected_nonfinite"] += 1
             return False
-        # the slack of the delay line's: an estimate exactly max_age_s old is not stale
-        if t_s - stamp_s > self.config.max_age_s + 1e-9 or stamp_s < self._held_stamp_s:
+        too_old = t_s - stamp_s > self.config.max_age_s + MAX_AGE_SLACK_S
+        if too_old or stamp_s < self._held_stamp_s:
             self._n["rejected_stale"] += 1
             return False
         self._from = self._held_now(t_s).copy()

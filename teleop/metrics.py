@@ -3,9 +3,13 @@
 All inputs are time series sampled every `dt_s`, one row per tick: (N,) or (N, C). Results are
 small frozen dataclasses whose `to_dict` is JSON-ready (nan becomes None).
 
-Conventions for degenerate signals: a Pearson correlation with a constant signal is 0.0 (no
-linear relation can be measured); a lag, NRMSE or impedance ratio that is undefined (constant
-signals, zero reference, no motion) is nan.
+Conventions for degenerate signals: a Pearson correlation whose *reference* (the true or ideal
+signal) is constant is undefined, nan, whatever the other side does: there is nothing to follow,
+so no estimator scores on it (as the NRMSE with a zero reference). A correlation whose
+*estimate* or *displayed* side is constant while the reference varies is 0.0: the reference moved
+and nothing followed it, so the `zero` estimator scores 0 rather than dropping out of tables.
+A lag, NRMSE or impedance ratio that is undefined (constant signals, zero reference, no motion)
+is nan.
 """
 
 from __future__ import annotations
@@ -75,12 +79,18 @@ def rmse(actual: FloatArray, reference: FloatArray) -> FloatArray:
 
 
 def pcc(actual: FloatArray, reference: FloatArray) -> FloatArray:
-    """Pearson correlation per column, (C,); 0.0 where either column is constant."""
+    """Pearson correlation per column, (C,).
+
+    nan where the reference column is constant (undefined); else 0.0 where the actual column
+    is constant.
+    """
     a, r = _same_shape(actual, reference)
-    ok = ~(_constant(a) | _constant(r))
+    ref_constant = _constant(r)
+    ok = ~(_constant(a) | ref_constant)
     a = a - a.mean(axis=0)
     r = r - r.mean(axis=0)
     out = np.zeros(a.shape[1])
+    out[ref_constant] = math.nan
     num = np.sum(a * r, axis=0)[ok]
     out[ok] = num / np.sqrt(np.sum(a * a, axis=0)[ok] * np.sum(r * r, axis=0)[ok])
     return out
@@ -94,11 +104,13 @@ def _constant(x: FloatArray) -> npt.NDArray[np.bool_]:
 def pooled_pcc(actual: FloatArray, reference: FloatArray) -> float:
     """Pearson correlation of vector signals, pooled over components (each centred on its mean).
 
-    Components weigh by their variance, so the dominant force axis dominates; 0.0 if either
-    signal is constant.
+    Components weigh by their variance, so the dominant force axis dominates. nan if the
+    reference is constant in every component (undefined); else 0.0 if `actual` is.
     """
     a, r = _same_shape(actual, reference)
-    if np.all(_constant(a)) or np.all(_constant(r)):
+    if np.all(_constant(r)):
+        return math.nan
+    if np.all(_constant(a)):
         return 0.0
     a = a - a.mean(axis=0)
     r = r - r.mean(axis=0)
@@ -146,7 +158,7 @@ class EstimationMetrics(_Result):
     """Estimated vs true wrench, per component [Fx Fy Fz (N), Tx Ty Tz (N m)]."""
 
     rmse: tuple[float, ...]  # [N, N m] (6,)
-    pcc: tuple[float, ...]  # [1] (6,), 0.0 for a constant component
+    pcc: tuple[float, ...]  # [1] (6,), nan where the true component is constant
 
 
 def estimation_metrics(true_wrench: FloatArray, estimated_wrench: FloatArray) -> EstimationMetrics:
@@ -166,7 +178,7 @@ class TransparencyMetrics(_Result):
 
     force_rmse_N: float  # [N] RMS of |F_d - F_ideal|
     force_nrmse: float  # [1] force_rmse_N / RMS |F_ideal| (zero feedback: 1; nan if F_ideal = 0)
-    force_pcc: float  # [1] pooled Pearson correlation
+    force_pcc: float  # [1] pooled Pearson correlation (nan if F_ideal is constant)
     lag_ms: float  # [ms] lag of F_d behind F_ideal (nan if either is constant)
     position_rmse_m: float  # [m] RMS of |x_target - x_tool| (nan if not given)
 
@@ -365,3 +377,15 @@ def percentile_ms(samples_s: list[float] | FloatArray, q: float) -> float:
     """The q-th percentile of durations given in seconds, in ms (nan for no samples)."""
     a = np.asarray(samples_s, dtype=float).reshape(-1)
     return float(np.percentile(a, q) * 1e3) if a.size else math.nan
+
+
+# --- faults ---------------------------------------------------------------------------------
+
+
+def stale_time_s(age_s: FloatArray, max_age_s: float, dt_s: float) -> float:
+    """Time [s] a per-tick age (N,) spent above `max_age_s` or undefined (nan: nothing yet).
+
+    Each sample stands for `dt_s` [s].
+    """
+    a = np.asarray(age_s, dtype=float).reshape(-1)
+    return float(np.count_nonzero(~(a <= max_age_s)) * dt_s)

@@ -937,6 +937,24 @@ def _run_pool(
     check_stop()  # a Ctrl-C while they were exiting
 
 
+#: Scenario tables added after recordings were made, as `Scenario.to_toml` writes them at
+#: their defaults: an episode stored without one was recorded with those defaults (the table
+#: did not exist, and its default changes nothing recorded), so it is still this episode.
+ADDED_DEFAULT_TABLES = ("[slave_limits]\nenabled = true\n\n",)
+
+
+def same_settings(stored_toml: str, planned_toml: str) -> bool:
+    """Whether an episode's stored scenario is the one `planned_toml` would record: the same
+    text, or the same but for `ADDED_DEFAULT_TABLES` that the stored one predates."""
+    if stored_toml == planned_toml:
+        return True
+    older = planned_toml
+    for table in ADDED_DEFAULT_TABLES:
+        if table not in stored_toml:
+            older = older.replace(table, "", 1)
+    return stored_toml == older
+
+
 def existing_episode(plan: EpisodePlan) -> bool:
     """Whether `plan.path` holds this very episode (then it is skipped).
 
@@ -950,7 +968,10 @@ def existing_episode(plan: EpisodePlan) -> bool:
         info = episode_info(plan.path)
     except DatasetError as e:
         raise RecordError(f"{e}; delete it or record into another --out") from None
-    if info.meta.scenario_toml != plan.scenario_toml or info.meta.task != plan.task:
+    if (
+        not same_settings(info.meta.scenario_toml, plan.scenario_toml)
+        or info.meta.task != plan.task
+    ):
         raise RecordError(
             f"{plan.path} exists but was recorded with other settings (scenario, seed, camera "
             f"size or views differ); delete it or record into another --out"

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from estimator.observation import WRENCH_COMPONENTS  # noqa: E402
+from teleop.feedback import MAX_AGE_SLACK_S  # noqa: E402
 from teleop.metrics import (  # noqa: E402
     PASSIVITY_EPSILON_J,
     estimation_metrics,
@@ -24,6 +25,7 @@ from teleop.metrics import (  # noqa: E402
     percentile_ms,
     port_throughput_J,
     safety_metrics,
+    stale_time_s,
     transparency_metrics,
 )
 from teleop.operator import Palpate  # noqa: E402
@@ -62,7 +64,16 @@ def outage_spans(supervisor: dict[str, Any], end_s: float) -> list[tuple[float, 
 
 def feedback_lost_s(supervisor: dict[str, Any], duration_s: float) -> float:
     """Simulated time the estimator was down (outage to resumption, or to the end) [s]."""
-    return sum(max(0.0, t1 - t0) for t0, t1 in outage_spans(supervisor, duration_s))
+    return sum((max(0.0, t1 - t0) for t0, t1 in outage_spans(supervisor, duration_s)), 0.0)
+
+
+def feedback_stale_s(log: RunLog, max_age_s: float) -> float:
+    """Simulated time the display had no estimate younger than `max_age_s` [s], whatever the
+    cause (outage, hang, latency), from the age the feedback path held each tick (nan if the
+    log has no per-tick ages)."""
+    if len(log.estimate_age_s) != len(log.t_s):
+        return math.nan
+    return stale_time_s(log.estimate_age_s, max_age_s + MAX_AGE_SLACK_S, log.dt_s)
 
 
 def build_report(
@@ -107,6 +118,8 @@ def build_report(
     }
     safety = safety_metrics(log.f_display_N, dt).to_dict()
     safety["force_limit_N"] = scn.master.force_limit_N
+    safety["slave_limited_s"] = float(np.count_nonzero(log.slave_limited) * dt)
+    safety["slave_depth_limit_m"] = scn.slave_limits.depth_limit_m(scn.tissue.thickness_m)
     cs = log.clock_stats
     lat = log.obs_latency_wall_s[np.isfinite(log.obs_latency_wall_s)]
     delay = log.obs_delay_sim_s[np.isfinite(log.obs_delay_sim_s)]
@@ -143,6 +156,7 @@ def build_report(
         "standby_takeovers": sup.get("standby_takeovers", 0),
         "gave_up_at_s": sup.get("gave_up_at_s"),
         "feedback_lost_s": feedback_lost_s(sup, float(len(log.t_s) * dt)),
+        "feedback_stale_s": feedback_stale_s(log, scn.feedback.max_age_s),
         "last_error": sup.get("last_error", ""),
     }
     estimator = dict(estimator_info)
@@ -250,8 +264,25 @@ def _save_with_top_legend(
         bbox_to_anchor=(0.5, top + 0.005),
     )
     fig.tight_layout(rect=(0, 0, 1, top))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: Path, dpi: int = 110) -> None:
+    """Write `fig` to the PNG `path` whole or not at all, and close it.
+
+    The image goes to a temporary file beside `path`, renamed into place once complete: a
+    run killed while plotting (even by SIGKILL) leaves no empty or truncated PNG under the
+    final name, at most the temporary file, which the next write of that plot replaces.
+    """
+    # The checkpoint writer's atomic write: torch, which that module imports, is loaded by
+    # every run already (`session.prepare` reads the estimator registry).
+    from estimator.checkpoint import _atomic_write
+
+    try:
+        # format: the temporary name does not end in .png
+        _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+    finally:
+        plt.close(fig)
 
 
 def _sensor_to_world(log: RunLog) -> np.ndarray:
@@ -366,8 +397,7 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     a1.set_xlabel("time [s]")
     a1.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_plots(

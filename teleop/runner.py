@@ -69,6 +69,11 @@ class RunLog:
     video_t_s: list[float] = field(default_factory=list)
     # (N, 3, 3) sensor orientation in the world per tick, to draw sensor-frame estimates in world
     R_world_sensor: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    # (N,) age of the estimate the feedback path held when it made the tick's display [s]
+    # (nan before the first; faults.feedback_stale_s)
+    estimate_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # (N,) bool: the slave target lay outside `slave_limits` and was clamped onto them
+    slave_limited: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     master_limited_steps: int = 0
     wall_s: float = 0.0
     # the estimator service at the end of the run (another one after a restart)
@@ -130,6 +135,7 @@ class TeleopLoop:
         self.master = MasterDevice(scenario.master)
         self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
         self.scaling = MotionScaling(scenario.scaling)
+        self.slave_limits = scenario.slave_target_limits()
         self.smoother = RuckigSmoother(
             scenario.smoothing, self.dt, initial_position=self.sim.tip_position_m()
         )
@@ -187,8 +193,10 @@ class TeleopLoop:
             wrench_true=np.zeros((n, 6)),
             wrench_held=np.full((n, 6), np.nan),
             R_world_sensor=np.zeros((n, 3, 3)),
+            estimate_age_s=np.full(n, np.nan),
             energy_J=np.zeros(n),
             pc_active=np.zeros(n, bool),
+            slave_limited=np.zeros(n, bool),
             pc_damping=np.zeros(n),
             phase=[""] * n,
             tick_wall_s=np.zeros(n),
@@ -248,7 +256,9 @@ class TeleopLoop:
                     sim.set_jaw(open_=jaw_open)
             with clock.section("ruckig"):
                 x_target = self.scaling.slave_target(self.master.position_m)
-                ref = self.smoother.update(x_target)
+                # bounded on the slave side before smoothing, so the reference stays inside
+                x_cmd = self.slave_limits.clamp(x_target)
+                ref = self.smoother.update(x_cmd.position_m)
             with clock.section("control"):
                 tau = self.controller.torque(
                     st.q,
@@ -317,6 +327,7 @@ class TeleopLoop:
             log.f_ideal_N[k] = self.scaling.k_f * (R_ms @ f_env)
             log.f_env_N[k] = f_env
             log.x_target_m[k] = x_target
+            log.slave_limited[k] = x_cmd.limited
             log.x_ref_m[k] = ref.position[:3]
             log.x_tool_m[k] = st.tip_pos_m
             log.v_tool_m_s[k] = st.tip_vel_m_s
@@ -325,6 +336,7 @@ class TeleopLoop:
                 held = np.full(6, np.nan)  # no estimate is applied during an outage
             log.wrench_held[k] = held
             log.R_world_sensor[k] = st.rotation_world_sensor
+            log.estimate_age_s[k] = fb.estimate_age_s
             log.energy_J[k] = energy
             log.pc_active[k] = fb.passivity.active
             log.pc_damping[k] = fb.passivity.damping_N_s_per_m

@@ -1,8 +1,8 @@
 """Scenario files: one TOML file names everything a run needs.
 
 Tables: arm, instrument, tissue, [[cameras]], [[lights]], sensor, master, operator, [[task]],
-scaling, smoothing, controller, feedback, estimator, clock, record. Unknown keys and
-out-of-range values are refused with the file, the key and the reason.
+scaling, slave_limits, smoothing, controller, feedback, estimator, clock, record. Unknown keys
+and out-of-range values are refused with the file, the key and the reason.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from robots.scene_config import (
 from teleop.clocks import ClockConfig
 from teleop.feedback import FeedbackConfig
 from teleop.master_device import MasterDeviceConfig
-from teleop.motion_scaling import MotionScalingConfig
+from teleop.motion_scaling import MotionScalingConfig, SlaveLimits, SlaveLimitsConfig
 from teleop.operator import OperatorConfig, Task
 from teleop.smoothing import SmoothingConfig
 
@@ -137,6 +137,7 @@ class Scenario:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     task: list[dict[str, Any]] = field(default_factory=list)
     scaling: MotionScalingConfig = field(default_factory=MotionScalingConfig)
+    slave_limits: SlaveLimitsConfig = field(default_factory=SlaveLimitsConfig)
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     controller: ImpedanceGains = field(default_factory=ImpedanceGains)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
@@ -156,6 +157,7 @@ class Scenario:
                 f"camera index {self.estimator.camera} but only {len(self.cameras)} camera(s)",
             )
         self.parsed_task()
+        self.slave_target_limits()
         if 0.0 < self.duration_s < self.timestep_s:
             raise ConfigError(
                 self.source,
@@ -166,6 +168,25 @@ class Scenario:
 
     def parsed_task(self) -> Task:
         return Task.from_list(self.task, self.source, "task")
+
+    def slave_target_limits(self) -> SlaveLimits:
+        """The slave-side limits on the tool-tip target, the floor placed under this tissue.
+
+        Raises:
+            ConfigError: The box's top lies below the floor, so no target would be allowed.
+        """
+        lim, surface_z = self.slave_limits, self.tissue.pos_m[2]
+        depth = lim.depth_limit_m(self.tissue.thickness_m)
+        top = lim.workspace_max_m
+        if depth is not None and top is not None and top[2] < surface_z - depth:
+            raise ConfigError(
+                self.source,
+                "slave_limits.workspace_max_m",
+                f"its z ({top[2]!r} m) lies below the floor, {depth!r} m (max_depth_m, or the "
+                f"tissue's thickness) under the tissue surface at z = {surface_z!r} m: "
+                "no target would be allowed",
+            )
+        return SlaveLimits.from_config(lim, surface_z, self.tissue.thickness_m)
 
     def scene(self) -> SceneConfig:
         """The slave scene this scenario describes."""

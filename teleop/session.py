@@ -275,8 +275,10 @@ def run_scenario(req: RunRequest) -> dict[str, Any]:
     """Run and write report.json, scenario.toml, plots (and video.mp4); return the report.
 
     Everything that can be checked without running is checked first (`prepare`), and
-    nothing is written before the run has finished, so a usage error (exit code 2) or a
-    crash leaves no partial results behind. Earlier RUN_OUTPUTS in `req.out` are removed.
+    nothing is written before the run has finished, so a usage error (exit code 2), a crash,
+    Ctrl-C or SIGTERM during the run leaves the folder as it was. Then earlier RUN_OUTPUTS in
+    `req.out` are removed, and an exception while the outputs are written (Ctrl-C and SIGTERM
+    included) removes those written so far: no partial results are left behind.
     """
     scn = prepare(req)
     log, info = simulate(scn, req.in_process, video=req.video, progress=req.progress)
@@ -284,8 +286,12 @@ def run_scenario(req: RunRequest) -> dict[str, Any]:
     report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
     req.out.mkdir(parents=True, exist_ok=True)
     clear_outputs(req.out)
-    (req.out / "scenario.toml").write_text(scn.to_toml())
-    return finish(scn, log, info, req.out, video=req.video, report=report)
+    try:
+        (req.out / "scenario.toml").write_text(scn.to_toml())
+        return finish(scn, log, info, req.out, video=req.video, report=report)
+    except BaseException:
+        clear_outputs(req.out)  # a report.json without its plots would look like a whole run
+        raise
 
 
 def finish(

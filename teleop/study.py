@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from robots.config import ConfigError  # noqa: E402
+from teleop.report import save_figure  # noqa: E402
 from teleop.session import RunRequest, check_out_dir, prepare, run_scenario  # noqa: E402
 
 #: (report section, key, label, unit) of the study's columns.
@@ -148,9 +149,14 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
         "results": results,
     }
     req.out.mkdir(parents=True, exist_ok=True)
-    (req.out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
-    (req.out / "study.md").write_text(study_markdown(study))
-    plot_study(study, req.out)
+    try:
+        (req.out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
+        (req.out / "study.md").write_text(study_markdown(study))
+        plot_study(study, req.out)
+    except BaseException:  # an error, Ctrl-C or SIGTERM: no summary without its plots
+        for name in STUDY_OUTPUTS:
+            (req.out / name).unlink(missing_ok=True)
+        raise
     return study
 
 
@@ -222,5 +228,4 @@ def plot_study(study: dict[str, Any], out: Path) -> None:
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
         ax.set_title(f"closed-loop study: {label}")
         fig.tight_layout()
-        fig.savefig(out / fname, dpi=110)
-        plt.close(fig)
+        save_figure(fig, out / fname)

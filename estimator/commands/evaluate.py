@@ -110,8 +110,9 @@ def _run(args: argparse.Namespace) -> int:
             "not held-out ones (--split test insists on the held-out episodes)",
             file=sys.stderr,
         )
-    if doc.get("scene_mismatch"):
-        print(f"estimator evaluate: note: {doc['scene_mismatch']}", file=sys.stderr)
+    for key in ("scene_mismatch", "frame_size_mismatch"):
+        if doc.get(key):
+            print(f"estimator evaluate: note: {doc[key]}", file=sys.stderr)
     print("components: Fx Fy Fz Tx Ty Tz")
     for group in ("push", "pull", "all"):
         print(_row(group, doc[group]))

@@ -67,6 +67,8 @@ from estimator.checks import check_device, check_out_dir, out_dir_problem
 from estimator.dataset import (
     Episode,
     SequenceDataset,
+    common_frame_size,
+    episode_info,
     list_episodes,
     read_episode,
     split_by_episode,
@@ -841,6 +843,8 @@ class PreparedData(NamedTuple):
         fps: The common camera rate [Hz].
         normalizer: Fitted on `train` only.
         scaling: The same maps as offsets and scales.
+        frame_size: (width, height) [px] of the camera's frames in every episode; None when
+            the model reads no video (not checked then).
     """
 
     train: list[Path]
@@ -849,6 +853,7 @@ class PreparedData(NamedTuple):
     fps: float
     normalizer: Normalizer
     scaling: SignalScaling
+    frame_size: tuple[int, int] | None = None
 
     def describe(self, opts: TrainOptions) -> dict[str, Any]:
         """JSON-able record of the data a run used."""
@@ -870,19 +875,32 @@ class PreparedData(NamedTuple):
 
 
 def prepare_data(
-    opts: TrainOptions, max_train: int | None = None, max_heldout: int | None = None
+    opts: TrainOptions,
+    max_train: int | None = None,
+    max_heldout: int | None = None,
+    video: bool = True,
 ) -> PreparedData:
     """Split the episodes of `opts.data_dir` by episode and fit the normalizer on training data.
+
+    Args:
+        opts: The run's options (data_dir, camera, split).
+        max_train: At most this many training episodes.
+        max_heldout: At most this many held-out episodes.
+        video: The model reads frames: every episode's camera must have one frame size.
 
     Raises:
         ValueError: Fewer than 2 episodes, an empty side of the split, mixed frame rates or a
             camera the episodes lack.
+        DatasetError: With `video`, frames of two sizes (read from the files' metadata).
     """
     paths = list_episodes(opts.data_dir)
     if len(paths) < 2:
         raise ValueError(
             f"{opts.data_dir}: needs at least 2 episodes (one held out), has {len(paths)}"
         )
+    # Every episode of the folder, not only those the split and limits pick: a mixed folder
+    # is refused whatever the seed.
+    size = common_frame_size([episode_info(p) for p in paths], opts.camera) if video else None
     split = split_by_episode(paths, opts.test_fraction, test=opts.test_episodes, seed=opts.seed)
     if not split.train or not split.test:
         raise ValueError(f"{opts.data_dir}: the split left no training or no held-out episode")
@@ -898,7 +916,7 @@ def prepare_data(
     train_eps = [episodes[p] for p in train_paths]
     normalizer = Normalizer.fit([e.x_tool for e in train_eps], [e.wrench for e in train_eps])
     scaling = SignalScaling.from_normalizer(normalizer)
-    return PreparedData(train_paths, held_paths, episodes, fps.pop(), normalizer, scaling)
+    return PreparedData(train_paths, held_paths, episodes, fps.pop(), normalizer, scaling, size)
 
 
 def train(opts: TrainOptions) -> TrainResult:
@@ -948,7 +966,9 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
     if source is not None and source.plan.get("cnn"):
         # The plan records how the CNN this model carries was trained.
         plan = dataclasses.replace(plan, cnn=CNNStageConfig(**source.plan["cnn"]))
-    prep = prepare_data(opts, plan.max_train_episodes, plan.max_heldout_episodes)
+    prep = prepare_data(
+        opts, plan.max_train_episodes, plan.max_heldout_episodes, plan.model.uses_video
+    )
     preprocess = PreprocessConfig(k=_space_time_k(prep.fps), out_size=plan.model.input_size_px)
     # stage 2's windows are known from the episode lengths: refuse too few before stage 1
     check_lstm_fits(
@@ -1089,6 +1109,9 @@ def _train_stages(
         "estimator": CASE_ESTIMATORS[plan.case],
         "preprocessing": preprocess.to_dict(),
         "camera": opts.camera,
+        # (width, height) [px] of the frames it learned from; not in plan.json (`data`), so
+        # runs started before it was recorded still resume
+        "frame_size": list(prep.frame_size) if prep.frame_size is not None else None,
         "normalizer": normalizer.to_dict(),
         "data": data,
         "training": {
@@ -1154,7 +1177,7 @@ def train_armax(opts: TrainOptions, orders: ArmaxOrders | None = None) -> Path:
         DatasetError: A corrupt episode file.
     """
     check_train_options(dataclasses.replace(opts, case="armax"))
-    prep = prepare_data(opts)
+    prep = prepare_data(opts, video=False)
     o = orders or ArmaxOrders()
     s = prep.scaling
 

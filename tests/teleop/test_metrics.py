@@ -34,12 +34,14 @@ def test_rmse_and_pcc_match_hand_values():
     np.testing.assert_allclose(pcc(a, b), [4.0 / math.sqrt(2.0 * 26.0 / 3.0), -1.0])
 
 
-def test_pcc_of_constant_signal_is_zero():
-    """A constant column (e.g. zero feedback) has PCC 0.0, not nan."""
+def test_pcc_of_a_constant_side_is_zero_or_undefined():
+    """A constant estimate of a varying truth (e.g. zero feedback) has PCC 0.0; a constant
+    truth makes it undefined (nan, null in reports), whatever the estimate does."""
     x = np.c_[np.sin(T), np.ones_like(T)]
-    np.testing.assert_array_equal(pcc(np.zeros_like(x), x), [0.0, 0.0])
+    out = pcc(np.zeros_like(x), x)
+    assert out[0] == 0.0 and math.isnan(out[1])
     m = estimation_metrics(np.c_[x, x, x], np.zeros((len(T), 6)))
-    assert m.pcc == (0.0,) * 6
+    assert m.pcc[0::2] == (0.0,) * 3 and all(math.isnan(v) for v in m.pcc[1::2])
     assert m.rmse[0] == pytest.approx(
         math.sqrt(0.5 * (1 - np.sin(2 * T[-1]) / (2 * T[-1]))), rel=1e-3
     )

@@ -386,6 +386,28 @@ def test_exception_mid_episode_leaves_only_whole_episodes_and_resume_finishes(
         record_dataset(plan)
 
 
+def test_episodes_recorded_before_slave_limits_existed_are_still_skipped(tmp_path: Path) -> None:
+    """An episode whose stored scenario lacks the [slave_limits] table (recorded before it
+    existed, at the default that changes nothing) is the same episode: skipped, not refused;
+    one stored with the limits switched off was recorded otherwise: refused."""
+    import h5py
+
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    path = out / "push_s0_e0000.h5"
+    stored = read_episode(path).meta.scenario_toml
+    table = "[slave_limits]\nenabled = true\n\n"
+    assert table in stored
+    with h5py.File(path, "r+") as f:
+        f.attrs["scenario_toml"] = stored.replace(table, "")
+    done = record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    assert done.skipped == ("push_s0_e0000",) and done.recorded == ()
+    with h5py.File(path, "r+") as f:
+        f.attrs["scenario_toml"] = stored.replace(table, "[slave_limits]\nenabled = false\n\n")
+    with pytest.raises(RecordError, match="other settings"):
+        record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+
+
 def test_a_rerun_removes_stale_tmp_files_and_notes_episodes_it_does_not_plan(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
