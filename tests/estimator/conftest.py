@@ -1,13 +1,15 @@
-"""Fixtures of the estimator tests: the test plugin package without installing it, and a
-torch build without CUDA."""
+"""Fixtures of the estimator tests: the test plugin package without installing it, a torch
+build without CUDA, and one torch thread per module."""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import pytest
 
 from tests.plugin_env import PLUGIN_DIR, plugin_environ
 
-__all__ = ["PLUGIN_DIR", "no_cuda", "plugin_env"]
+__all__ = ["PLUGIN_DIR", "no_cuda", "one_torch_thread", "plugin_env"]
 
 
 @pytest.fixture(scope="session")
@@ -23,3 +25,16 @@ def no_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(torch.backends.cuda, "is_built", lambda: False)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread for a test module (`pytestmark = pytest.mark.usefixtures(...)`): the
+    tiny models gain nothing from more, and on shared cores two spinning threads made the
+    training tests several times slower."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

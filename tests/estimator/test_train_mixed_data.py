@@ -5,24 +5,16 @@ it is shown another."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import torch
 
 from estimator.cli import main
 from estimator.dataset import common_frame_size, episode_info, frame_size_mismatch
 from estimator.exceptions import DatasetError
 from estimator.experiments.synthetic import write_synthetic_episodes
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,7 @@ import os
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +19,7 @@ from teleop.cli import main
 from teleop.report import write_plots
 from teleop.runner import RunLog
 from teleop.scenario import load_scenario
+from tests.teleop.test_record import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 PUSH = ROOT / "scenarios" / "push.toml"
@@ -43,15 +43,6 @@ def sigterm_guard() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-
-
-def wait_until(cond: Callable[[], object], timeout_s: float, what: str) -> None:
-    """Poll `cond` until it holds; fail naming `what` after `timeout_s` [s]."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"still waiting after {timeout_s} s for {what}")
-        time.sleep(0.05)
 
 
 def live_children(pid: int, cmd_part: bytes) -> list[int]:
