@@ -152,7 +152,12 @@ def summary_text(report: dict[str, Any]) -> str:
         f"oscillation {f(st['oscillation_index'], '.3f')}, PC active "
         f"{100 * (st['pc_active_fraction'] or 0):.1f} %",
         f"  safety:       peak display {f(sf['max_display_force_N'], '.2f')} N, peak tissue force "
-        f"{f(report['ground_truth']['peak_force_N'], '.2f')} N",
+        f"{f(report['ground_truth']['peak_force_N'], '.2f')} N"
+        + (
+            f", slave target held at its limits {held:.2f} s"
+            if (held := sf.get("slave_limited_s") or 0.0) > 0.0
+            else ""
+        ),
         f"  timing:       tick p50 {f(tm['tick_p50_ms'], '.3f')} ms p99 "
         f"{f(tm['tick_p99_ms'], '.3f')} ms, real-time factor {f(tm['realtime_factor'], '.2f')}, "
         f"estimate latency p50 {f(tm['estimate_latency_p50_ms'], '.2f')} ms",
@@ -173,6 +178,8 @@ def summary_text(report: dict[str, Any]) -> str:
 
 #: Share of observations below which the estimation metrics are flagged as partial.
 ANSWERED_WARN_BELOW = 0.95
+#: Share of the run without a fresh estimate above which the summary warns.
+STALE_WARN_ABOVE = 0.05
 
 
 def warnings(report: dict[str, Any]) -> list[str]:
@@ -204,6 +211,12 @@ def warnings(report: dict[str, Any]) -> list[str]:
             f"  WARNING: {stale} estimates arrived older than feedback.max_age_s and were not "
             f"displayed, against {accepted} displayed (clock.latency_ms above max_age_s "
             "leaves no feedback at all)"
+        )
+    stale_s, duration_s = fa.get("feedback_stale_s"), report.get("duration_s") or 0.0
+    if stale_s is not None and duration_s > 0 and stale_s > STALE_WARN_ABOVE * duration_s:
+        out.append(
+            f"  WARNING: the master had no estimate younger than feedback.max_age_s for "
+            f"{stale_s:.2f} s of {duration_s:.2f} s (faults.feedback_stale_s)"
         )
     tm = report.get("timing", {})
     misses, ticks = tm.get("deadline_misses") or 0, tm.get("ticks") or 0

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from robots.config import ConfigError
+from teleop.cli import summary_text
 from teleop.motion_scaling import SlaveLimits, SlaveLimitsConfig
 from teleop.report import build_report
 from teleop.scenario import load_scenario
@@ -112,6 +113,7 @@ def test_a_master_asking_through_the_tissue_is_held_above_its_base():
         np.count_nonzero(log.x_target_m[:, 2] < floor) * log.dt_s
     )
     assert rep["safety"]["slave_limited_s"] > 0.3
+    assert f"held at its limits {rep['safety']['slave_limited_s']:.2f} s" in summary_text(rep)
 
     _, log_off, rep_off = _run([*DEEP, "slave_limits.enabled=false"])
     assert rep_off["safety"]["slave_limited_s"] == 0.0
@@ -130,5 +132,6 @@ def test_the_default_limits_change_nothing_in_the_push_scenario():
     _, log, rep = _run([])
     _, log_off, _ = _run(["slave_limits.enabled=false"])
     assert rep["safety"]["slave_limited_s"] == 0.0
+    assert "held at its limits" not in summary_text(rep)
     assert np.array_equal(log.x_tool_m, log_off.x_tool_m)
     assert np.array_equal(log.f_display_N, log_off.f_display_N)
