@@ -8,6 +8,7 @@ Each returns why the value is unusable, or None; the caller names the option or 
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 
@@ -60,6 +61,13 @@ def out_dir_problem(out: str | os.PathLike[str]) -> str | None:
         return f"cannot be created: {nearest} is a file"
     if not os.access(nearest, os.W_OK | os.X_OK):
         return f"cannot be written: {nearest} is not writable"
+    # os.access answers for the permission bits, which root passes everywhere: a folder of a
+    # pseudo file system (/proc, /sys) still refuses new entries. A probe folder, removed at
+    # once, asks the file system itself.
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".write-probe-", dir=nearest))
+    except OSError as e:
+        return f"cannot be written: {nearest} refuses new entries ({e.strerror or e})"
     return None
 
 
