@@ -78,7 +78,8 @@ def pair_episodes(
 
     Raises:
         ValueError: The folders do not hold the same episode ids, a metrics.json lacks one of
-            them or its moments, or `component` is not a wrench component.
+            them or its moments, `component` is not a wrench component, or an episode has
+            no camera `camera`.
         DatasetError: An episode file is damaged or has no drawn `key`.
     """
     if component not in WRENCH_COMPONENTS:
@@ -104,8 +105,11 @@ def pair_episodes(
         ea, eb = read_episode(files_a[eid]), read_episode(files_b[eid])
         n = min(ea.n_samples, eb.n_samples)
         dx = np.linalg.norm(ea.x_tool[:n, :3] - eb.x_tool[:n, :3], axis=1).max()
-        fa = ea.read_frames(camera)[:n].astype(np.int16)
-        fb = eb.read_frames(camera)[:n].astype(np.int16)
+        try:
+            fa = ea.read_frames(camera)[:n].astype(np.int16)
+            fb = eb.read_frames(camera)[:n].astype(np.int16)
+        except KeyError as e:  # no such camera: the message names the file
+            raise ValueError(e.args[0] if e.args else str(e)) from None
         if fa.shape != fb.shape:
             raise ValueError(
                 f"{eid}: frames of {fa.shape[1:]} in {dir_a}, {fb.shape[1:]} in {dir_b}"

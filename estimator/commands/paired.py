@@ -56,6 +56,9 @@ def _run(args: argparse.Namespace) -> int:
     from estimator.dataset import DatasetError
     from estimator.paired import pair_episodes, summarize
 
+    if args.camera < 0:
+        print(f"estimator paired: --camera must be >= 0, got {args.camera}", file=sys.stderr)
+        return EXIT_USAGE
     if len(args.metrics) != 2:
         print(
             f"estimator paired: give --metrics twice (A's, then B's), got {len(args.metrics)}",

@@ -88,6 +88,9 @@ def test_bad_input_is_named(
     assert "no drawn 'thickness_m'" in capsys.readouterr().err
     assert main([*base, "--key", "youngs_modulus_Pa"]) == 2
     assert "give --metrics twice" in capsys.readouterr().err
+    both = [*base, "--metrics", str(mb), "--key", "youngs_modulus_Pa"]
+    assert main([*both, "--camera", "5"]) == 2
+    assert "no camera 5" in capsys.readouterr().err
     other = tmp_path / "other"
     write_synthetic_episodes(other, n_episodes=2, n_samples=40, size_px=16, id_prefix="x")
     argv = ["paired", str(a), str(other), "--metrics", str(ma), "--metrics", str(mb)]
