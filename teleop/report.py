@@ -341,13 +341,18 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
         ax.grid(alpha=0.3)
     surf = scn.tissue.pos_m[2] * 1e3
     axes[2].axhline(surf, color="tab:red", lw=0.9, ls=":", label="tissue surface at rest")
+    n_extra = 1
+    if np.any(log.slave_limited):  # the floor held the target: show where
+        floor = scn.slave_target_limits().lower_m[2] * 1e3
+        axes[2].axhline(floor, color="tab:purple", lw=0.9, ls="-.", label="slave depth limit")
+        n_extra = 2
     axes[2].set_xlabel("time [s]")
     handles, labels = axes[0].get_legend_handles_labels()
     h2, l2 = axes[2].get_legend_handles_labels()
-    handles.append(h2[-1])
-    labels.append(l2[-1])
+    handles += h2[-n_extra:]
+    labels += l2[-n_extra:]
     fig.suptitle(f"{scn.name}: master vs slave position")
-    _save_with_top_legend(fig, handles, labels, ncol=4, top=0.95, path=path)
+    _save_with_top_legend(fig, handles, labels, ncol=len(labels), top=0.95, path=path)
 
 
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:

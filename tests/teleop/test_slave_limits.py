@@ -12,7 +12,7 @@ import pytest
 from robots.config import ConfigError
 from teleop.cli import summary_text
 from teleop.motion_scaling import SlaveLimits, SlaveLimitsConfig
-from teleop.report import build_report
+from teleop.report import build_report, write_plots
 from teleop.scenario import load_scenario
 from teleop.session import simulate
 
@@ -98,7 +98,7 @@ def _run(overrides: list[str]):
     return scn, log, report
 
 
-def test_a_master_asking_through_the_tissue_is_held_above_its_base():
+def test_a_master_asking_through_the_tissue_is_held_above_its_base(tmp_path: Path):
     """position_scale 3 asks the tool 78 mm down (the hand, pushed back, gets it 61 mm);
     with the default limits the target stops at the tissue base (20 mm deep), the tip stays
     above it and the report says how long the target was held; with the limits off the same
@@ -114,6 +114,8 @@ def test_a_master_asking_through_the_tissue_is_held_above_its_base():
     )
     assert rep["safety"]["slave_limited_s"] > 0.3
     assert f"held at its limits {rep['safety']['slave_limited_s']:.2f} s" in summary_text(rep)
+    write_plots(tmp_path, log, scn, "oracle")  # the positions plot draws the floor it hit
+    assert (tmp_path / "positions.png").stat().st_size > 0
 
     _, log_off, rep_off = _run([*DEEP, "slave_limits.enabled=false"])
     assert rep_off["safety"]["slave_limited_s"] == 0.0
