@@ -31,7 +31,7 @@ import threading
 import time
 import tomllib
 import traceback
-from collections.abc import Callable, Generator, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
@@ -388,6 +388,9 @@ class EpisodePlan:
     compression: str
     compression_level: int
     versions: dict[str, str]
+    # (width, height) [px] of each camera it records, in order (the estimator's camera, or
+    # every camera with all_views)
+    frame_sizes: tuple[tuple[int, int], ...] = ()
 
 
 def task_label(scn: Scenario) -> str:
@@ -477,8 +480,9 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
     """The episodes `req` asks for, in order; nothing is simulated or written.
 
     Raises:
-        RecordError: A scenario cannot be labelled push/pull or has no [record] table, or
-            the request is invalid.
+        RecordError: A scenario cannot be labelled push/pull or has no [record] table, the
+            scenarios record frames of different sizes (without --camera-size), or the
+            request is invalid.
         ConfigError, FileNotFoundError: A scenario file is bad or missing.
     """
     if req.episodes < 1:
@@ -515,9 +519,30 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
                 compression=req.compression,
                 compression_level=req.compression_level,
                 versions=versions,
+                frame_sizes=recorded_frame_sizes(rscn, req.all_views),
             )
         )
+    sizes = {plan.frame_sizes for plan in plans}
+    if len(sizes) > 1:  # a folder of two sizes is one `estimator train` refuses
+        by_source: dict[str, tuple[tuple[int, int], ...]] = {}
+        for plan in plans:
+            by_source.setdefault(str(req.scenarios[plan.index % len(scns)]), plan.frame_sizes)
+        said = "; ".join(f"{src}: {_sizes_words(fs)}" for src, fs in by_source.items())
+        raise RecordError(
+            f"the scenarios record frames of different sizes ({said}); a model learns one "
+            "size: give --camera-size WxH to record all at one"
+        )
     return plans
+
+
+def recorded_frame_sizes(scn: Scenario, all_views: bool) -> tuple[tuple[int, int], ...]:
+    """(width, height) [px] of the cameras an episode of `scn` records, in file order."""
+    cams = scn.cameras if all_views else [scn.cameras[scn.estimator.camera]]
+    return tuple((int(c.width), int(c.height)) for c in cams)
+
+
+def _sizes_words(sizes: Sequence[tuple[int, int]]) -> str:
+    return ", ".join(f"{w}x{h}" for w, h in sizes)
 
 
 # --- recording ------------------------------------------------------------------------------
@@ -979,6 +1004,31 @@ def existing_episode(plan: EpisodePlan) -> bool:
     return True
 
 
+def check_foreign_sizes(
+    out: Path, foreign: Sequence[str], planned: tuple[tuple[int, int], ...]
+) -> None:
+    """Refuse to record beside episodes of `out` (file names `foreign`) whose frames have
+    another size than `planned` ((width, height) per camera): `estimator train` would refuse
+    the folder. Files that cannot be read are left to the note that names them.
+
+    Raises:
+        RecordError: Naming the first such file, its sizes and these.
+    """
+    for name in foreign:
+        try:
+            info = episode_info(out / name)
+        except DatasetError:
+            continue
+        theirs = tuple((w, h) for h, w, _ in info.frame_shapes)
+        if theirs != planned:
+            raise RecordError(
+                f"{out / name} has frames of {_sizes_words(theirs)} and this recording makes "
+                f"{_sizes_words(planned)} (width x height): `estimator train` refuses a folder "
+                "of two sizes; record into another --out, or give the other recording's "
+                "--camera-size (and --all-views if it had it)"
+            )
+
+
 @dataclass(frozen=True)
 class RecordSummary:
     """What `record_dataset` did."""
@@ -1039,6 +1089,7 @@ def record_dataset(
             for f in req.out.iterdir()
             if f.suffix in EPISODE_SUFFIXES and f.name not in planned
         )
+        check_foreign_sizes(req.out, foreign, plans[0].frame_sizes)
         if foreign:  # kept, and a dataset read of the folder takes them too
             more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
             print(

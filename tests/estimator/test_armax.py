@@ -22,10 +22,9 @@ from estimator.estimators.rcnn import SignalScaling
 from estimator.evaluation import observations
 from estimator.exceptions import ModelFileError
 from estimator.registry import create
-from tests.estimator.test_training import (  # one_torch_thread: an autouse fixture
-    one_torch_thread,  # noqa: F401
-    write_synthetic_episodes,
-)
+from tests.estimator.test_training import write_synthetic_episodes
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 
 A_TRUE = np.array([-1.2, 0.5])  # poles 0.6 +/- 0.37j: stable
 C_TRUE = np.array([0.4, 0.1])

@@ -18,7 +18,8 @@ from estimator.observation import Observation
 from estimator.preprocessing import RealtimePreprocessor
 from estimator.registry import create
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 
 #: Streaming and batch forward agree to this, on the normalized (+/-5) scale.
 STREAM_TOLERANCE = 1e-4

@@ -18,7 +18,8 @@ from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
 from estimator.training.trainer import TrainOptions, train
 from tests.estimator.test_dataset import damage_frames
-from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 
 # ------------------------------------------------------------------------------ metrics
 

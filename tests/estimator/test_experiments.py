@@ -20,7 +20,8 @@ from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
 from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
 from estimator.training.trainer import TrainOptions, train
-from tests.estimator.test_training import one_torch_thread  # noqa: F401 (an autouse fixture)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 
 
 class QuickRun:

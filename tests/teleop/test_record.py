@@ -408,6 +408,29 @@ def test_episodes_recorded_before_slave_limits_existed_are_still_skipped(tmp_pat
         record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
 
 
+def test_recording_beside_episodes_of_another_frame_size_is_refused(tmp_path: Path) -> None:
+    """Another seed at another --camera-size into the same --out: refused before anything is
+    recorded, naming the file and both sizes (training would refuse the mixed folder); the
+    same size is only noted (see the next test)."""
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    req = RecordRequest(scns, out, episodes=1, seed=1, camera_size=(48, 32), progress=False)
+    with pytest.raises(RecordError) as exc:
+        record_dataset(req)
+    msg = str(exc.value)
+    assert "push_s0_e0000.h5 has frames of 32x24" in msg and "makes 48x32" in msg
+    assert sorted(p.name for p in out.iterdir() if p.suffix == ".h5") == ["push_s0_e0000.h5"]
+
+
+def test_scenarios_of_two_camera_sizes_are_refused_unless_one_is_given(tmp_path: Path) -> None:
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    wide = ["tiny_pull:cameras.0.width=40"]
+    with pytest.raises(RecordError, match=r"different sizes .*32x24.*40x24.*--camera-size"):
+        plan_episodes(RecordRequest(scns, out, episodes=2, overrides=wide, progress=False))
+    req = RecordRequest(scns, out, episodes=2, overrides=wide, camera_size=(32, 24))
+    assert {p.frame_sizes for p in plan_episodes(req)} == {((32, 24),)}
+
+
 def test_a_rerun_removes_stale_tmp_files_and_notes_episodes_it_does_not_plan(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
