@@ -220,8 +220,12 @@ def plot_study(study: dict[str, Any], out: Path) -> None:
             sd = [study["results"][s][est][key]["std"] for s in scen]
             mv = np.array([np.nan if v is None else v * scale for v in m])
             sv = np.array([0.0 if v is None else v * scale for v in sd])
-            ax.bar(x + (i - (len(ests) - 1) / 2) * w, mv, w, yerr=sv, label=est, capsize=2)
+            xs = x + (i - (len(ests) - 1) / 2) * w
+            ax.bar(xs, mv, w, yerr=sv, label=est, capsize=2)
+            for xi in xs[np.isnan(mv)]:  # undefined (no contact: no NRMSE), not zero
+                ax.text(xi, 0.0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
         ax.set_xticks(x, scen)
+        ax.set_xlim(-0.5, len(scen) - 0.5)  # all-undefined scenarios keep their room
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
         # Outside the axes: inside, "best" still covered bars of a six-estimator study.

@@ -229,3 +229,24 @@ def test_latency_just_below_max_age_is_stale_for_half_of_every_frame(latency_run
     k = np.arange(round(rep["duration_s"] / DT))
     stale = (k <= 90) | ((k - 91) % 20 >= 10)
     assert rep["faults"]["feedback_stale_s"] == pytest.approx(stale.sum() * DT, abs=1e-9)
+
+
+def test_study_plots_mark_undefined_cells_na_not_zero(monkeypatch: pytest.MonkeyPatch):
+    """A study cell whose mean is null (free space: no NRMSE) is labelled n/a in the bar
+    chart instead of looking like a perfect 0."""
+    from teleop import study
+
+    cell = {key: {"mean": 0.5, "std": 0.0, "n": 1} for _, key, _, _ in study.COLUMNS}
+    undefined = {**cell, "force_nrmse": {"mean": None, "std": None, "n": 0}}
+    doc = {"estimators": ["oracle"], "results": {"free_space": {"oracle": undefined},
+                                                  "push": {"oracle": cell}}}  # fmt: skip
+    figures: dict[str, Any] = {}
+    monkeypatch.setattr(study, "save_figure", lambda fig, path: figures.setdefault(path.name, fig))
+    study.plot_study(doc, Path("unused"))
+    texts = [t.get_text() for t in figures["study_nrmse.png"].axes[0].texts]
+    assert texts == ["n/a"]
+    assert [t.get_text() for t in figures["study_energy.png"].axes[0].texts] == []
+    import matplotlib.pyplot as plt
+
+    for fig in figures.values():
+        plt.close(fig)
