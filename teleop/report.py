@@ -189,8 +189,12 @@ def build_report(
 
 
 def write_report(out: Path, report: dict[str, Any]) -> Path:
+    """Write `report` to `out`/report.json whole or not at all (temporary file, renamed)."""
+    from estimator.checkpoint import _atomic_write
+
     path = out / "report.json"
-    path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    text = json.dumps(report, indent=2, allow_nan=False) + "\n"  # a bad value fails here
+    _atomic_write(path, lambda tmp: tmp.write_text(text))
     return path
 
 

@@ -302,11 +302,14 @@ def finish(
     video: bool = False,
     report: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write report.json, the plots (and video.mp4) of a finished run into `out`
-    (`report`: the run's, if already built)."""
+    """Write the plots (and video.mp4) of a finished run into `out`, then report.json
+    (`report`: the run's, if already built).
+
+    report.json comes last, renamed into place whole: a folder that has it has the run's
+    other outputs too, even if the process was killed (SIGKILL included) while writing.
+    """
     if report is None:
         report = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=scn.seed)
-    write_report(out, report)
     write_plots(out, log, scn, scn.estimator.name, report["stability"]["epsilon_J"])
     if video:
         from teleop.video import write_video
@@ -319,4 +322,5 @@ def finish(
             scn.scaling.force_scale,
             np.asarray(scn.scaling.rotation_slave_master, dtype=float),
         )
+    write_report(out, report)
     return report

@@ -111,9 +111,9 @@ def test_sigterm_while_a_run_writes_removes_what_it_wrote(
     capsys: pytest.CaptureFixture[str],
     sigterm_guard: None,
 ) -> None:
-    """SIGTERM after report.json is written but before the plots: exit 143 and none of the
-    run's outputs left (neither this run's nor an earlier one's), other files kept; a second
-    SIGTERM during that clean-up does not cut it short."""
+    """SIGTERM while the plots are written: exit 143 and none of the run's outputs left
+    (neither this run's nor an earlier one's; report.json, written last, never came), other
+    files kept; a second SIGTERM during that clean-up does not cut it short."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "report.json").write_text("earlier")
@@ -122,7 +122,8 @@ def test_sigterm_while_a_run_writes_removes_what_it_wrote(
     cleared: list[list[Path]] = []
 
     def killed_while_plotting(out_dir: Path, *args: object, **kwargs: object) -> None:
-        assert (out_dir / "report.json").read_text() != "earlier"  # this run's is written
+        assert not (out_dir / "report.json").exists()  # the earlier one is gone, ours not yet
+        (out_dir / "forces.png").write_bytes(b"half")  # a plot written so far
         signal.raise_signal(signal.SIGTERM)
 
     def clear_again_killed(out_dir: Path) -> list[Path]:
@@ -137,9 +138,43 @@ def test_sigterm_while_a_run_writes_removes_what_it_wrote(
     code = main([*argv, "--set", "duration_s=0.05", "--out", str(out), "--quiet"])
     assert code == 128 + signal.SIGTERM
     assert "stopped by SIGTERM" in capsys.readouterr().err
-    assert len(cleared) == 2 and {p.name for p in cleared[1]} == {"scenario.toml", "report.json"}
+    assert len(cleared) == 2 and {p.name for p in cleared[1]} == {"scenario.toml", "forces.png"}
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
     assert signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN  # the caller's is back
+
+
+def test_report_json_is_written_last_and_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """report.json marks a complete run: it is written after the plots, and a write that
+    fails midway (a full disk, a kill) leaves no report.json nor its temporary file."""
+    order: list[str] = []
+    real_plots, real_report = session.write_plots, session.write_report
+    monkeypatch.setattr(
+        session, "write_plots", lambda *a, **k: (order.append("plots"), real_plots(*a, **k))
+    )
+    monkeypatch.setattr(
+        session, "write_report", lambda *a, **k: (order.append("report"), real_report(*a, **k))
+    )
+    out = tmp_path / "out"
+    argv = ["run", str(PUSH), "--estimator", "oracle", "--in-process", "--quiet"]
+    assert main([*argv, "--set", "duration_s=0.05", "--out", str(out)]) == 0
+    assert order == ["plots", "report"]
+    names = ["energy.png", "forces.png", "positions.png", "report.json", "scenario.toml"]
+    assert sorted(p.name for p in out.iterdir()) == names
+
+    real_write_text = Path.write_text
+
+    def half_written(self: Path, data: str, *args: Any, **kwargs: Any) -> int:
+        real_write_text(self, data[: len(data) // 2])
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", half_written)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(OSError, match="No space left"):
+        real_report(empty, {"a": 1})
+    assert list(empty.iterdir()) == []
 
 
 def _fake_report(*args: object, **kwargs: object) -> dict[str, Any]:
