@@ -154,7 +154,7 @@ def summary_text(report: dict[str, Any]) -> str:
         f"  safety:       peak display {f(sf['max_display_force_N'], '.2f')} N, peak tissue force "
         f"{f(report['ground_truth']['peak_force_N'], '.2f')} N"
         + (
-            f", slave target held at its limits {held:.2f} s"
+            f", slave target held at its limits {held:.3f} s"
             if (held := sf.get("slave_limited_s") or 0.0) > 0.0
             else ""
         ),
@@ -216,7 +216,7 @@ def warnings(report: dict[str, Any]) -> list[str]:
     if stale_s is not None and duration_s > 0 and stale_s > STALE_WARN_ABOVE * duration_s:
         out.append(
             f"  WARNING: the master had no estimate younger than feedback.max_age_s for "
-            f"{stale_s:.2f} s of {duration_s:.2f} s (faults.feedback_stale_s)"
+            f"{stale_s:.3f} s of {duration_s:.3f} s (faults.feedback_stale_s)"
         )
     tm = report.get("timing", {})
     misses, ticks = tm.get("deadline_misses") or 0, tm.get("ticks") or 0

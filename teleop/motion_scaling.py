@@ -111,10 +111,12 @@ class MotionScaling:
 class SlaveLimitsConfig:
     """Slave-side bounds on the tool-tip target (scenario table `[slave_limits]`).
 
-    The target is clamped into them before the smoothing, so the smoothed reference stays
-    inside too; the master is not moved (the operator feels the bound only through the force
-    feedback). The floor is a horizontal plane over the whole workspace (the tissue's yaw
-    turns it about the vertical only).
+    The target is clamped into them before the smoothing, so the smoothed reference follows
+    a target inside (the runner refuses limits that leave out the tool's start); the master
+    is not moved (the operator feels the bound only through the force feedback), and
+    `MotionScaling`'s clutch works on the unclamped target, so an excess the master had when
+    clutching stays. The floor is a horizontal plane over the whole workspace (the tissue's
+    yaw turns it about the vertical only).
     """
 
     enabled: bool = True  # false: the target goes on as the master asks

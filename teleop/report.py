@@ -76,6 +76,13 @@ def feedback_stale_s(log: RunLog, max_age_s: float) -> float:
     return stale_time_s(log.estimate_age_s, max_age_s + MAX_AGE_SLACK_S, log.dt_s)
 
 
+def slave_depth_limit_m(scn: Scenario) -> float | None:
+    """Deepest tool-tip target allowed below the tissue surface at rest [m]: the floor or the
+    box's lower z, whichever is higher (None when the limits are off)."""
+    lower_z = float(scn.slave_target_limits().lower_m[2])
+    return scn.tissue.pos_m[2] - lower_z if math.isfinite(lower_z) else None
+
+
 def build_report(
     scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str, seed: int
 ) -> dict[str, Any]:
@@ -119,7 +126,7 @@ def build_report(
     safety = safety_metrics(log.f_display_N, dt).to_dict()
     safety["force_limit_N"] = scn.master.force_limit_N
     safety["slave_limited_s"] = float(np.count_nonzero(log.slave_limited) * dt)
-    safety["slave_depth_limit_m"] = scn.slave_limits.depth_limit_m(scn.tissue.thickness_m)
+    safety["slave_depth_limit_m"] = slave_depth_limit_m(scn)
     cs = log.clock_stats
     lat = log.obs_latency_wall_s[np.isfinite(log.obs_latency_wall_s)]
     delay = log.obs_delay_sim_s[np.isfinite(log.obs_delay_sim_s)]
@@ -289,6 +296,21 @@ def save_figure(fig: Any, path: Path, dpi: int = 110) -> None:
         plt.close(fig)
 
 
+def held_limits(log: RunLog, scn: Scenario) -> list[tuple[int, float]]:
+    """(axis, bound [m]) of each slave-limit face the target reached during the run."""
+    if not np.any(log.slave_limited):
+        return []
+    lim = scn.slave_target_limits()
+    out = []
+    for i in range(3):
+        x = log.x_target_m[:, i]
+        if np.isfinite(lim.lower_m[i]) and np.any(x < lim.lower_m[i]):
+            out.append((i, float(lim.lower_m[i])))
+        if np.isfinite(lim.upper_m[i]) and np.any(x > lim.upper_m[i]):
+            out.append((i, float(lim.upper_m[i])))
+    return out
+
+
 def _sensor_to_world(log: RunLog) -> np.ndarray:
     """(N, 3, 3) sensor orientation per tick (logged; the nominal downward tool if absent)."""
     n = len(log.t_s)
@@ -345,16 +367,16 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
         ax.grid(alpha=0.3)
     surf = scn.tissue.pos_m[2] * 1e3
     axes[2].axhline(surf, color="tab:red", lw=0.9, ls=":", label="tissue surface at rest")
-    n_extra = 1
-    if np.any(log.slave_limited):  # the floor held the target: show where
-        floor = scn.slave_target_limits().lower_m[2] * 1e3
-        axes[2].axhline(floor, color="tab:purple", lw=0.9, ls="-.", label="slave depth limit")
-        n_extra = 2
-    axes[2].set_xlabel("time [s]")
     handles, labels = axes[0].get_legend_handles_labels()
     h2, l2 = axes[2].get_legend_handles_labels()
-    handles += h2[-n_extra:]
-    labels += l2[-n_extra:]
+    handles.append(h2[-1])
+    labels.append(l2[-1])
+    for i, lim_m in held_limits(log, scn):  # the bounds that held the target, where they did
+        line = axes[i].axhline(lim_m * 1e3, color="tab:purple", lw=0.9, ls="-.")
+        if "slave limit (held the target)" not in labels:
+            handles.append(line)
+            labels.append("slave limit (held the target)")
+    axes[2].set_xlabel("time [s]")
     fig.suptitle(f"{scn.name}: master vs slave position")
     _save_with_top_legend(fig, handles, labels, ncol=len(labels), top=0.95, path=path)
 

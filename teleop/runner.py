@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from estimator.observation import Observation, WrenchEstimate
+from robots.config import ConfigError
 from robots.impedance_controller import CartesianImpedanceController, PoseReference
 from robots.simulation import SlaveSimulation
 from teleop.clocks import Clock, DelayLine, make_clock
@@ -136,6 +137,7 @@ class TeleopLoop:
         self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
         self.scaling = MotionScaling(scenario.scaling)
         self.slave_limits = scenario.slave_target_limits()
+        self._check_start_inside(self.sim.tip_position_m())
         self.smoother = RuckigSmoother(
             scenario.smoothing, self.dt, initial_position=self.sim.tip_position_m()
         )
@@ -171,6 +173,21 @@ class TeleopLoop:
     def close(self) -> None:
         self.sim.close()
         self.supervisor.close()
+
+    def _check_start_inside(self, tip_m: np.ndarray) -> None:
+        """Refuse slave limits that exclude where the tool tip starts: the first target would
+        jump onto them at full speed (the smoothed reference and the tip overshooting)."""
+        lim = self.slave_limits
+        if lim.clamp(tip_m).limited:
+            mm = ", ".join(f"{1e3 * v:.1f}" for v in tip_m)
+            lo = ", ".join(f"{1e3 * v:.1f}" for v in lim.lower_m)
+            hi = ", ".join(f"{1e3 * v:.1f}" for v in lim.upper_m)
+            raise ConfigError(
+                self.scn.source,
+                "slave_limits",
+                f"the tool tip starts at [{mm}] mm, outside the limits [{lo}] to [{hi}] mm: "
+                "the first target would jump onto them; widen the box to include the start",
+            )
 
     def run(self) -> RunLog:
         scn, sim, dt = self.scn, self.sim, self.dt

@@ -182,9 +182,10 @@ class Scenario:
             raise ConfigError(
                 self.source,
                 "slave_limits.workspace_max_m",
-                f"its z ({top[2]!r} m) lies below the floor, {depth!r} m (max_depth_m, or the "
-                f"tissue's thickness) under the tissue surface at z = {surface_z!r} m: "
-                "no target would be allowed",
+                f"its z ({1e3 * top[2]:.1f} mm) lies below the floor, {1e3 * depth:.1f} mm "
+                "(max_depth_m, or the tissue's thickness) under the tissue surface at z = "
+                f"{1e3 * surface_z:.1f} mm (as this scenario places the tissue; a recording "
+                "draws its height and thickness per episode): no target would be allowed",
             )
         return SlaveLimits.from_config(lim, surface_z, self.tissue.thickness_m)
 

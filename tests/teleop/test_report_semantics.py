@@ -156,7 +156,7 @@ def test_a_hang_shorter_than_the_timeout_is_stale_but_not_lost():
     # last estimate at 0.48 s; steps see it older than 0.1 s from 0.581 s through 1.500 s
     assert rep["faults"]["feedback_lost_s"] == 0.0
     assert rep["faults"]["feedback_stale_s"] == pytest.approx(0.920 + DT, abs=1e-9)
-    assert "no estimate younger than feedback.max_age_s for 0.92 s of 2.00 s" in summary_text(rep)
+    assert "no estimate younger than feedback.max_age_s for 0.921 s of 2.000 s" in summary_text(rep)
 
 
 def test_a_run_with_fresh_estimates_gets_no_stale_warning():

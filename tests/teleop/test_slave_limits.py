@@ -5,6 +5,7 @@ nothing in the shipped scenarios."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import pytest
 from robots.config import ConfigError
 from teleop.cli import summary_text
 from teleop.motion_scaling import SlaveLimits, SlaveLimitsConfig
-from teleop.report import build_report, write_plots
+from teleop.report import build_report, held_limits, slave_depth_limit_m, write_plots
 from teleop.scenario import load_scenario
 from teleop.session import simulate
 
@@ -113,7 +114,7 @@ def test_a_master_asking_through_the_tissue_is_held_above_its_base(tmp_path: Pat
         np.count_nonzero(log.x_target_m[:, 2] < floor) * log.dt_s
     )
     assert rep["safety"]["slave_limited_s"] > 0.3
-    assert f"held at its limits {rep['safety']['slave_limited_s']:.2f} s" in summary_text(rep)
+    assert f"held at its limits {rep['safety']['slave_limited_s']:.3f} s" in summary_text(rep)
     write_plots(tmp_path, log, scn, "oracle")  # the positions plot draws the floor it hit
     assert (tmp_path / "positions.png").stat().st_size > 0
 
@@ -137,3 +138,38 @@ def test_the_default_limits_change_nothing_in_the_push_scenario():
     assert "held at its limits" not in summary_text(rep)
     assert np.array_equal(log.x_tool_m, log_off.x_tool_m)
     assert np.array_equal(log.f_display_N, log_off.f_display_N)
+
+
+def test_a_box_that_leaves_out_the_start_is_refused_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """The tool starts 20 mm above the tissue: a box topping out at 103 mm would make the
+    first target jump 17 mm at full speed, so the run is refused (exit 2) naming the table."""
+    from teleop.cli import main
+
+    argv = ["run", str(PUSH), "--estimator", "oracle", "--in-process", "--quiet", "--out"]
+    box = "slave_limits.workspace_max_m=[1.0, 1.0, 0.103]"
+    assert main([*argv, str(tmp_path / "out"), "--set", box, "--set", SMALL_CAMERA[0]]) == 2
+    err = capsys.readouterr().err
+    assert "slave_limits" in err and "starts at" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_depth_limit_key_is_the_higher_of_floor_and_box():
+    scn = load_scenario(PUSH, ["slave_limits.workspace_min_m=[0.4, -0.05, 0.097]"])
+    assert slave_depth_limit_m(scn) == pytest.approx(0.003)
+    assert slave_depth_limit_m(load_scenario(PUSH)) == pytest.approx(scn.tissue.thickness_m)
+    assert slave_depth_limit_m(load_scenario(PUSH, ["slave_limits.enabled=false"])) is None
+
+
+def test_the_plot_draws_the_bounds_that_held_on_their_axes():
+    """A box on x holding the target at 520 mm: x's upper face is drawn, not the floor."""
+    scn = load_scenario(PUSH, ["slave_limits.workspace_max_m=[0.52, 1.0, 1.0]"])
+    x = np.array([[0.50, 0.0, 0.12], [0.53, 0.0, 0.11], [0.51, 0.0, 0.10]])
+    log = SimpleNamespace(x_target_m=x, slave_limited=np.array([False, True, False]))
+    assert held_limits(log, scn) == [(0, pytest.approx(0.52))]  # type: ignore[arg-type]
+    below = SimpleNamespace(x_target_m=x - [0, 0, 0.05], slave_limited=np.ones(3, bool))
+    assert held_limits(below, scn) == [  # type: ignore[arg-type]
+        (0, pytest.approx(0.52)),
+        (2, pytest.approx(0.08)),
+    ]
