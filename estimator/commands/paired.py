@@ -73,22 +73,39 @@ def _run(args: argparse.Namespace) -> int:
         print(f"estimator paired: {e}", file=sys.stderr)
         return EXIT_USAGE
     c = args.component
+
+    def f(v: float | None, width: int, digits: int = 2) -> str:
+        return ("n/a" if v is None else f"{v:.{digits}f}").rjust(width)
+
     print(f"{args.key}: A = {args.a}, B = {args.b}; {c} spread ratios B / A")
     print(f"{'episode':<22} {'A':>9} {'B':>9} {'B/A':>5}  {'tool dx mm':>10} {'pixel |d|':>9}"
           f"  {'true ' + c:>8} {'est ' + c:>7}")  # fmt: skip
     for p in pairs:
         print(
-            f"{p.episode_id:<22} {p.value_a:9.4g} {p.value_b:9.4g} {p.value_ratio:5.2f}  "
+            f"{p.episode_id:<22} {p.value_a:9.4g} {p.value_b:9.4g} {f(p.value_ratio, 5)}  "
             f"{p.tool_dx_max_m * 1e3:10.3f} {p.frame_abs_diff:9.2f}  "
-            f"{p.true_std_ratio:8.2f} {p.estimate_std_ratio:7.2f}"
+            f"{f(p.true_std_ratio, 8)} {f(p.estimate_std_ratio, 7)}"
         )
-    lt, le = doc["log_corr_true"], doc["log_corr_estimate"]
-    f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     print(
-        f"log ratio correlation with {args.key}'s: truth {f(lt)}, estimate {f(le)}; "
+        f"log ratio correlation with {args.key}'s: truth "
+        f"{f(doc['log_corr_true'], 0)}, estimate {f(doc['log_corr_estimate'], 0)}; "
         f"tip paths within {doc['tool_dx_max_m'] * 1e3:.3f} mm, "
         f"pixels {doc['frame_abs_diff_mean']:.2f} of 255 apart on average"
     )
+    if any(p.value_ratio is None or p.true_std_ratio is None for p in pairs):
+        print(
+            "estimator paired: note: n/a where a value or spread is 0 or of other sign in A "
+            "(no ratio); those pairs are left out of the correlations",
+            file=sys.stderr,
+        )
+    if doc["unequal_lengths"]:
+        ids = ", ".join(doc["unequal_lengths"][:3])
+        print(
+            f"estimator paired: note: {len(doc['unequal_lengths'])} pair(s) differ in length "
+            f"({ids}): paths and pixels compared over the common samples, spreads over each "
+            "whole episode",
+            file=sys.stderr,
+        )
     print(json.dumps({"a": str(args.a), "b": str(args.b), "key": args.key, **doc}))
     return EXIT_OK
 

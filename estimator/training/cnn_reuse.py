@@ -47,6 +47,8 @@ class CNNSource(NamedTuple):
         data: The run's data record ({"dir", "train", "heldout", ...}).
         plan: The run's resolved plan (`TrainingPlan.to_dict()`).
         history: Stage-1 records, one per epoch.
+        frame_size: (width, height) [px] of the frames its CNN learnt from (None: not
+            recorded, as in models trained before it was and in run checkpoints).
     """
 
     path: Path
@@ -56,6 +58,7 @@ class CNNSource(NamedTuple):
     data: dict[str, Any]
     plan: dict[str, Any]
     history: list[dict[str, Any]]
+    frame_size: tuple[int, int] | None = None
 
 
 def _json(path: Path) -> dict[str, Any]:
@@ -86,6 +89,7 @@ def read_cnn_source(path: str | os.PathLike[str]) -> CNNSource:
             data=dict(meta.get("data") or {}),
             plan=dict(training.get("plan") or {}),
             history=list((training.get("history") or {}).get("cnn", [])),
+            frame_size=_frame_size(meta.get("frame_size")),
         )
     run_dir = files.config.parent
     plan_file = run_dir / "plan.json"
@@ -116,6 +120,14 @@ def read_cnn_source(path: str | os.PathLike[str]) -> CNNSource:
     )
 
 
+def _frame_size(value: Any) -> tuple[int, int] | None:
+    """A model's ``meta.frame_size`` [width, height] (None when absent or malformed)."""
+    if isinstance(value, list | tuple) and len(value) == 2:
+        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+            return (value[0], value[1])
+    return None
+
+
 def _differences(ours: Any, theirs: Any, prefix: str = "") -> list[str]:
     """ "key: ours vs theirs" for every leaf that differs; "absent" where a side lacks it (a
     model saved by code that did not know the setting yet)."""
@@ -140,6 +152,7 @@ def check_reusable(
     preprocess: PreprocessConfig,
     mode: str,
     data: dict[str, Any],
+    frame_size: tuple[int, int] | None = None,
 ) -> None:
     """Refuse a CNN that does not fit this run, or whose training episodes it holds out.
 
@@ -149,6 +162,7 @@ def check_reusable(
         preprocess: This run's preprocessing.
         mode: This run's training preprocessing ("offline", "realtime").
         data: This run's data record (`PreparedData.describe`).
+        frame_size: (width, height) [px] of this run's frames (None: not checked).
 
     Raises:
         ValueError: Naming every mismatch (and the held-out episodes to use instead).
@@ -169,6 +183,9 @@ def check_reusable(
         problems.append(
             f"its CNN learnt from {source.training_preprocessing} frames, this run from {mode}"
         )
+    if source.frame_size and frame_size and tuple(source.frame_size) != tuple(frame_size):
+        (w0, h0), (w1, h1) = source.frame_size, frame_size
+        problems.append(f"its CNN learnt from {w0}x{h0} frames, this data has {w1}x{h1}")
     same_dir = source.data.get("dir") and source.data.get("dir") == data.get("dir")
     leaked = sorted(set(data.get("heldout", [])) & set(source.data.get("train", [])))
     if same_dir and leaked:

@@ -978,7 +978,9 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         ctx.world_size,
     )
     if source is not None:
-        check_reusable(source, plan.model, preprocess, opts.preprocessing, prep.describe(opts))
+        check_reusable(
+            source, plan.model, preprocess, opts.preprocessing, prep.describe(opts), prep.frame_size
+        )
 
     run_dir = run_dir_of(opts.out)
     plan_record = plan.to_dict()
@@ -1111,7 +1113,7 @@ def _train_stages(
         "camera": opts.camera,
         # (width, height) [px] of the frames it learned from; not in plan.json (`data`), so
         # runs started before it was recorded still resume
-        "frame_size": list(prep.frame_size) if prep.frame_size is not None else None,
+        "frame_size": list(frame_size) if (frame_size := _learnt_size(prep, source)) else None,
         "normalizer": normalizer.to_dict(),
         "data": data,
         "training": {
@@ -1157,6 +1159,12 @@ def _write_rank_file(
         "parameters_sum": total,
     }
     path.write_text(json.dumps(info) + "\n")
+
+
+def _learnt_size(prep: PreparedData, source: CNNSource | None) -> tuple[int, int] | None:
+    """The frame size [px] the model's CNN learnt from: this data's, or with a reused CNN
+    the size it records (None when it does not; `check_reusable` refused a different one)."""
+    return prep.frame_size if source is None else source.frame_size
 
 
 def train_armax(opts: TrainOptions, orders: ArmaxOrders | None = None) -> Path:

@@ -98,3 +98,20 @@ def test_frame_size_mismatch_is_silent_for_models_that_did_not_record_it() -> No
     assert frame_size_mismatch(None, [(320, 240)]) is None
     assert frame_size_mismatch([320, 240], [(320, 240)]) is None
     assert "160x120" in (frame_size_mismatch([320, 240], [(320, 240), (160, 120)]) or "")
+
+
+def test_a_reused_cnn_keeps_its_size_and_refuses_another(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--reuse-cnn of a CNN that learnt 64 px frames: refused on 48 px data (exit 2, both
+    sizes named), and on 64 px data the new model records the CNN's 64x64."""
+    small, same = tmp_path / "small", tmp_path / "same"
+    write_synthetic_episodes(small, n_episodes=3, size_px=48, seed=4)
+    write_synthetic_episodes(same, n_episodes=3, size_px=64, seed=4)
+    base = ["train", "--case", "III", "--preset", "quick", "--no-progress"]
+    base += ["--reuse-cnn", str(model.with_suffix(".json"))]
+    assert main([*base, "--data", str(small), "--out", str(tmp_path / "r48")]) == 2
+    assert "learnt from 64x64 frames, this data has 48x48" in capsys.readouterr().err
+    assert main([*base, "--data", str(same), "--out", str(tmp_path / "r64")]) == 0
+    meta = json.loads((tmp_path / "r64.json").read_text())["meta"]
+    assert meta["frame_size"] == [64, 64]
