@@ -14,13 +14,10 @@ same two-file layout with its own format name, so resumed training reads no pick
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import signal
-import threading
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol, cast
 
@@ -29,6 +26,7 @@ import safetensors.torch
 import torch
 from torch import Tensor, nn
 
+from estimator.atomic import atomic_write, signals_deferred
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
 from estimator.models.compact import CompactCNN
@@ -151,54 +149,6 @@ def _listed(names: list[str]) -> str:
     return ", ".join(names[:_MAX_LISTED]) + more
 
 
-def _atomic_write(path: Path, write: Callable[[Path], object]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # as open() would make it (the writer may not)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-#: Signals held back while a pair is written, so Ctrl-C or a polite kill lands after it.
-_DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
-
-
-@contextlib.contextmanager
-def signals_deferred() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM until the block ends (main thread; a no-op elsewhere): a
-    KeyboardInterrupt then comes after both files of a pair are written, not between them.
-
-    The signals are not masked but caught by a handler that remembers them, and raised again
-    once the block is over: a process-directed signal may be delivered to any thread that
-    does not block it (torch's worker threads), and Python runs its handler in the main
-    thread whichever thread received it, so a mask on the main thread alone does not hold it.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-
-    def remember(signum: int, _frame: object) -> None:
-        caught.append(signum)
-
-    before = {s: signal.signal(s, remember) for s in _DEFERRED_SIGNALS}
-    try:
-        yield
-    finally:
-        for s, handler in before.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
-        for signum in dict.fromkeys(caught):  # each once, in the order they came
-            signal.raise_signal(signum)
-
-
 def _write_pair(
     files: CheckpointFiles, tensors: dict[str, Tensor], header: dict[str, Any], fmt: str
 ) -> None:
@@ -223,8 +173,8 @@ def _write_pair(
     text = json.dumps(header, indent=2, sort_keys=False)  # raises TypeError if not JSON-able
     file_meta = {"format": fmt, "format_version": str(FORMAT_VERSION), "pair": token}
     with signals_deferred():
-        _atomic_write(files.tensors, lambda p: safetensors.torch.save_file(flat, p, file_meta))
-        _atomic_write(files.config, lambda p: p.write_text(text + "\n"))
+        atomic_write(files.tensors, lambda p: safetensors.torch.save_file(flat, p, file_meta))
+        atomic_write(files.config, lambda p: p.write_text(text + "\n"))
 
 
 def _read_pair(

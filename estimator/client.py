@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from estimator.atomic import signals_deferred
 from estimator.cli import EXIT_OPEN_FAILED, READY_MARKER
 from estimator.exceptions import EstimatorError, ProtocolError
 from estimator.observation import Observation, WrenchEstimate
@@ -329,7 +330,8 @@ class EstimatorClient:
         """Start the standby child, if wanted and none runs; returns at once (it loads in
         the background, and `restart` waits for it if it is not ready yet)."""
         if self._standby_wanted and self._standby is None:
-            self._standby = self._popen(Keys(self.keys.prefix, secrets.token_hex(6)))
+            with signals_deferred():  # as in `_start_child`
+                self._standby = self._popen(Keys(self.keys.prefix, secrets.token_hex(6)))
 
     def _stop_standby(self) -> None:
         standby, self._standby = self._standby, None
@@ -352,8 +354,12 @@ class EstimatorClient:
 
     def _start_child(self, deadline: float) -> None:
         for _ in range(_SPAWN_ATTEMPTS):
-            child = self._popen(self.keys)
-            self.process, self._output = child.process, child.output
+            # Ctrl-C or SIGTERM held until the child is this client's: one landing between
+            # Popen and here left a child no close() knew of (it lived on until its
+            # parent-pid watch noticed the exit)
+            with signals_deferred():
+                child = self._popen(self.keys)
+                self.process, self._output = child.process, child.output
             endpoint, proc = child.endpoint, child.process
             self._output.ready_event.wait(max(0.0, deadline - time.monotonic()))
             if self._output.ready is not None:

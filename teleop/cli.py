@@ -253,11 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="teleop",
         description="Headless haptic teleoperation testbed with sensorless force feedback.",
         epilog="Example: teleop run scenarios/push.toml --estimator oracle --out out/push\n\n"
-        "Exit codes: 0 done; 2 bad arguments, scenario or model file (nothing run or written); "
-        "3 the run finished and wrote its report, but the estimator was lost for good (no "
-        "force feedback from faults.gave_up_at_s on); 130 interrupted (Ctrl-C); 143 stopped "
-        "by SIGTERM (`kill`). Interrupted or stopped, a run leaves none of its outputs "
-        "half-written and closes the estimator service it started.",
+        + EXIT_CODES_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -265,7 +261,23 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (add_args, _, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_args(p)
+        if name in ("run", "study") and not p.epilog:  # record documents its own
+            p.epilog = EXIT_CODES_HELP
+            p.formatter_class = argparse.RawDescriptionHelpFormatter
     return ap
+
+
+#: The exit codes of `teleop run` and `teleop study`, wrapped for a terminal.
+EXIT_CODES_HELP = """\
+Exit codes:
+  0    done
+  2    bad arguments, scenario or model file (nothing run or written)
+  3    the run finished and wrote its report, but the estimator was lost for good
+       (no force feedback from faults.gave_up_at_s on)
+  130  interrupted (Ctrl-C)
+  143  stopped by SIGTERM (`kill`)
+Interrupted or stopped, a run leaves none of its outputs half-written and closes the
+estimator service it started; report.json (study.json for a study) is written last."""
 
 
 def main(argv: list[str] | None = None) -> int:

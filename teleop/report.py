@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from estimator.atomic import atomic_write  # noqa: E402
 from estimator.observation import WRENCH_COMPONENTS  # noqa: E402
 from teleop.feedback import MAX_AGE_SLACK_S  # noqa: E402
 from teleop.metrics import (  # noqa: E402
@@ -197,11 +198,9 @@ def build_report(
 
 def write_report(out: Path, report: dict[str, Any]) -> Path:
     """Write `report` to `out`/report.json whole or not at all (temporary file, renamed)."""
-    from estimator.checkpoint import _atomic_write
-
     path = out / "report.json"
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"  # a bad value fails here
-    _atomic_write(path, lambda tmp: tmp.write_text(text))
+    atomic_write(path, lambda tmp: tmp.write_text(text))
     return path
 
 
@@ -285,13 +284,9 @@ def save_figure(fig: Any, path: Path, dpi: int = 110) -> None:
     run killed while plotting (even by SIGKILL) leaves no empty or truncated PNG under the
     final name, at most the temporary file, which the next write of that plot replaces.
     """
-    # The checkpoint writer's atomic write: torch, which that module imports, is loaded by
-    # every run already (`session.prepare` reads the estimator registry).
-    from estimator.checkpoint import _atomic_write
-
     try:
         # format: the temporary name does not end in .png
-        _atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
     finally:
         plt.close(fig)
 

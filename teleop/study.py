@@ -20,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from estimator.atomic import atomic_write  # noqa: E402
 from robots.config import ConfigError  # noqa: E402
 from teleop.report import save_figure  # noqa: E402
 from teleop.session import RunRequest, check_out_dir, prepare, run_scenario  # noqa: E402
@@ -149,10 +150,11 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
         "results": results,
     }
     req.out.mkdir(parents=True, exist_ok=True)
-    try:
-        (req.out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
-        (req.out / "study.md").write_text(study_markdown(study))
+    try:  # study.json last and whole: a folder with one holds the whole summary
         plot_study(study, req.out)
+        (req.out / "study.md").write_text(study_markdown(study))
+        text = json.dumps(study, indent=2) + "\n"
+        atomic_write(req.out / "study.json", lambda tmp: tmp.write_text(text))
     except BaseException:  # an error, Ctrl-C or SIGTERM: no summary without its plots
         for name in STUDY_OUTPUTS:
             (req.out / name).unlink(missing_ok=True)

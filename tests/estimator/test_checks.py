@@ -37,3 +37,19 @@ def test_teleop_run_refuses_such_an_out_before_running(capsys: pytest.CaptureFix
     argv = ["run", str(ROOT / "scenarios" / "push.toml"), "--estimator", "oracle"]
     assert teleop_main([*argv, "--out", "/proc/teleop-out", "--quiet"]) == 2
     assert "/proc" in capsys.readouterr().err
+
+
+def test_a_dangling_symlink_is_refused_up_front(tmp_path: Path) -> None:
+    """`--out` a link to nothing: named before anything runs (it used to pass and make the
+    run crash after simulating, at mkdir)."""
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "missing")
+    assert (
+        out_dir_problem(link)
+        == f"is a symbolic link to {tmp_path / 'missing'}, which does not exist"
+    )
+    target = tmp_path / "there"
+    target.mkdir()
+    good = tmp_path / "good"
+    good.symlink_to(target)
+    assert out_dir_problem(good) is None

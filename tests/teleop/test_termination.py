@@ -105,6 +105,33 @@ def test_sigterm_stops_a_run_like_ctrl_c_and_exits_143(tmp_path: Path) -> None:
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_sigterm_just_as_the_service_child_is_spawned_still_closes_it(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    sigterm_guard: None,
+) -> None:
+    """SIGTERM landing right after the `estimator serve` child is spawned, before the client
+    has recorded it: exit 143 and the child gone when `teleop run` returns (it used to live
+    on until its parent-pid watch saw the exit)."""
+    from estimator import client
+
+    real_output = client._ChildOutput
+    spawned: list[Any] = []
+
+    def output_then_killed(proc: Any) -> Any:
+        spawned.append(proc)
+        out = real_output(proc)
+        signal.raise_signal(signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(client, "_ChildOutput", output_then_killed)
+    argv = ["run", str(PUSH), "--estimator", "oracle", "--set", "duration_s=0.05"]
+    assert main([*argv, "--out", str(tmp_path / "out"), "--quiet"]) == 128 + signal.SIGTERM
+    assert "stopped by SIGTERM" in capsys.readouterr().err
+    assert len(spawned) == 1 and spawned[0].poll() is not None  # stopped and reaped
+
+
 def test_sigterm_while_a_run_writes_removes_what_it_wrote(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
@@ -292,3 +319,24 @@ def test_a_plot_that_fails_midway_leaves_no_file_of_its_name(
     with pytest.raises(OSError, match="No space left"):
         write(tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_study_json_is_written_after_its_plots(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """study.json marks a complete summary: when the plots are drawn it is not there yet
+    (a SIGKILL then leaves no study.json), and at the end every summary file is."""
+    seen: list[bool] = []
+    real_plot = study.plot_study
+
+    def plot(doc: dict[str, Any], out: Path) -> None:
+        seen.append((out / "study.json").exists())
+        real_plot(doc, out)
+
+    monkeypatch.setattr(study, "run_scenario", _fake_report)
+    monkeypatch.setattr(study, "plot_study", plot)
+    out = tmp_path / "study"
+    assert main(["study", str(PUSH), "--estimators", "oracle", "--out", str(out), "--quiet"]) == 0
+    assert seen == [False]
+    assert all((out / name).is_file() for name in study.STUDY_OUTPUTS)
+    assert not list(out.glob("*.tmp"))
