@@ -524,10 +524,15 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
         )
     sizes = {plan.frame_sizes for plan in plans}
     if len(sizes) > 1:  # a folder of two sizes is one `estimator train` refuses
-        by_source: dict[str, tuple[tuple[int, int], ...]] = {}
-        for plan in plans:
-            by_source.setdefault(str(req.scenarios[plan.index % len(scns)]), plan.frame_sizes)
-        said = "; ".join(f"{src}: {_sizes_words(fs)}" for src, fs in by_source.items())
+        by_source: dict[str, list[tuple[tuple[int, int], ...]]] = {}
+        for plan in plans:  # a scenario that draws its view per episode can make several
+            seen = by_source.setdefault(str(req.scenarios[plan.index % len(scns)]), [])
+            if plan.frame_sizes not in seen:
+                seen.append(plan.frame_sizes)
+        said = "; ".join(
+            f"{src}: {' or '.join(_sizes_words(fs) for fs in all_fs)}"
+            for src, all_fs in by_source.items()
+        )
         raise RecordError(
             f"the scenarios record frames of different sizes ({said}); a model learns one "
             "size: give --camera-size WxH to record all at one"
@@ -1004,29 +1009,43 @@ def existing_episode(plan: EpisodePlan) -> bool:
     return True
 
 
-def check_foreign_sizes(
+def check_foreign(
     out: Path, foreign: Sequence[str], planned: tuple[tuple[int, int], ...]
-) -> None:
-    """Refuse to record beside episodes of `out` (file names `foreign`) whose frames have
-    another size than `planned` ((width, height) per camera): `estimator train` would refuse
-    the folder. Files that cannot be read are left to the note that names them.
+) -> dict[str, str]:
+    """Refuse to record beside episodes of `out` (file names `foreign`) whose cameras differ
+    from `planned` ((width, height) per camera): another size, or another number of cameras
+    (one recording with --all-views, the other without: camera 0 is then another view).
+    `estimator train` would refuse or mislearn the folder.
+
+    Returns:
+        The files that are not readable episodes, name -> why (named in a note).
 
     Raises:
-        RecordError: Naming the first such file, its sizes and these.
+        RecordError: Naming the first such episode, its cameras and these.
     """
+    unreadable: dict[str, str] = {}
     for name in foreign:
         try:
             info = episode_info(out / name)
-        except DatasetError:
+        except DatasetError as e:
+            unreadable[name] = str(e)
             continue
         theirs = tuple((w, h) for h, w, _ in info.frame_shapes)
+        if len(theirs) != len(planned):
+            raise RecordError(
+                f"{out / name} records {len(theirs)} camera(s) ({_sizes_words(theirs)}) and "
+                f"this recording {len(planned)} ({_sizes_words(planned)}): a folder that mixes "
+                "--all-views and single-view episodes has other views under camera 0; record "
+                "into another --out, or match the other recording's --all-views"
+            )
         if theirs != planned:
             raise RecordError(
                 f"{out / name} has frames of {_sizes_words(theirs)} and this recording makes "
                 f"{_sizes_words(planned)} (width x height): `estimator train` refuses a folder "
                 "of two sizes; record into another --out, or give the other recording's "
-                "--camera-size (and --all-views if it had it)"
+                "--camera-size"
             )
+    return unreadable
 
 
 @dataclass(frozen=True)
@@ -1087,15 +1106,25 @@ def record_dataset(
         foreign = sorted(
             f.name
             for f in req.out.iterdir()
-            if f.suffix in EPISODE_SUFFIXES and f.name not in planned
+            if f.suffix in EPISODE_SUFFIXES and f.name not in planned and f.is_file()
         )
-        check_foreign_sizes(req.out, foreign, plans[0].frame_sizes)
-        if foreign:  # kept, and a dataset read of the folder takes them too
-            more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+        unreadable = check_foreign(req.out, foreign, plans[0].frame_sizes)
+        episodes = [f for f in foreign if f not in unreadable]
+        if episodes:  # kept, and a dataset read of the folder takes them too
+            more = f" and {len(episodes) - 3} more" if len(episodes) > 3 else ""
             print(
-                f"teleop record: note: {req.out} also holds {len(foreign)} episode file(s) this "
-                f"recording does not plan ({', '.join(foreign[:3])}{more}): another seed, "
-                "scenario order or episode count; training on the folder takes them all",
+                f"teleop record: note: {req.out} also holds {len(episodes)} episode file(s) "
+                f"this recording does not plan ({', '.join(episodes[:3])}{more}): another "
+                "seed, scenario order or episode count; training on the folder takes them all",
+                file=sys.stderr,
+            )
+        if unreadable:  # kept: not ours to delete
+            more = f"; and {len(unreadable) - 3} more" if len(unreadable) > 3 else ""
+            print(
+                f"teleop record: note: {req.out} holds {len(unreadable)} file(s) that are not "
+                f"readable episodes ({'; '.join(list(unreadable.values())[:3])}{more}): "
+                "`estimator train` "
+                "refuses the folder while they are there",
                 file=sys.stderr,
             )
         t0 = time.perf_counter()

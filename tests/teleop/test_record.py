@@ -422,6 +422,36 @@ def test_recording_beside_episodes_of_another_frame_size_is_refused(tmp_path: Pa
     assert sorted(p.name for p in out.iterdir() if p.suffix == ".h5") == ["push_s0_e0000.h5"]
 
 
+def test_mixing_all_views_with_single_view_episodes_is_refused_for_that_reason(
+    tmp_path: Path,
+) -> None:
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    req = RecordRequest(scns, out, episodes=1, seed=1, all_views=True, progress=False)
+    with pytest.raises(RecordError) as exc:
+        record_dataset(req)
+    msg = str(exc.value)
+    assert "records 1 camera(s) (32x24) and this recording 2 (32x24, 32x24)" in msg
+    assert "--all-views" in msg
+
+
+def test_unreadable_files_are_named_apart_and_directories_ignored(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A damaged .h5 beside the recording is kept and named with its reason (training would
+    refuse the folder); a directory called *.h5 is no episode."""
+    scns, out = tiny(tmp_path), tmp_path / "d"
+    out.mkdir()
+    (out / "junk.h5").write_bytes(b"not hdf5")
+    (out / "dir.h5").mkdir()
+    capsys.readouterr()
+    done = record_dataset(RecordRequest(scns, out, episodes=1, progress=False))
+    assert [r.episode_id for r in done.recorded] == ["push_s0_e0000"]
+    err = capsys.readouterr().err
+    assert "holds 1 file(s) that are not readable episodes" in err and "junk.h5" in err
+    assert "does not plan" not in err and "dir.h5" not in err
+
+
 def test_scenarios_of_two_camera_sizes_are_refused_unless_one_is_given(tmp_path: Path) -> None:
     scns, out = tiny(tmp_path), tmp_path / "d"
     wide = ["tiny_pull:cameras.0.width=40"]
