@@ -7,10 +7,11 @@ Each returns why the value is unusable, or None; the caller names the option or 
 
 from __future__ import annotations
 
-import contextlib
 import os
 import tempfile
 from pathlib import Path
+
+from estimator.atomic import signals_deferred
 
 
 def path_arg(text: str) -> Path:
@@ -53,8 +54,12 @@ def out_dir_problem(out: str | os.PathLike[str]) -> str | None:
     """Why folder `out` cannot be made or written, or None: it exists and is not a folder,
     or the nearest part of it that exists is a file or not writable."""
     p = Path(out)
-    if p.is_symlink() and not p.exists():
-        return f"is a symbolic link to {os.readlink(p)}, which does not exist"
+    for q in (p, *p.parents):  # up to the nearest part that exists
+        if q.exists():
+            break
+        if q.is_symlink():  # dangling, or a loop: mkdir would fail after the work
+            where = "is" if q == p else f"cannot be created: {q} is"
+            return f"{where} a symbolic link to {os.readlink(q)}, which does not resolve"
     if p.exists() and not p.is_dir():
         return "exists and is not a folder"
     nearest = next((q for q in (p, *p.parents) if q.exists()), None)
@@ -67,15 +72,11 @@ def out_dir_problem(out: str | os.PathLike[str]) -> str | None:
     # os.access answers for the permission bits, which root passes everywhere: a folder of a
     # pseudo file system (/proc, /sys) still refuses new entries. A probe folder, removed at
     # once, asks the file system itself.
-    probe: str | None = None
-    try:
-        probe = tempfile.mkdtemp(prefix=".write-probe-", dir=nearest)
-    except OSError as e:
-        return f"cannot be written: {nearest} refuses new entries ({e.strerror or e})"
-    finally:  # removed even when a signal lands while it is made
-        if probe is not None:
-            with contextlib.suppress(OSError):
-                os.rmdir(probe)
+    with signals_deferred():  # Ctrl-C or SIGTERM after the probe is removed, not while made
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".write-probe-", dir=nearest))
+        except OSError as e:
+            return f"cannot be written: {nearest} refuses new entries ({e.strerror or e})"
     return None
 
 

@@ -98,9 +98,9 @@ def _moments(doc: Mapping[str, Any], eid: str, ep: Episode, c: int) -> EpisodeMo
     same = m.n == len(y) and math.isclose(m.mean_y[c], y.mean(), rel_tol=MOMENT_RTOL, abs_tol=1e-9)
     if not same or not math.isclose(m.m2_y[c], m2, rel_tol=MOMENT_RTOL, abs_tol=1e-9):
         raise ValueError(
-            f"{where}: its moments are not of {ep.path} ({m.n} samples, mean {m.mean_y[c]:.6g} "
-            f"against the file's {len(y)} and {y.mean():.6g}): give each folder's own "
-            "metrics.json, A's first"
+            f"{where}: its moments are not of {ep.path} ({m.n} samples, mean "
+            f"{m.mean_y[c]:.6g}, sum of squares {m.m2_y[c]:.6g} against the file's {len(y)}, "
+            f"{y.mean():.6g} and {m2:.6g}): give each folder's own metrics.json, A's first"
         )
     return m
 

@@ -94,8 +94,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     if any(p.value_ratio is None or p.true_std_ratio is None for p in pairs):
         print(
-            "estimator paired: note: n/a where a value or spread is 0 or of other sign in A "
-            "(no ratio); those pairs are left out of the correlations",
+            "estimator paired: note: n/a where a value or spread is 0, or the two values of "
+            "other signs (no ratio); those pairs are left out of the correlations",
             file=sys.stderr,
         )
     if doc["unequal_lengths"]:

@@ -39,6 +39,7 @@ import math
 import os
 import random
 import shutil
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -981,6 +982,14 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         check_reusable(
             source, plan.model, preprocess, opts.preprocessing, prep.describe(opts), prep.frame_size
         )
+        if source.frame_size is None and prep.frame_size is not None and ctx.is_main:
+            print(
+                f"estimator train: note: {source.path} does not record the frame size its CNN "
+                f"learnt from (a run checkpoint, or a model from before it was recorded): not "
+                f"checked against this data's {prep.frame_size[0]}x{prep.frame_size[1]}, and "
+                "the new model records none",
+                file=sys.stderr,
+            )
 
     run_dir = run_dir_of(opts.out)
     plan_record = plan.to_dict()

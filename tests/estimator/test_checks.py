@@ -40,16 +40,20 @@ def test_teleop_run_refuses_such_an_out_before_running(capsys: pytest.CaptureFix
 
 
 def test_a_dangling_symlink_is_refused_up_front(tmp_path: Path) -> None:
-    """`--out` a link to nothing: named before anything runs (it used to pass and make the
-    run crash after simulating, at mkdir)."""
+    """`--out` a link to nothing, a folder under one, or under a link loop: named before
+    anything runs (they used to pass and make the run crash after simulating, at mkdir)."""
     link = tmp_path / "out"
     link.symlink_to(tmp_path / "missing")
-    assert (
-        out_dir_problem(link)
-        == f"is a symbolic link to {tmp_path / 'missing'}, which does not exist"
-    )
+    want = f"is a symbolic link to {tmp_path / 'missing'}, which does not resolve"
+    assert out_dir_problem(link) == want
+    assert out_dir_problem(link / "sub") == f"cannot be created: {link} {want}"
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    assert "symbolic link to" in (out_dir_problem(loop / "sub") or "")
     target = tmp_path / "there"
     target.mkdir()
     good = tmp_path / "good"
     good.symlink_to(target)
     assert out_dir_problem(good) is None
+    assert out_dir_problem(good / "new" / "deeper") is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good", "loop", "out", "there"]

@@ -115,3 +115,22 @@ def test_a_reused_cnn_keeps_its_size_and_refuses_another(
     assert main([*base, "--data", str(same), "--out", str(tmp_path / "r64")]) == 0
     meta = json.loads((tmp_path / "r64.json").read_text())["meta"]
     assert meta["frame_size"] == [64, 64]
+
+
+def test_a_cnn_without_a_recorded_size_is_reused_with_a_note(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A model from before frame sizes were recorded: reused, the size not checked, and
+    stderr says so (the new model records none)."""
+    old = tmp_path / "old"
+    doc = json.loads(model.with_suffix(".json").read_text())
+    del doc["meta"]["frame_size"]
+    old.with_suffix(".json").write_text(json.dumps(doc))
+    old.with_suffix(".safetensors").write_bytes(model.with_suffix(".safetensors").read_bytes())
+    data = tmp_path / "d48"
+    write_synthetic_episodes(data, n_episodes=3, size_px=48, seed=5)
+    argv = ["train", "--case", "III", "--preset", "quick", "--no-progress"]
+    argv += ["--reuse-cnn", str(old.with_suffix(".json")), "--data", str(data)]
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 0
+    assert "does not record the frame size its CNN learnt from" in capsys.readouterr().err
+    assert json.loads((tmp_path / "r.json").read_text())["meta"]["frame_size"] is None
