@@ -692,6 +692,15 @@ def frame_size(info: EpisodeInfo, camera: int) -> tuple[int, int]:
     return (w, h)
 
 
+def parse_frame_size(value: Any) -> tuple[int, int] | None:
+    """A model file's ``meta.frame_size`` [width, height] [px] (None when absent or malformed:
+    models from before it was recorded)."""
+    if isinstance(value, list | tuple) and len(value) == 2:
+        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+            return (value[0], value[1])
+    return None
+
+
 def common_frame_size(infos: Sequence[EpisodeInfo], camera: int) -> tuple[int, int]:
     """The (width, height) [px] camera `camera` has in every episode of `infos`.
 

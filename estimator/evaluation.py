@@ -35,6 +35,7 @@ from estimator.dataset import (
     Episode,
     frame_size_mismatch,
     list_episodes,
+    parse_frame_size,
     read_episode,
     texture_mismatch,
     tissue_texture,
@@ -157,16 +158,8 @@ def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
         if case in ("II", "III")
         else (),
         camera=int(meta.get("camera") or 0),
-        frame_size=_frame_size(meta.get("frame_size")) if case in ("II", "III") else None,
+        frame_size=parse_frame_size(meta.get("frame_size")) if case in ("II", "III") else None,
     )
-
-
-def _frame_size(value: Any) -> tuple[int, int] | None:
-    """A model file's ``frame_size`` [width, height] (None when absent or malformed)."""
-    if isinstance(value, list | tuple) and len(value) == 2:
-        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
-            return (value[0], value[1])
-    return None
 
 
 def scene_mismatch(info: ModelInfo, textures: Iterable[str | None]) -> str | None:

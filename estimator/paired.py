@@ -20,7 +20,14 @@ from typing import Any
 import numpy as np
 
 from estimator.bootstrap import EpisodeMoments
-from estimator.dataset import DatasetError, Episode, list_episodes, read_episode, stored_draw
+from estimator.dataset import (
+    DatasetError,
+    Episode,
+    episode_info,
+    list_episodes,
+    read_episode,
+    stored_draw,
+)
 from estimator.metrics_file import read_metrics
 from estimator.observation import WRENCH_COMPONENTS
 
@@ -115,7 +122,7 @@ def _by_id(directory: Path) -> dict[str, Path]:
     """Episode files of `directory` by id; two files of one id are refused."""
     out: dict[str, Path] = {}
     for p in list_episodes(directory):
-        eid = read_episode(p).meta.episode_id
+        eid = episode_info(p).meta.episode_id  # metadata only: the series are read per pair
         if eid in out:
             raise ValueError(f"{out[eid]} and {p} hold the same episode {eid}: keep one")
         out[eid] = p

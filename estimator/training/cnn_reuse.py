@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from estimator.checkpoint import checkpoint_files, read_model_header
+from estimator.dataset import parse_frame_size
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
 from estimator.models.rcnn import RCNNConfig
@@ -89,7 +90,7 @@ def read_cnn_source(path: str | os.PathLike[str]) -> CNNSource:
             data=dict(meta.get("data") or {}),
             plan=dict(training.get("plan") or {}),
             history=list((training.get("history") or {}).get("cnn", [])),
-            frame_size=_frame_size(meta.get("frame_size")),
+            frame_size=parse_frame_size(meta.get("frame_size")),
         )
     run_dir = files.config.parent
     plan_file = run_dir / "plan.json"
@@ -118,14 +119,6 @@ def read_cnn_source(path: str | os.PathLike[str]) -> CNNSource:
         plan=plan,
         history=list((state.get("meta") or {}).get("history", [])),
     )
-
-
-def _frame_size(value: Any) -> tuple[int, int] | None:
-    """A model's ``meta.frame_size`` [width, height] (None when absent or malformed)."""
-    if isinstance(value, list | tuple) and len(value) == 2:
-        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
-            return (value[0], value[1])
-    return None
 
 
 def _differences(ours: Any, theirs: Any, prefix: str = "") -> list[str]:
