@@ -1,9 +1,13 @@
 """Build the MuJoCo scene from the same robot description Pinocchio reads.
 
 The arm comes from the cleaned URDF (robots.arm_description); the instrument from
-robots.instrument; the tissue is a 2-D flex shell (elastic2d="both") on an elastic foundation
-(stiff slide-joint springs on each vertex) above a rigid base; cameras and lights from the
-scene configuration.
+robots.instrument; cameras and lights from the scene configuration. The tissue's mechanics are
+not MuJoCo contacts but the bonded-layer model of robots.tissue, which pushes on the instrument
+through `xfrc_applied`; MuJoCo keeps the rigid base under the layer. Two models are compiled
+from one description: the physics model, and a render model that adds the tissue's surface as
+a visual flex mesh (fine over the work area) whose vertices the simulation moves to the
+layer's deflection before each frame. The render model has the same bodies and joints, so a
+physics qpos poses it.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy.typing as npt
 
 from robots.arm_description import arm_spec, clean_urdf
 from robots.instrument import HOUSING_LENGTH_M, HOUSING_RADIUS_M, InstrumentGeometry
+from robots.layer_contact import grid_cells
 from robots.scene_config import FLEX_RADIUS_M, CameraConfig, SceneConfig, TissueConfig
 
 INSTRUMENT_BODY = "instrument"
@@ -26,7 +31,9 @@ TISSUE = "tissue"
 TISSUE_BASE = "tissue_base"
 SENSOR_SITE = "ft_sensor"
 TIP_SITE = "tool_tip"
-GRASP_SLOTS = 4  # connect constraints reserved for grasping tissue vertices
+#: Render-mesh spacing outside the work area, and the work area's half width [m].
+MESH_COARSE_M = 0.005
+MESH_WORK_HALF_M = 0.03
 # Collision groups: the instrument and tissue collide with each other and the base; the arm
 # and the table are visual only (the arm never reaches the table in these tasks).
 TOOL_GROUP = 2
@@ -38,6 +45,7 @@ class SceneModel:
     """The compiled scene and the indices the simulation needs."""
 
     model: mujoco.MjModel
+    render_model: mujoco.MjModel  # the same with the tissue surface mesh (visual flex)
     arm_joint_ids: np.ndarray  # (n_arm,) MuJoCo joint ids of the arm, in Pinocchio order
     arm_dof_ids: np.ndarray  # (n_arm,)
     arm_qpos_ids: np.ndarray  # (n_arm,)
@@ -46,10 +54,11 @@ class SceneModel:
     jaw_actuator_ids: np.ndarray  # (2,)
     arm_actuator_ids: np.ndarray  # (n_arm,) motor actuators
     instrument_body_ids: np.ndarray  # bodies rigidly or by joint part of the instrument
-    tissue_vertex_body_ids: np.ndarray  # (n_free,) bodies of unpinned tissue vertices
-    grasp_eq_ids: np.ndarray  # (GRASP_SLOTS,) connect constraints for grasping
-    tissue_flex_id: int
-    foundation_stiffness_N_per_m: float  # per vertex
+    jaw_body_ids: np.ndarray  # (2,)
+    face_cells_local: list[np.ndarray]  # per jaw (n_k, 3): tip-face cell centres, jaw frame [m]
+    face_cell_half: np.ndarray  # (n, 2) half sizes of those cells [m], jaws stacked
+    mesh_xy: np.ndarray  # (m, 2) rest positions of the surface mesh's vertices, tissue frame [m]
+    tissue_flex_id: int  # in render_model
     xml: str
 
 
@@ -284,52 +293,6 @@ def build_scene_xml(cfg: SceneConfig) -> str:
         contype=str(TISSUE_GROUP),
         conaffinity=str(TOOL_GROUP),
     )
-    n = tc.resolution
-    spacing = [sx / (n - 1), sy / (n - 1), 0.01]
-    flex = ET.SubElement(
-        worldbody,
-        "flexcomp",
-        name=TISSUE,
-        type="grid",
-        count=f"{n} {n} 1",
-        spacing=_fmt(spacing),
-        pos=_fmt(surf - [0, 0, FLEX_RADIUS_M]),
-        quat=quat,
-        dim="2",
-        radius=f"{FLEX_RADIUS_M}",
-        mass=f"{tc.mass_kg:.9g}",
-        material="organ",
-    )
-    ET.SubElement(flex, "edge", equality="false")
-    ET.SubElement(
-        flex,
-        "elasticity",
-        young=f"{tc.youngs_modulus_Pa:.9g}",
-        poisson=f"{tc.poisson_ratio:.9g}",
-        damping="0.002",
-        thickness=f"{tc.shell_thickness_m:.9g}",
-        elastic2d="both",
-    )
-    ET.SubElement(
-        flex,
-        "contact",
-        condim="3",
-        solref="0.002 1",
-        solimp="0.95 0.99 0.001",
-        selfcollide="none",
-        contype=str(TISSUE_GROUP),
-        conaffinity=str(TOOL_GROUP),
-        friction=f"{tc.friction} 0.005 0.0001",
-    )
-    last = n - 1
-    for rng in (
-        f"0 0 {last} 0",
-        f"0 {last} {last} {last}",
-        f"0 0 0 {last}",
-        f"{last} 0 {last} {last}",
-    ):
-        ET.SubElement(flex, "pin", gridrange=rng)
-
     for light in cfg.lights:
         ET.SubElement(
             worldbody,
@@ -364,22 +327,6 @@ def build_scene_xml(cfg: SceneConfig) -> str:
             kv="0.01",
             ctrlrange=f"0 {ic.jaw_open_rad:.6g}",
             forcerange="-0.3 0.3",
-        )
-    equality = root.find("equality")
-    if equality is None:
-        equality = ET.SubElement(root, "equality")
-    for k in range(GRASP_SLOTS):
-        # Retargeted at run time to the tissue vertices under the closing jaws.
-        ET.SubElement(
-            equality,
-            "connect",
-            name=f"grasp{k}",
-            body1=INSTRUMENT_BODY,
-            body2="world",
-            anchor="0 0 0",
-            active="false",
-            solref="0.002 1",
-            solimp="0.95 0.99 0.001",
         )
     return ET.tostring(root, encoding="unicode")
 
@@ -436,9 +383,83 @@ def _copy_arm_inertias(model: mujoco.MjModel, robot: str) -> None:
     mujoco.mj_setConst(model, mujoco.MjData(model))
 
 
+def mesh_axis(half_m: float, fine_m: float) -> np.ndarray:
+    """Vertex coordinates [m] along one side of the surface mesh: `fine_m` over the central
+    work area (+-MESH_WORK_HALF_M), MESH_COARSE_M beyond, out to +-half_m."""
+    work = min(MESH_WORK_HALF_M, half_m)
+    fine = np.linspace(-work, work, int(np.ceil(2.0 * work / fine_m - 1e-9)) + 1)
+    if half_m - work < 1e-9:
+        return fine
+    n_out = int(np.ceil((half_m - work) / MESH_COARSE_M - 1e-9))
+    out = np.linspace(work, half_m, n_out + 1)[1:]
+    return np.concatenate([-out[::-1], fine, out])
+
+
+def tissue_mesh(tc: TissueConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Rest vertex positions (m, 2) in the tissue frame and triangles (k, 3) of its surface."""
+    xs = mesh_axis(0.5 * tc.size_m[0], tc.mesh_spacing_m)
+    ys = mesh_axis(0.5 * tc.size_m[1], tc.mesh_spacing_m)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    nx, ny = len(xs), len(ys)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    v00 = (i * ny + j).ravel()
+    v10, v01, v11 = v00 + ny, v00 + 1, v00 + ny + 1
+    tri = np.concatenate([np.column_stack([v00, v10, v11]), np.column_stack([v00, v11, v01])])
+    return xy, tri
+
+
+def tissue_to_world(tc: TissueConfig, xyz: np.ndarray) -> np.ndarray:
+    """Points (m, 3) from the tissue frame (surface centre, yawed) to world [m]."""
+    c, s = np.cos(tc.yaw_rad), np.sin(tc.yaw_rad)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.asarray(tc.pos_m, dtype=float) + xyz @ rot.T
+
+
+def _render_xml(xml: str, tc: TissueConfig) -> tuple[str, np.ndarray]:
+    """The scene's MJCF with the tissue surface as a visual flex mesh, and its rest xy."""
+    root = ET.fromstring(xml)
+    xy, tri = tissue_mesh(tc)
+    world = tissue_to_world(tc, np.column_stack([xy, np.full(len(xy), -FLEX_RADIUS_M)]))
+    sx, sy = tc.size_m
+    uv = np.column_stack([xy[:, 0] / sx + 0.5, xy[:, 1] / sy + 0.5])
+    deformable = ET.SubElement(root, "deformable")
+    flex = ET.SubElement(
+        deformable,
+        "flex",
+        name=TISSUE,
+        dim="2",
+        body="world",
+        radius=f"{FLEX_RADIUS_M}",
+        vertex=_fmt(world),
+        element=" ".join(str(int(k)) for k in tri.ravel()),
+        texcoord=_fmt(uv),
+        material="organ",
+    )
+    ET.SubElement(flex, "contact", contype="0", conaffinity="0", selfcollide="none")
+    ET.SubElement(flex, "edge", stiffness="0", damping="0")
+    return ET.tostring(root, encoding="unicode"), xy
+
+
+def face_cells(cfg: SceneConfig) -> tuple[list[np.ndarray], np.ndarray]:
+    """Boundary-element cells on each jaw's tip face, in the jaw's frame, and their half sizes.
+
+    Each jaw's face is the end of its box (JAW_HALF_WIDTH_M x JAW_HALF_THICK_M half sizes),
+    divided into cells of about `tissue.contact_cell_m`; together the closed jaws' faces form
+    the grasper's 5.0 x 4.8 mm tip.
+    """
+    half = InstrumentGeometry(cfg.instrument).jaw_half_size_m
+    cell = cfg.tissue.contact_cell_m
+    nx = max(1, int(round(2.0 * half[0] / cell)))
+    ny = max(1, int(round(2.0 * half[1] / cell)))
+    xy, hh = grid_cells(float(half[0]), float(half[1]), nx, ny)
+    local = np.column_stack([xy, np.full(len(xy), 2.0 * half[2])])
+    return [local, local.copy()], np.concatenate([hh, hh])
+
+
 def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
-    """Compile the scene and apply what MJCF cannot say: the tissue foundation, the arm's
-    motors, friction and the model mismatch of the true arm.
+    """Compile the scene and apply what MJCF cannot say: the arm's motors, friction and the
+    model mismatch of the true arm; and the render model beside it.
 
     Args:
         cfg: Scene configuration.
@@ -458,22 +479,10 @@ def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
         act.ctrlrange = np.array([-lim, lim])
     model = spec.compile()
     _copy_arm_inertias(model, cfg.arm.name)
+    render_xml, mesh_xy = _render_xml(xml, cfg.tissue)
+    render_model = mujoco.MjModel.from_xml_string(render_xml)
 
     arm_joint_ids = np.array([model.joint(n).id for n in arm_joint_names])
-    tc = cfg.tissue
-    flex_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, TISSUE)
-    vert_body = model.flex_vertbodyid[
-        model.flex_vertadr[flex_id] : model.flex_vertadr[flex_id] + model.flex_vertnum[flex_id]
-    ]
-    free_bodies = np.array([b for b in vert_body if model.body_jntnum[b] > 0], dtype=int)
-    nu = tc.poisson_ratio
-    e_conf = tc.youngs_modulus_Pa * (1 - nu) / ((1 + nu) * (1 - 2 * nu))
-    area = (tc.size_m[0] / (tc.resolution - 1)) * (tc.size_m[1] / (tc.resolution - 1))
-    k_vertex = e_conf * area / tc.thickness_m
-    for b in free_bodies:
-        for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-            model.jnt_stiffness[j] = k_vertex
-            model.dof_damping[model.jnt_dofadr[j]] = tc.damping_ratio * k_vertex
     # The true arm differs from the model: friction, damping, link masses.
     for j in arm_joint_ids:
         dof = model.jnt_dofadr[j]
@@ -486,9 +495,12 @@ def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
             scale = 1.0 + cfg.arm.mass_mismatch * rng.uniform(-1.0, 1.0)
             model.body_mass[b] *= scale
             model.body_inertia[b] *= scale
-    inst_bodies = [model.body(INSTRUMENT_BODY).id] + [model.body(n).id for n in JAW_BODIES]
+    jaw_bodies = [model.body(n).id for n in JAW_BODIES]
+    inst_bodies = [model.body(INSTRUMENT_BODY).id] + jaw_bodies
+    cells_local, cell_half = face_cells(cfg)
     return SceneModel(
         model=model,
+        render_model=render_model,
         arm_joint_ids=arm_joint_ids,
         arm_dof_ids=np.array([model.jnt_dofadr[j] for j in arm_joint_ids]),
         arm_qpos_ids=np.array([model.jnt_qposadr[j] for j in arm_joint_ids]),
@@ -497,9 +509,10 @@ def build_scene(cfg: SceneConfig, seed: int = 0) -> SceneModel:
         jaw_actuator_ids=np.array([model.actuator(f"{n}_act").id for n in JAW_JOINTS]),
         arm_actuator_ids=np.array([model.actuator(f"{n}_motor").id for n in arm_joint_names]),
         instrument_body_ids=np.array(inst_bodies),
-        tissue_vertex_body_ids=free_bodies,
-        grasp_eq_ids=np.array([model.equality(f"grasp{k}").id for k in range(GRASP_SLOTS)]),
-        tissue_flex_id=flex_id,
-        foundation_stiffness_N_per_m=float(k_vertex),
+        jaw_body_ids=np.array(jaw_bodies),
+        face_cells_local=cells_local,
+        face_cell_half=cell_half,
+        mesh_xy=mesh_xy,
+        tissue_flex_id=mujoco.mj_name2id(render_model, mujoco.mjtObj.mjOBJ_FLEX, TISSUE),
         xml=xml,
     )

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from robots.config import field
 
 ROBOT_NAMES = ("panda", "ur5")
-FLEX_RADIUS_M = 0.003  # collision radius of the tissue shell's vertices [m]
+FLEX_RADIUS_M = 0.0002  # half thickness of the rendered tissue surface (visual only) [m]
 TISSUE_TEXTURES = ("blotch", "grid")
 
 
@@ -38,47 +38,42 @@ class InstrumentConfig:
     mass_kg: float = field(0.15, gt=0.0, max=2.0)  # sensor-side housing + shaft [kg]
     jaw_mass_kg: float = field(0.002, gt=0.0, max=0.1)  # each jaw [kg]
     jaw_open_rad: float = field(0.5, gt=0.0, max=1.2)  # opening angle of each jaw when open [rad]
+    # force squeezing grasped tissue between the jaws; the grip holds 2 mu times it [N]
+    grip_force_N: float = field(5.0, gt=0.0, max=50.0)
 
 
 @dataclass
 class TissueConfig:
-    """Soft tissue: an elastic shell (MuJoCo flex) on an elastic foundation over a rigid base.
+    """Soft tissue: an elastic layer of `thickness_m` bonded to a rigid base (robots.tissue).
 
-    The shell carries membrane and bending stiffness (flex `elastic2d="both"`); the bulk below
-    it is a Winkler foundation whose per-vertex stiffness is the confined modulus
-    E(1-nu)/((1+nu)(1-2nu)) times the vertex area over the thickness.
+    Its parameters mean what they say: the force of a rigid indenter follows the bonded-layer
+    contact mechanics of E, nu and h (docs/physics.md, tests/robots/test_contact_mechanics.py).
+    The defaults are a silicone phantom like the paper's (Smooth-On Ecoflex 00-30) near the
+    soft end of its published moduli; docs/physics.md cites the values.
     """
 
     size_m: tuple[float, float] = (0.10, 0.10)  # extent in x, y [m]
-    thickness_m: float = field(0.02, gt=0.002, max=0.2)  # bulk thickness above the base [m]
-    youngs_modulus_Pa: float = field(4.0e3, gt=0.0, max=1.0e7)  # [Pa]
-    poisson_ratio: float = field(0.45, min=0.0, max=0.49)  # [-]
-    damping_ratio: float = field(0.05, min=0.0, max=2.0)  # foundation damping / stiffness [s]
-    shell_thickness_m: float = field(0.003, gt=0.0, max=0.02)  # elastic shell [m]
-    resolution: int = field(10, min=4, max=30)  # vertices per side
-    mass_kg: float = field(0.05, gt=0.0, max=5.0)  # shell mass [kg]
+    thickness_m: float = field(0.02, gt=0.002, max=0.2)  # layer thickness above the base [m]
+    youngs_modulus_Pa: float = field(3.0e4, gt=0.0, max=1.0e7)  # [Pa]
+    poisson_ratio: float = field(0.49, min=0.0, max=0.49)  # [-]
+    # Kelvin-Voigt retardation time: stress = E (strain + tau d(strain)/dt) [s]
+    retardation_time_s: float = field(0.02, min=0.0, max=1.0)
     pos_m: tuple[float, float, float] = (0.5, 0.0, 0.1)  # centre of the tissue surface at rest [m]
     yaw_rad: float = 0.0  # rotation about world z [rad]
-    friction: float = field(0.6, min=0.0, max=3.0)  # tool-tissue sliding friction [-]
+    friction: float = field(0.6, min=0.0, max=3.0)  # tool-tissue Coulomb friction mu [-]
+    # side of the boundary-element cells on the jaws' face (docs/physics.md, refinement) [m]
+    contact_cell_m: float = field(0.0005, gt=0.0, max=0.0025)
+    # render-mesh spacing over the central work area (+-30 mm), 5 mm beyond [m]
+    mesh_spacing_m: float = field(0.0015, min=0.0005, max=0.01)
     color_rgb: tuple[float, float, float] = (0.72, 0.26, 0.24)  # base albedo of the organ [-]
     # look of the surface: "blotch", soft random blotches (recipe v3), or "grid", dark lines
-    # every grid_spacing_m, which bend where the tool indents the shell (docs/dataset.md)
+    # every grid_spacing_m, which bend where the tool indents the surface (docs/dataset.md)
     texture: str = field("grid", choices=TISSUE_TEXTURES)
     grid_spacing_m: float = field(0.01, min=0.002, max=0.05)  # line spacing of "grid" [m]
 
     def validate(self) -> None:
         if min(self.size_m) <= 0.0:
             raise ValueError(f"size_m must be positive, got {self.size_m}")
-        # MuJoCo refuses a flex grid whose vertices sit closer than their diameter
-        side, diameter = min(self.size_m), 2.0 * FLEX_RADIUS_M
-        spacing = side / (self.resolution - 1)
-        if spacing < diameter * (1.0 - 1e-9):
-            most = int(side / diameter + 1e-9) + 1
-            raise ValueError(
-                f"resolution {self.resolution} puts the shell's vertices {spacing * 1e3:.2f} mm "
-                f"apart on a {side * 1e3:g} mm side, closer than their {diameter * 1e3:g} mm "
-                f"diameter; at most {most} for this size_m"
-            )
 
 
 @dataclass

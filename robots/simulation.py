@@ -8,21 +8,25 @@ import mujoco
 import numpy as np
 
 from robots.cameras import CameraRig
-from robots.grasp import GraspController
-from robots.scene_builder import INSTRUMENT_BODY, SENSOR_SITE, TIP_SITE, SceneModel, build_scene
-from robots.scene_config import SceneConfig
+from robots.scene_builder import (
+    INSTRUMENT_BODY,
+    SENSOR_SITE,
+    TIP_SITE,
+    SceneModel,
+    build_scene,
+    tissue_to_world,
+)
+from robots.scene_config import FLEX_RADIUS_M, SceneConfig
 from robots.slave_model import SlaveModel
+from robots.tissue import TissueLayer
 from robots.tool_data import tool_vector
-from robots.wrench_sensor import external_wrench_on_bodies, to_sensor_frame
+from robots.wrench_sensor import WorldWrench, external_wrench_on_bodies, to_sensor_frame
 
 JAW_CLOSED_RAD = 0.05  # jaws count as closed below this opening [rad]
-#: Physics time the tissue gets to sag under gravity onto its foundation at `reset`, with the
-#: arm held still, before the clock starts at 0. Without it the first 0.2 s of every episode
-#: showed the shell settling by about 0.05 mm: sub-pixel, but on a tissue edge that lies
-#: along a pixel row (no yaw, the loop scenarios' front camera) a whole row flips at once,
-#: the window tracker took it for the tool, and the RCNN read a phantom tension of up to
-#: 2.5 N in free space. Measured: the sag is 94 % done after 0.14 s and complete after 0.22 s.
-TISSUE_SETTLE_S = 0.3
+#: Physics time the scene runs at `reset` with the arm and jaws held, before the clock starts
+#: at 0. The bonded layer has no sag to settle (it starts flat and unloaded), so none by
+#: default; kept for scenes that start in contact.
+TISSUE_SETTLE_S = 0.0
 
 
 @dataclass(frozen=True)
@@ -60,13 +64,23 @@ class SlaveSimulation:
         self.data = mujoco.MjData(self.model)
         self.slave_model = SlaveModel(config.arm, config.instrument)
         self.rng = np.random.default_rng(seed)
-        self.grasp = GraspController(self.scene)
+        self.tissue = TissueLayer(
+            config.tissue,
+            config.instrument,
+            self.model,
+            self.scene.jaw_body_ids,
+            self.scene.jaw_qpos_ids,
+            self.scene.face_cells_local,
+            self.scene.face_cell_half,
+            self.model.body(INSTRUMENT_BODY).id,
+        )
         self._inst_id = self.model.body(INSTRUMENT_BODY).id
         self._sensor_site = self.model.site(SENSOR_SITE).id
         self._tip_site = self.model.site(TIP_SITE).id
         self._jaw_target = 0.0
         self._tau = np.zeros(len(self.scene.arm_dof_ids))
-        self.cameras = CameraRig(self.model, config.cameras) if render else None
+        self._render_data = mujoco.MjData(self.scene.render_model) if render else None
+        self.cameras = CameraRig(self.scene.render_model, config.cameras) if render else None
         self.reset()
 
     @property
@@ -82,14 +96,13 @@ class SlaveSimulation:
 
         Args:
             q: Arm configuration (n_arm,) [rad]; the home configuration if None.
-            settle_s: Physics time the tissue settles under gravity first, with the arm and
-                jaws held where they are (`TISSUE_SETTLE_S`); 0 starts from the unloaded,
-                flat shell.
+            settle_s: Physics time the scene runs first with the arm and jaws held where
+                they are (`TISSUE_SETTLE_S`, 0: none).
         """
         if not settle_s >= 0.0:
             raise ValueError(f"settle_s must be >= 0, got {settle_s!r}")
         mujoco.mj_resetData(self.model, self.data)
-        self.grasp.release(self.data)
+        self.tissue.reset()
         q0 = self.slave_model.q_home if q is None else np.asarray(q, dtype=float)
         self.data.qpos[self.scene.arm_qpos_ids] = q0
         self._tau = np.zeros(self.n_arm)
@@ -99,12 +112,13 @@ class SlaveSimulation:
         held_dof = np.concatenate([self.scene.arm_dof_ids, self.scene.jaw_dof_ids])
         pose = self.data.qpos[held].copy()
         for _ in range(round(settle_s / self.model.opt.timestep)):
-            mujoco.mj_step(self.model, self.data)
+            self._physics_step()
             self.data.qpos[held] = pose
             self.data.qvel[held_dof] = 0.0
         self.data.qacc_warmstart[:] = 0.0
         self.data.time = 0.0
         mujoco.mj_forward(self.model, self.data)
+        self.tissue.wrench(self.data)
 
     def set_jaw(self, open_: bool) -> None:
         """Command the grasper open or closed; closing on tissue grasps it."""
@@ -112,8 +126,8 @@ class SlaveSimulation:
         was_open = self._jaw_target > 0.0
         self._jaw_target = target
         self.data.ctrl[self.scene.jaw_actuator_ids] = target
-        if open_ and self.grasp.holding:
-            self.grasp.release(self.data)
+        if open_ and self.tissue.grasped:
+            self.tissue.release()
         elif not open_ and was_open:
             self._pending_grasp = True
 
@@ -126,13 +140,19 @@ class SlaveSimulation:
         self._tau = np.clip(tau, -lim, lim)
         self.data.ctrl[self.scene.arm_actuator_ids] = self._tau
         for _ in range(n):
-            mujoco.mj_step(self.model, self.data)
+            self._physics_step()
             if (
                 self._pending_grasp
                 and self.jaw_opening() * self.config.instrument.jaw_open_rad < JAW_CLOSED_RAD
             ):
                 self._pending_grasp = False
-                self.grasp.grasp(self.data, self.jaw_centre_m())
+                self.tissue.try_grasp(self.data)
+
+    def _physics_step(self) -> None:
+        """One MuJoCo step with the tissue's wrench computed at the step's positions."""
+        mujoco.mj_step1(self.model, self.data)
+        self.tissue.apply(self.data)
+        mujoco.mj_step2(self.model, self.data)
 
     # --- readings ---------------------------------------------------------------------------
     def q(self) -> np.ndarray:
@@ -162,8 +182,13 @@ class SlaveSimulation:
     def interaction_wrench(self) -> tuple[np.ndarray, np.ndarray]:
         """(wrench in sensor frame (6,), force on the instrument in world (3,))."""
         origin = self.data.site_xpos[self._sensor_site]
-        w = external_wrench_on_bodies(
-            self.model, self.data, self.scene.instrument_body_ids, self.scene.grasp_eq_ids, origin
+        rigid = external_wrench_on_bodies(
+            self.model, self.data, self.scene.instrument_body_ids, origin
+        )
+        t = self.tissue.state
+        w = WorldWrench(
+            rigid.force_N + t.force_N,
+            rigid.torque_Nm + np.cross(t.point_m - origin, t.force_N),
         )
         return to_sensor_frame(w, self.sensor_rotation()), w.force_N
 
@@ -201,14 +226,38 @@ class SlaveSimulation:
             force_world_N=f_world,
             x_tool=tool_vector(tip, rot, opening),
             jaw_opening=opening,
-            grasping=self.grasp.holding,
+            grasping=self.tissue.grasped,
         )
 
     def render(self, camera: str | None = None) -> list[np.ndarray]:
         """uint8 RGB frames (H, W, 3) of every camera (or one)."""
-        if self.cameras is None:
+        if self.cameras is None or self._render_data is None:
             raise RuntimeError("this simulation was created with render=False")
-        return self.cameras.render(self.data, camera)
+        return self.cameras.render(self.render_data(), camera)
+
+    def render_data(self) -> mujoco.MjData:
+        """The render model posed as the physics is now, the tissue surface deflected."""
+        if self._render_data is None:
+            raise RuntimeError("this simulation was created with render=False")
+        rm, rd = self.scene.render_model, self._render_data
+        rd.qpos[:] = self.data.qpos
+        rd.time = self.data.time
+        mujoco.mj_kinematics(rm, rd)
+        mujoco.mj_camlight(rm, rd)
+        self.surface_vertices_m(out=rd.flexvert_xpos)
+        return rd
+
+    def surface_vertices_m(self, out: np.ndarray | None = None) -> np.ndarray:
+        """World positions (m, 3) of the tissue surface mesh's vertices, deflected now [m]."""
+        tc = self.config.tissue
+        xy = self.scene.mesh_xy
+        rest = np.column_stack([xy, np.zeros(len(xy))])
+        pos = tissue_to_world(tc, rest + self.tissue.surface_displacement(xy))
+        pos[:, 2] -= FLEX_RADIUS_M
+        if out is None:
+            return pos
+        out[:] = pos
+        return out
 
     def close(self) -> None:
         """Release the renderers."""

@@ -1,10 +1,10 @@
 """The tool-tissue wrench as the F/T sensor at the instrument base reads it.
 
-MuJoCo's force/torque site sensors do not see flex contacts (DESIGN.md), so the reading is
-built from what acts on the instrument from outside: every contact between an instrument geom
-and anything else (mj_contactForce) plus the grasp constraints that hold tissue vertices to the
-instrument. Summing external forces is what the paper's offset compensation leaves of a real
-sensor's reading once the instrument's weight and inertia are removed.
+The reading is built from what acts on the instrument from outside: every MuJoCo contact
+between an instrument geom and anything else (mj_contactForce; the rigid base under the tissue)
+plus the tissue's wrench (robots.tissue), which the simulation applies itself. Summing external
+forces is what the paper's offset compensation leaves of a real sensor's reading once the
+instrument's weight and inertia are removed.
 """
 
 from __future__ import annotations
@@ -34,15 +34,13 @@ def external_wrench_on_bodies(
     model: mujoco.MjModel,
     data: mujoco.MjData,
     body_ids: np.ndarray,
-    eq_ids: np.ndarray,
     point_m: np.ndarray,
 ) -> WorldWrench:
-    """Sum of contact and connect-constraint forces that act on `body_ids` from other bodies.
+    """Sum of the contact forces that act on `body_ids` from other bodies.
 
     Args:
         model, data: The simulation (after mj_step or mj_forward).
         body_ids: Bodies of the instrument (rigid body and jaws).
-        eq_ids: Connect constraints whose body1 is one of `body_ids` (grasp slots).
         point_m: Reference point for torques (sensor origin), world [m], (3,).
     """
     bodies = set(int(b) for b in body_ids)
@@ -62,21 +60,6 @@ def external_wrench_on_bodies(
         f_on_tool = -f_world if on0 else f_world
         force += f_on_tool
         torque += _cross(con.pos - point_m, f_on_tool)
-    if len(eq_ids):
-        active = data.eq_active[eq_ids]
-        if np.any(active):
-            eq_set = {int(e) for e, a in zip(eq_ids, active, strict=True) if a}
-            is_eq = data.efc_type[: data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY
-            rows = np.flatnonzero(is_eq)
-            for eq in eq_set:
-                r = rows[data.efc_id[rows] == eq]
-                if len(r) != 3:
-                    continue
-                f = data.efc_force[r].copy()  # acts on body1 (the instrument) at its anchor
-                b1 = int(model.eq_obj1id[eq])
-                anchor = data.xpos[b1] + data.xmat[b1].reshape(3, 3) @ model.eq_data[eq, 0:3]
-                force += f
-                torque += _cross(anchor - point_m, f)
     return WorldWrench(force, torque)
 
 

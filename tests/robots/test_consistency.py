@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from robots.scene_builder import TIP_SITE, build_scene_xml
-from robots.scene_config import ArmConfig, SceneConfig, TissueConfig
+from robots.scene_builder import TIP_SITE
+from robots.scene_config import ArmConfig, SceneConfig
 from robots.simulation import SlaveSimulation
 
 POSE_TOL_M = 1e-9  # tool-tip position [m]
@@ -94,23 +94,16 @@ def test_gravity_torques_agree(sim: SlaveSimulation) -> None:
         assert np.abs(g_mj - sim.slave_model.gravity(q)).max() < GRAVITY_TOL_NM
 
 
-@pytest.mark.parametrize(
-    "side_m,resolution", [(0.10, 17), (0.10, 18), (0.06, 11), (0.06, 12), (0.15, 26)]
-)
-def test_tissue_resolution_check_agrees_with_mujoco(side_m: float, resolution: int) -> None:
-    """`TissueConfig.validate` refuses exactly the flex grids MuJoCo will not build (vertices
-    closer than their diameter), on both sides of the limit, so a scenario gets the scenario
-    error instead of MuJoCo's XML error."""
-    tissue = TissueConfig(size_m=(side_m, 1.3 * side_m), resolution=resolution)
-    try:
-        tissue.validate()
-        valid = True
-    except ValueError as e:
-        assert "at most" in str(e)
-        valid = False
-    try:
-        mujoco.MjModel.from_xml_string(build_scene_xml(SceneConfig(tissue=tissue)))
-        builds = True
-    except ValueError:
-        builds = False
-    assert valid == builds
+def test_render_model_is_posed_by_the_physics_qpos(sim: SlaveSimulation) -> None:
+    """The render model (physics + tissue mesh) has the same joints: a physics qpos puts every
+    body where the physics model has it, so frames show the simulated state."""
+    rm = sim.scene.render_model
+    assert rm.nq == sim.model.nq and rm.nbody == sim.model.nbody
+    for q in _random_configs(sim):
+        _set(sim, q)
+        rd = sim.render_data() if sim.cameras is not None else None
+        if rd is None:
+            rd = mujoco.MjData(rm)
+            rd.qpos[:] = sim.data.qpos
+            mujoco.mj_kinematics(rm, rd)
+        np.testing.assert_allclose(rd.xpos, sim.data.xpos, atol=1e-12)

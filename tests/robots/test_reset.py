@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from robots.probe import ToolProbe
 from robots.scene_config import SceneConfig
 from robots.simulation import SlaveSimulation
-
-HOLD_S = 0.2  # the shell's sag takes about 0.15 s when it is not settled first
 
 
 @pytest.fixture(scope="module")
@@ -18,26 +17,21 @@ def sim() -> SlaveSimulation:
     s.close()
 
 
-def _tissue_drift_m(sim: SlaveSimulation) -> float:
-    """Largest vertical motion of a tissue vertex while the arm holds still for HOLD_S."""
-    z0 = sim.data.flexvert_xpos[:, 2].copy()
-    for _ in range(round(HOLD_S / sim.model.opt.timestep)):
-        sim.step(sim.slave_model.gravity(sim.q()))
-    return float(np.abs(sim.data.flexvert_xpos[:, 2] - z0).max())
-
-
-def test_tissue_is_at_rest_after_reset(sim: SlaveSimulation) -> None:
-    """After the default reset the shell no longer sags: < 1 um in 0.2 s (unsettled: 51 um).
-
-    An unsettled start moved a tissue edge by a sub-pixel step in the first frames, which the
-    window tracker took for the tool (a phantom tension of 2.5 N from the RCNN).
-    """
-    sim.reset(settle_s=0.0)
-    unsettled = _tissue_drift_m(sim)
+def test_reset_starts_the_tissue_flat_and_unloaded(sim: SlaveSimulation) -> None:
+    """After pressing and grasping, reset leaves no force, no grasp and a flat surface."""
+    probe = ToolProbe(sim)
+    probe.go(probe.at(0.01), 0.2)
+    sim.set_jaw(True)
+    probe.go(probe.at(-0.004), 0.5)
+    sim.set_jaw(False)
+    probe.go(probe.at(-0.004), 0.3)
+    assert sim.tissue.grasped and sim.state().force_world_N[2] != 0.0
     sim.reset()
-    settled = _tissue_drift_m(sim)
-    assert unsettled > 20e-6, unsettled  # the effect the settling removes is there
-    assert settled < 1e-6, settled
+    st = sim.state()
+    assert not st.grasping and not sim.tissue.grasped
+    assert np.all(st.wrench_sensor == 0.0)
+    assert not sim.tissue.state.in_contact
+    assert np.all(sim.tissue.surface_displacement(sim.scene.mesh_xy) == 0.0)
 
 
 def test_reset_keeps_the_arm_and_starts_the_clock_at_zero(sim: SlaveSimulation) -> None:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 
+from robots.contact_mechanics import bonded_punch_force_N
 from robots.scene_config import ArmConfig, SceneConfig, SensorConfig
 from robots.simulation import SlaveSimulation
 
@@ -22,11 +24,20 @@ def test_pressing_gives_compressive_fz_growing_with_depth(driver: Driver) -> Non
     assert all(b < a for a, b in zip(fz, fz[1:], strict=False)), fz
 
 
-def test_default_tissue_force_range(driver: Driver) -> None:
-    """10 mm of indentation gives a few newtons, inside the paper's -10 N sensor range."""
-    w = driver.press_to_depth(0.010).wrench_sensor
-    assert -10.0 < w[2] < -2.0, w
-    assert np.all(np.abs(w[3:]) < 5.0)
+def test_default_tissue_force_is_the_bonded_punchs_and_inside_the_sensor_range(
+    driver: Driver,
+) -> None:
+    """8 mm into the default tissue: Fz within 10 % of the bonded flat punch of the jaws' face
+    (robots.contact_mechanics), inside the paper's -10 N sensor range; small torques."""
+    st = driver.press_to_depth(0.008)
+    tc = driver.sim.config.tissue
+    half = driver.sim.scene.face_cell_half
+    a = float(np.sqrt(np.sum(4 * half[:, 0] * half[:, 1]) / np.pi))
+    depth = tc.pos_m[2] - st.tip_pos_m[2]
+    ref = bonded_punch_force_N(tc.youngs_modulus_Pa, tc.poisson_ratio, tc.thickness_m, a, depth)
+    assert -st.wrench_sensor[2] == pytest.approx(ref, rel=0.1)
+    assert -10.0 < st.wrench_sensor[2] < 0.0
+    assert np.all(np.abs(st.wrench_sensor[3:]) < 0.5)
 
 
 def test_free_motion_reads_nothing(driver: Driver) -> None:
@@ -38,22 +49,28 @@ def test_free_motion_reads_nothing(driver: Driver) -> None:
     assert worst < FREE_MOTION_TOL_N
 
 
-def test_reading_balances_tissue_and_joint_constraint_forces() -> None:
-    """Newton's third law: the force on the tissue is minus the reading, and MuJoCo's own
-    constraint torques on the arm equal J^T of the reading."""
-    # Without joint friction: its constraint rows would add to qfrc_constraint on the arm.
+def test_reading_is_the_tissue_wrench_the_arm_feels() -> None:
+    """Newton's third law through MuJoCo: the generalized force that the tissue's applied
+    wrench puts on the arm's joints equals J_sensor^T of the reading (force and torque about
+    the sensor, in world)."""
     sim = SlaveSimulation(SceneConfig(arm=ArmConfig(joint_friction_Nm=0.0)), render=False)
     driver = Driver(sim)
-    st = driver.press_to_depth(0.008)
+    driver.go(driver.at(0.002, driver.centre + [0.002, -0.001]), 0.3)
+    st = driver.go(driver.at(-0.006, driver.centre + [0.004, 0.001]), 0.6)
     m, d = sim.model, sim.data
-    # Force on the tissue: constraint forces on the unpinned vertices' slide joints
-    # (world-aligned), which only the instrument touches at this depth.
-    f_tissue = np.zeros(3)
-    for b in sim.scene.tissue_vertex_body_ids:
-        for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
-            f_tissue += m.jnt_axis[j] * d.qfrc_constraint[m.jnt_dofadr[j]]
-    assert np.allclose(f_tissue, -st.force_world_N, rtol=0.05, atol=0.05), (f_tissue, st)
-    # Arm side: qfrc_constraint on the arm dofs equals J_sensor^T [F; T] in world.
+    mujoco.mj_forward(m, d)
+    st = sim.state()
+    inst = m.body("instrument").id
+    qfrc = np.zeros(m.nv)
+    mujoco.mj_applyFT(
+        m,
+        d,
+        d.xfrc_applied[inst, :3].copy(),
+        d.xfrc_applied[inst, 3:].copy(),
+        d.xipos[inst].copy(),
+        inst,
+        qfrc,
+    )
     jp = np.zeros((3, m.nv))
     jr = np.zeros((3, m.nv))
     mujoco.mj_jacSite(m, d, jp, jr, m.site("ft_sensor").id)
@@ -61,9 +78,8 @@ def test_reading_balances_tissue_and_joint_constraint_forces() -> None:
     rot = st.rotation_world_sensor
     wf, wt = rot @ st.wrench_sensor[:3], rot @ st.wrench_sensor[3:]
     tau_expected = jp[:, dofs].T @ wf + jr[:, dofs].T @ wt
-    assert np.allclose(
-        d.qfrc_constraint[dofs], tau_expected, atol=1e-6 + 1e-6 * np.abs(tau_expected).max()
-    )
+    assert np.abs(tau_expected).max() > 0.1  # pressing: a real load
+    np.testing.assert_allclose(qfrc[dofs], tau_expected, atol=1e-4 * np.abs(tau_expected).max())
 
 
 def test_sensor_noise_is_added_only_to_the_measured_reading() -> None:
