@@ -73,7 +73,7 @@ class Range:
 class RecordConfig:
     """Randomization of recorded training episodes (teleop record)."""
 
-    youngs_modulus_Pa: Range = field(default_factory=lambda: Range(3.0e3, 6.0e3))
+    youngs_modulus_Pa: Range = field(default_factory=lambda: Range(2.25e4, 4.5e4))
     thickness_m: Range = field(default_factory=lambda: Range(0.015, 0.025))
     tissue_offset_m: Range = field(default_factory=lambda: Range(-0.01, 0.01))  # x, y shift
     tissue_yaw_rad: Range = field(default_factory=lambda: Range(-0.3, 0.3))
