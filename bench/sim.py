@@ -27,9 +27,10 @@ sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(
 import numpy as np  # noqa: E402
 
 from robots import contact_mechanics as cm  # noqa: E402
+from robots import tissue_validation as tv  # noqa: E402
 from robots.impedance_controller import CartesianImpedanceController, PoseReference  # noqa: E402
 from robots.layer_contact import LayerMaterial, paraboloid_force_N  # noqa: E402
-from robots.probe import DOWN, ToolProbe  # noqa: E402
+from robots.probe import DOWN  # noqa: E402
 from robots.scene_config import CameraConfig, SceneConfig, TissueConfig  # noqa: E402
 from robots.simulation import SlaveSimulation  # noqa: E402
 
@@ -37,7 +38,7 @@ MODULI_PA = (2.0e3, 3.0e4, 1.0e5)
 POISSON = (0.3, 0.45, 0.49)
 THICKNESS_M = (0.01, 0.02, 0.04)
 SPHERE_R_M = (0.002, 0.005, 0.01)
-DEPTHS_M = (0.001, 0.002, 0.004, 0.008)
+DEPTHS_M = tv.PROBE_DEPTHS_M
 PUNCH_MATERIALS = ((2.0e3, 0.3, 0.01), (3.0e4, 0.49, 0.02), (1.0e5, 0.45, 0.04))
 
 
@@ -52,11 +53,6 @@ def _pct(x: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(x) * 1e3, q))
 
 
-def _face_radius_m(sim: SlaveSimulation) -> float:
-    half = sim.scene.face_cell_half
-    return float(np.sqrt(np.sum(4.0 * half[:, 0] * half[:, 1]) / np.pi))
-
-
 def sphere_ratios(quick: bool) -> list[float]:
     """Boundary-element sphere over Dimitriadis et al., every (E, nu, h, R, d <= 0.4 h)."""
     out = []
@@ -68,56 +64,6 @@ def sphere_ratios(quick: bool) -> list[float]:
                     f = paraboloid_force_N(LayerMaterial(e, nu, h), r, d)
                     out.append(f / cm.dimitriadis_sphere_force_N(e, nu, h, r, d))
     return out
-
-
-def punch_ratios() -> list[float]:
-    """The simulated instrument pressed at 2 mm/s over the bonded flat punch of its face."""
-    out = []
-    for e, nu, h in PUNCH_MATERIALS:
-        tissue = TissueConfig(youngs_modulus_Pa=e, poisson_ratio=nu, thickness_m=h)
-        sim = SlaveSimulation(SceneConfig(tissue=tissue), render=False)
-        probe = ToolProbe(sim)
-        probe.go(probe.at(0.002), 0.4)
-        tr = probe.ramp(probe.at(0.002), probe.at(-min(0.0095, 0.4 * h + 0.0015)), 0.002)
-        a = _face_radius_m(sim)
-        for d in DEPTHS_M:
-            if d <= 0.4 * h:
-                k = int(np.argmin(np.abs(tr.depth_m - d)))
-                ref = cm.bonded_punch_force_N(e, nu, h, a, float(tr.depth_m[k]))
-                out.append(float(tr.force_N[k, 2]) / ref)
-        sim.close()
-    return out
-
-
-def landing_variation() -> float:
-    """(max - min) / mean of F/d at 4 mm over landing points and tissue yaws."""
-    stiff = []
-    for yaw, xy in [(0.0, (0.0, 0.0)), (0.0, (0.0033, -0.0071)), (0.3, (0.012, 0.005))]:
-        sim = SlaveSimulation(SceneConfig(tissue=TissueConfig(yaw_rad=yaw)), render=False)
-        probe = ToolProbe(sim)
-        target = probe.centre + np.asarray(xy)
-        probe.go(probe.at(0.003, target), 0.4)
-        cmd, st = 0.004, sim.state()
-        for _ in range(4):
-            st = probe.go(probe.at(-cmd, target), 0.3)
-            cmd += 0.004 - (probe.surface_z - st.tip_pos_m[2])
-        stiff.append(st.force_world_N[2] / (probe.surface_z - st.tip_pos_m[2]))
-        sim.close()
-    return float(np.ptp(stiff) / np.mean(stiff))
-
-
-def friction_ratio() -> float:
-    """Mean |F_t| / F_n over mu over the second half of a 10 mm slide at 4 mm depth."""
-    sim = SlaveSimulation(SceneConfig(), render=False)
-    probe = ToolProbe(sim)
-    target = probe.at(-0.0045)
-    probe.go(probe.at(0.002), 0.3)
-    probe.go(target, 0.6)
-    tr = probe.ramp(target, target + [0.010, 0.0, 0.0], 0.005)
-    ratio = np.hypot(tr.force_N[:, 0], tr.force_N[:, 1]) / tr.force_N[:, 2]
-    mu = sim.config.tissue.friction
-    sim.close()
-    return float(np.mean(ratio[len(ratio) // 2 :]) / mu)
 
 
 def main() -> None:
@@ -134,9 +80,15 @@ def main() -> None:
 
     t0 = time.perf_counter()
     spheres = sphere_ratios(args.quick)
-    punches = punch_ratios()
-    landing = landing_variation()
-    friction = friction_ratio()
+    punches = [
+        row.ratio
+        for e, nu, h in PUNCH_MATERIALS
+        for row in tv.press_ramp(TissueConfig(youngs_modulus_Pa=e, poisson_ratio=nu, thickness_m=h))
+    ]
+    landing = tv.landing_variation()
+    mu = TissueConfig().friction
+    slide = tv.slide_ratio(TissueConfig())
+    friction = float(np.mean(slide[len(slide) // 2 :]) / mu)
     accuracy_s = time.perf_counter() - t0
     print(f"{'accuracy (simulated / reference)':<40}{'min':>8}{'max':>8}{'cases':>7}")
     print("-" * 63)

@@ -86,12 +86,51 @@ def influence(
     return (1.0 - nu**2) / (np.pi * material.youngs_modulus_Pa) * (love - corr)
 
 
-def far_deflection(eval_xy: FloatArray, at_xy: FloatArray, force_N: float, mat: LayerMaterial):
-    """Deflection [m] at eval points of a point force `force_N` at `at_xy` (far field)."""
-    r = np.hypot(eval_xy[:, 0] - at_xy[0], eval_xy[:, 1] - at_xy[1])
-    return force_N * point_load_green(
-        np.maximum(r, 1e-6), mat.youngs_modulus_Pa, mat.poisson_ratio, mat.thickness_m
+def deflection_field(
+    eval_xy: FloatArray,
+    cell_xy: FloatArray,
+    cell_half: FloatArray,
+    forces_N: FloatArray,
+    material: LayerMaterial,
+) -> FloatArray:
+    """Surface deflection [m] (positive down) at many points (m, 2) under cell forces (n,).
+
+    The same sum as `influence` @ forces, made cheap enough to run for a render mesh every
+    frame: each cell is a point load (the Green's function) except where a point is within
+    two cell sizes of it (Love's exact rectangle there), and points farther than three loaded
+    extents from the load's centre see the total force as one point load at its centre
+    (the next multipole term, the force's spread, is under (extent / r)^2 of it).
+    """
+    eval_xy = np.asarray(eval_xy, dtype=float)
+    out = np.zeros(len(eval_xy))
+    total = float(np.sum(forces_N))
+    weights = np.abs(forces_N)
+    if weights.sum() == 0.0:
+        return out
+    centre = (weights @ cell_xy) / float(weights.sum())
+    extent = float(np.max(np.ptp(cell_xy, axis=0)) + 2.0 * np.max(cell_half))
+    r_c = np.hypot(eval_xy[:, 0] - centre[0], eval_xy[:, 1] - centre[1])
+    near = r_c < 3.0 * extent
+    far = ~near
+    mat = material
+    out[far] = total * point_load_green(
+        r_c[far], mat.youngs_modulus_Pa, mat.poisson_ratio, mat.thickness_m
     )
+    if near.any():
+        d = eval_xy[near][:, None, :] - cell_xy[None, :, :]
+        r = np.hypot(d[..., 0], d[..., 1])
+        close = r < 2.0 * float(np.max(cell_half)) * 2.0
+        w = point_load_green(
+            np.maximum(r, 1e-9), mat.youngs_modulus_Pa, mat.poisson_ratio, mat.thickness_m
+        )
+        if close.any():
+            i, j = np.nonzero(close)
+            hx, hy = cell_half[j, 0], cell_half[j, 1]
+            love = love_integral(-d[i, j, 0], -d[i, j, 1], hx, hy) / (4.0 * hx * hy)
+            corr = green_correction(r[i, j], mat.thickness_m, mat.poisson_ratio)
+            w[i, j] = (1.0 - mat.poisson_ratio**2) / (np.pi * mat.youngs_modulus_Pa) * (love - corr)
+        out[near] = w @ forces_N
+    return out
 
 
 class IndenterContact:

@@ -29,12 +29,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from robots.layer_contact import (
-    IndenterContact,
-    LayerMaterial,
-    far_deflection,
-    influence,
-)
+from robots.layer_contact import IndenterContact, LayerMaterial, deflection_field
 from robots.scene_config import InstrumentConfig, TissueConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -46,8 +41,6 @@ GRASP_MIN_DEPTH_M = 0.0005
 _CONTACT_EPS_M = 1e-9
 #: The jaws' compliance matrix is rebuilt when a jaw has turned this far since [rad].
 _REBUILD_JAW_RAD = 0.01
-#: Render-mesh vertices nearer than this many face sizes to the load take the full cell sum.
-_NEAR_FACES = 3.0
 
 
 def mindlin_tangential_stiffness_N_per_m(
@@ -294,16 +287,11 @@ class TissueLayer:
             return out
         f = st.cell_forces_N
         loaded = f != 0.0
-        cells, half = st.cell_xy_m[loaded], self._cell_half[loaded]
-        centre = (np.abs(f[loaded]) @ cells) / float(np.abs(f[loaded]).sum())
-        size = float(np.ptp(cells[:, 0]) + np.ptp(cells[:, 1])) + 4.0 * float(half.max())
-        r = np.hypot(vertex_xy[:, 0] - centre[0], vertex_xy[:, 1] - centre[1])
-        near = r < _NEAR_FACES * size
-        w = np.empty(len(vertex_xy))
-        w[near] = influence(vertex_xy[near], cells, half, self.material) @ f[loaded]
-        w[~near] = far_deflection(vertex_xy[~near], centre, float(f.sum()), self.material)
+        cells, half, fl = st.cell_xy_m[loaded], self._cell_half[loaded], f[loaded]
+        w = deflection_field(vertex_xy, cells, half, fl, self.material)
+        centre = (np.abs(fl) @ cells) / float(np.abs(fl).sum())
         out[:, 2] = -w
-        peak = float((influence(centre[None, :], cells, half, self.material) @ f[loaded])[0])
+        peak = float(deflection_field(centre[None, :], cells, half, fl, self.material)[0])
         if abs(peak) > 1e-12 and np.any(st.stick_m):
             share = np.clip(w / peak, 0.0, 1.0)
             out[:, :2] = share[:, None] * st.stick_m[None, :]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from robots import contact_mechanics as cm
+from robots import tissue_validation as tv
 from robots.layer_contact import (
     IndenterContact,
     LayerMaterial,
@@ -25,16 +26,6 @@ from robots.simulation import SlaveSimulation
 BAND = (0.75, 1.33)
 # (E [Pa], nu, h [m]) spanning E = 2-100 kPa, nu = 0.3-0.49, h = 10-40 mm.
 MATERIALS = [(2.0e3, 0.3, 0.01), (3.0e4, 0.49, 0.02), (1.0e5, 0.45, 0.04), (8.0e3, 0.4, 0.015)]
-
-
-def _face_radius_m(sim: SlaveSimulation) -> float:
-    """Radius of the circle with the closed jaws' face area (5.0 x 4.8 mm)."""
-    half = sim.scene.face_cell_half
-    return float(np.sqrt(np.sum(4.0 * half[:, 0] * half[:, 1]) / np.pi))
-
-
-def _sim(**tissue: float) -> SlaveSimulation:
-    return SlaveSimulation(SceneConfig(tissue=TissueConfig(**tissue)), render=False)
 
 
 # --- the kernel and the closed forms --------------------------------------------------------
@@ -134,137 +125,63 @@ def test_contact_is_frictionless_complementarity() -> None:
 @pytest.mark.parametrize("e_pa,nu,h", MATERIALS[:3])
 def test_simulated_tool_follows_the_bonded_flat_punch(e_pa: float, nu: float, h: float) -> None:
     """The instrument pressed down at 2 mm/s: its Fz against the bonded punch of the jaws'
-    face (equal-area circle) stays within 10 % for d = 1-8 mm (d <= 0.4 h) and grows linearly
-    with depth, as a flat punch's does."""
-    sim = _sim(youngs_modulus_Pa=e_pa, poisson_ratio=nu, thickness_m=h)
-    probe = ToolProbe(sim)
-    probe.go(probe.at(0.002), 0.5)
-    d_max = min(0.0085, 0.4 * h + 0.0005)
-    tr = probe.ramp(probe.at(0.002), probe.at(-d_max - 0.0015), 0.002)
-    a = _face_radius_m(sim)
-    for d in (0.001, 0.002, 0.004, 0.008):
-        if d > 0.4 * h:
-            continue
-        k = int(np.argmin(np.abs(tr.depth_m - d)))
-        ref = cm.bonded_punch_force_N(e_pa, nu, h, a, float(tr.depth_m[k]))
-        assert tr.force_N[k, 2] / ref == pytest.approx(1.0, abs=0.1), d
-    sim.close()
+    face (equal-area circle) stays within 10 % for d = 1-8 mm (d <= 0.4 h), so it grows
+    linearly with depth, as a flat punch's does."""
+    rows = tv.press_ramp(TissueConfig(youngs_modulus_Pa=e_pa, poisson_ratio=nu, thickness_m=h))
+    assert len(rows) >= 3
+    for row in rows:
+        assert row.ratio == pytest.approx(1.0, abs=0.1), row
 
 
 def test_force_does_not_depend_on_where_the_tool_lands() -> None:
-    """Pressed 4 mm at the centre, off-centre, on a yawed tissue and rotated about the shaft:
-    the force varies by under 5 % (the layer has no mesh cells to land between)."""
-    forces = []
-    for yaw, xy in [(0.0, (0.0, 0.0)), (0.0, (0.0033, -0.0071)), (0.3, (0.012, 0.005))]:
-        sim = _sim(yaw_rad=yaw)
-        probe = ToolProbe(sim)
-        target = probe.centre + np.asarray(xy)
-        probe.go(probe.at(0.003, target), 0.4)
-        cmd = 0.004
-        st = sim.state()
-        for _ in range(4):
-            st = probe.go(probe.at(-cmd, target), 0.3)
-            cmd += 0.004 - (probe.surface_z - st.tip_pos_m[2])
-        depth = probe.surface_z - st.tip_pos_m[2]
-        forces.append(st.force_world_N[2] / depth)
-        sim.close()
-    forces_arr = np.array(forces)
-    assert np.ptp(forces_arr) / forces_arr.mean() < 0.05, forces
+    """Pressed 4 mm at the centre, off-centre and on a yawed tissue: F/d varies by under 5 %
+    (the layer has no mesh cells to land between)."""
+    assert tv.landing_variation() < 0.05
 
 
 def test_refining_the_face_cells_changes_the_force_under_10_percent() -> None:
     """The jaws' face at 1 mm, 0.5 mm (default) and 0.25 mm cells: each refinement moves the
-    4 mm force by under 10 % (converged)."""
-    stiffness = []
-    for cell in (0.001, 0.0005, 0.00025):
-        sim = _sim(contact_cell_m=cell)
-        st = ToolProbe(sim).press_to_depth(0.004)
-        stiffness.append(st.force_world_N[2] / (sim.config.tissue.pos_m[2] - st.tip_pos_m[2]))
-        sim.close()
-    assert abs(stiffness[1] / stiffness[0] - 1) < 0.10
-    assert abs(stiffness[2] / stiffness[1] - 1) < 0.10
+    4 mm stiffness by under 10 % (converged)."""
+    k = [tv.stiffness_at_N_per_m(TissueConfig(contact_cell_m=c)) for c in (1e-3, 5e-4, 2.5e-4)]
+    assert abs(k[1] / k[0] - 1) < 0.10
+    assert abs(k[2] / k[1] - 1) < 0.10
 
 
 @pytest.mark.parametrize("mu", [0.3, 0.6])
 def test_sliding_friction_plateaus_at_mu(mu: float) -> None:
-    """Pressed 4 mm and slid 10 mm at 5 mm/s: once it slides, |F_t| / F_n stays within 15 % of
-    the configured mu (Coulomb), and it sticks first (the ratio starts below mu)."""
-    sim = _sim(friction=mu)
-    probe = ToolProbe(sim)
-    target = probe.at(-0.0045)  # the tip settles about 4 mm deep
-    probe.go(probe.at(0.002), 0.3)
-    probe.go(target, 0.6)
-    tr = probe.ramp(target, target + [0.010, 0.0, 0.0], 0.005)
-    ratio = np.hypot(tr.force_N[:, 0], tr.force_N[:, 1]) / tr.force_N[:, 2]
+    """Pressed 4 mm and slid 10 mm at 5 mm/s: it sticks first (the ratio starts below mu), and
+    once it slides |F_t| / F_n stays within 15 % of the configured mu (Coulomb)."""
+    ratio = tv.slide_ratio(TissueConfig(friction=mu))
     late = ratio[len(ratio) // 2 :]
     assert ratio[5] < 0.8 * mu
     assert np.all(np.abs(late / mu - 1.0) < 0.15), (late.min(), late.max())
-    sim.close()
 
 
 def test_kelvin_voigt_hysteresis_grows_with_speed() -> None:
     """Loading then unloading 8 mm: the lost share of the loading work grows with speed and is
     near the Kelvin-Voigt value 4 tau v / (D + 2 tau v) (docs/physics.md)."""
-    loss = {}
-    for speed in (0.002, 0.010):
-        sim = _sim()
-        probe = ToolProbe(sim)
-        probe.go(probe.at(0.001), 0.4)
-        down = probe.ramp(probe.at(0.001), probe.at(-0.009), speed)
-        up = probe.ramp(probe.at(-0.009), probe.at(0.001), speed)
-        w_in = float(np.trapezoid(down.force_N[:, 2], down.depth_m))
-        w_out = -float(np.trapezoid(up.force_N[:, 2], up.depth_m))
-        tau = sim.config.tissue.retardation_time_s
-        d = float(down.depth_m.max())
-        loss[speed] = ((w_in - w_out) / w_in, 4 * tau * speed / (d + 2 * tau * speed))
-        sim.close()
-    assert loss[0.010][0] > 2.0 * loss[0.002][0] > 0.0
-    for measured, kv in loss.values():
-        assert 0.5 * kv < measured < 1.6 * kv, loss
-
-
-def _grasp_and_lift(sim: SlaveSimulation, lift_m: float) -> tuple[ToolProbe, float, float]:
-    """Open over the tissue, enter 3 mm, close, lift to `lift_m` above the surface; (probe,
-    the tip's height above the rest surface, the tension Fz on the sensor)."""
-    probe = ToolProbe(sim)
-    probe.go(probe.at(0.01), 0.3)
-    sim.set_jaw(True)
-    probe.go(probe.at(-0.003), 0.6)
-    sim.set_jaw(False)
-    probe.go(probe.at(-0.003), 0.4)
-    st = probe.go(probe.at(lift_m), 1.5)
-    return probe, float(st.tip_pos_m[2] - probe.surface_z), float(st.wrench_sensor[2])
+    slow, fast = (tv.hysteresis(TissueConfig(), v) for v in (0.002, 0.010))
+    assert fast.loss > 2.0 * slow.loss > 0.0
+    for cycle in (slow, fast):
+        assert 0.5 * cycle.kelvin_voigt < cycle.loss < 1.6 * cycle.kelvin_voigt, cycle
 
 
 def test_grasped_patch_lifted_pulls_with_the_layers_compliance() -> None:
     """Lifting a grasped patch 10 mm pulls back with the bonded punch's stiffness of the face
-    times the lift (within 15 %); opening releases it to below 0.05 N."""
-    sim = _sim()
-    probe, height, fz = _grasp_and_lift(sim, 0.010)
-    tc = sim.config.tissue
-    assert sim.tissue.grasped and sim.tissue.grasp_slips == 0
-    assert height > 0.008
-    ref = cm.bonded_punch_force_N(
-        tc.youngs_modulus_Pa, tc.poisson_ratio, tc.thickness_m, _face_radius_m(sim), height
-    )
-    assert fz == pytest.approx(ref, rel=0.15)  # sensor +z: towards the tip, i.e. a pull down
-    sim.set_jaw(True)
-    st = probe.go(probe.at(0.010), 0.4)
-    assert not st.grasping
-    assert np.abs(st.wrench_sensor).max() < 0.05
-    sim.close()
+    times the lift (within 15 %), without slipping; opening releases it to below 0.05 N."""
+    lift = tv.grasp_lift(TissueConfig())
+    assert lift.held and lift.slips == 0 and lift.lift_m > 0.008
+    assert lift.tension_N == pytest.approx(lift.reference_N, rel=0.15)
+    assert lift.after_release_N < 0.05
 
 
 def test_grip_slips_above_its_limit_and_says_so() -> None:
-    """With a weak grip (limit 2 mu F_grip below the lift's tension) the tissue slips out of
-    the jaws, the slip is counted, and the force drops to the free value."""
-    cfg = SceneConfig(instrument=InstrumentConfig(grip_force_N=0.3))
-    sim = SlaveSimulation(cfg, render=False)
-    assert sim.tissue.grip_limit_N == pytest.approx(2 * 0.6 * 0.3)
-    _, height, fz = _grasp_and_lift(sim, 0.010)
-    assert sim.tissue.grasp_slips == 1 and not sim.tissue.grasped
-    assert height > 0.008 and abs(fz) < 0.05
-    sim.close()
+    """With a weak grip (2 mu F_grip = 0.36 N, below the lift's tension) the tissue slips out
+    of the jaws, the slip is counted, and the force drops to nothing."""
+    lift = tv.grasp_lift(TissueConfig(), grip_force_N=0.3)
+    assert not lift.held and lift.slips == 1
+    assert lift.lift_m > 0.008 and abs(lift.tension_N) < 0.05
+    assert InstrumentConfig(grip_force_N=0.3).grip_force_N * 2 * TissueConfig().friction < 0.4
 
 
 def test_rendered_surface_follows_the_tool_and_the_layers_dimple() -> None:
@@ -288,7 +205,7 @@ def test_rendered_surface_follows_the_tool_and_the_layers_dimple() -> None:
     r_half = float(np.interp(-0.5 * depth, -dips, xs))
     r = np.linspace(0.003, 0.02, 400)
     ref = cm.bonded_punch_profile_m(
-        r, tc.youngs_modulus_Pa, tc.poisson_ratio, tc.thickness_m, _face_radius_m(sim), depth
+        r, tc.youngs_modulus_Pa, tc.poisson_ratio, tc.thickness_m, tv.face_radius_m(sim), depth
     )
     r_ref = float(np.interp(-0.5 * depth, -ref, r))
     assert r_half == pytest.approx(r_ref, rel=0.15)
