@@ -157,6 +157,11 @@ def summary_text(report: dict[str, Any]) -> str:
             f", slave target held at its limits {held:.3f} s"
             if (held := sf.get("slave_limited_s") or 0.0) > 0.0
             else ""
+        )
+        + (
+            f", the grasped tissue slipped out of the jaws {slips} time(s)"
+            if (slips := sf.get("grasp_slips") or 0) > 0
+            else ""
         ),
         f"  timing:       tick p50 {f(tm['tick_p50_ms'], '.3f')} ms p99 "
         f"{f(tm['tick_p99_ms'], '.3f')} ms, real-time factor {f(tm['realtime_factor'], '.2f')}, "

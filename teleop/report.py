@@ -128,6 +128,7 @@ def build_report(
     safety["force_limit_N"] = scn.master.force_limit_N
     safety["slave_limited_s"] = float(np.count_nonzero(log.slave_limited) * dt)
     safety["slave_depth_limit_m"] = slave_depth_limit_m(scn)
+    safety["grasp_slips"] = int(log.grasp_slips)
     cs = log.clock_stats
     lat = log.obs_latency_wall_s[np.isfinite(log.obs_latency_wall_s)]
     delay = log.obs_delay_sim_s[np.isfinite(log.obs_delay_sim_s)]

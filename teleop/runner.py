@@ -76,6 +76,8 @@ class RunLog:
     # (N,) bool: the slave target lay outside `slave_limits` and was clamped onto them
     slave_limited: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     master_limited_steps: int = 0
+    # times the grasped tissue slipped out of the jaws (the pull beat the grip, robots.tissue)
+    grasp_slips: int = 0
     wall_s: float = 0.0
     # the estimator service at the end of the run (another one after a restart)
     estimator_pid: int | None = None
@@ -373,4 +375,5 @@ class TeleopLoop:
         endpoints = getattr(link, "endpoints", None)
         log.estimator_endpoint = endpoints[0] if endpoints else None
         log.master_limited_steps = int(getattr(self.master, "force_limited_steps", 0))
+        log.grasp_slips = int(sim.tissue.grasp_slips)
         return log
