@@ -27,8 +27,9 @@ BAD_OVERRIDES = [
     ("tissue.youngs_modulus_Pa.x=1", "tissue.youngs_modulus_Pa", "is not a table"),
     ('feedback.passivity.observer="sensor"', "feedback.passivity.observer", "must be one of"),
     ("seed=1.5", "seed", "must be an integer"),
-    # in the field's range (4-30) but finer than MuJoCo builds for a 10 cm tissue
-    ("tissue.resolution=20", "tissue", "closer than their 6 mm diameter; at most 17"),
+    # each value in its field's range, the pair refused by the table's own check
+    ("tissue.size_m=[0.1, -0.05]", "tissue", "size_m must be positive"),
+    ("tissue.contact_cell_m=0.003", "tissue.contact_cell_m", "must be <= 0.0025"),
     ("seed=-1", "seed", "must be >= 0, got -1"),
     ('estimator.endpoint="foo"', "estimator", "'foo' is not of the form PROTO/HOST:PORT"),
     ("scaling.force_scale=[1,", "scaling.force_scale", "'[1,' is not a TOML value"),
