@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(__file__)]
 
 from estimator.cli import positive_float, positive_int  # noqa: E402
-from teleop.record import RecordRequest, parse_size, record_dataset  # noqa: E402
+from teleop.recording import RecordRequest, parse_size, record_dataset  # noqa: E402
 from teleop.scenario import load_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

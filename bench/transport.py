@@ -29,15 +29,15 @@ import zenoh
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
 
 from estimator.cli import positive_int  # noqa: E402
-from estimator.client import EstimatorClient  # noqa: E402
 from estimator.observation import Observation, WrenchEstimate  # noqa: E402
-from estimator.protocol import (  # noqa: E402
+from estimator.transport.client import EstimatorClient  # noqa: E402
+from estimator.transport.protocol import (  # noqa: E402
     decode_observation,
     decode_wrench,
     encode_observation,
     encode_wrench,
 )
-from estimator.zenoh_session import free_loopback_port, session_config  # noqa: E402
+from estimator.transport.session import free_loopback_port, session_config  # noqa: E402
 
 PING_KEY = "bench/transport/ping"
 PONG_KEY = "bench/transport/pong"

@@ -29,17 +29,14 @@ from torch import Tensor, nn
 from estimator.atomic import atomic_write, signals_deferred
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
+from estimator.model_info import MODEL_FORMAT, CheckpointFiles, checkpoint_files
 from estimator.models.compact import CompactCNN
 from estimator.models.rcnn import RCNN
 from estimator.models.recurrent import RecurrentRegressor
 from estimator.models.vgg16 import VGG16Regressor
 
-MODEL_FORMAT = "haptic-rcnn-teleop/model"
 TRAINING_FORMAT = "haptic-rcnn-teleop/training-state"
 FORMAT_VERSION = 1
-#: Suffixes of pickle-based files, which are never loaded.
-PICKLE_SUFFIXES = frozenset({".pt", ".pth", ".pkl", ".pickle", ".ckpt", ".bin", ".tar"})
-_DEFAULT_NAME = "model"
 _MAX_LISTED = 4  # names quoted in an error before "..."
 
 
@@ -68,18 +65,6 @@ class _Configurable(Protocol):
     def config_dict(self) -> dict[str, Any]: ...
 
 
-class CheckpointFiles(NamedTuple):
-    """The two files of a checkpoint.
-
-    Attributes:
-        tensors: ``<name>.safetensors``.
-        config: ``<name>.json``.
-    """
-
-    tensors: Path
-    config: Path
-
-
 class LoadedModel(NamedTuple):
     """A model rebuilt from its files, in eval mode.
 
@@ -102,27 +87,6 @@ class TrainingState(NamedTuple):
 
     counters: dict[str, int | float]
     meta: dict[str, Any]
-
-
-def checkpoint_files(path: str | Path) -> CheckpointFiles:
-    """The two files named by `path`: either file, their common stem, or a directory.
-
-    A directory means ``<dir>/model.*``. Pickle suffixes are refused.
-
-    Raises:
-        ModelFileError: If `path` names a pickle-based file.
-    """
-    p = Path(path)
-    if p.suffix.lower() in PICKLE_SUFFIXES:
-        raise ModelFileError(
-            f"{p}: pickle-based files are never loaded or written (they can run arbitrary code); "
-            "use <name>.safetensors + <name>.json"
-        )
-    if p.suffix in (".safetensors", ".json"):
-        p = p.with_suffix("")
-    elif p.is_dir() or str(path).endswith(("/", os.sep)):
-        p = p / _DEFAULT_NAME
-    return CheckpointFiles(p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json"))
 
 
 def missing_file(given: str | os.PathLike[str], expected: Path) -> ModelFileError:

@@ -1,6 +1,6 @@
 """Up-front checks of what a command will use, so that a bad value fails at once, before
-minutes of work: a torch device that this torch build cannot run, an output folder that
-cannot be made.
+minutes of work: an output path that is empty, an output folder that cannot be made (torch
+devices: `estimator.torch_device`).
 
 Each returns why the value is unusable, or None; the caller names the option or field.
 """
@@ -22,32 +22,6 @@ def path_arg(text: str) -> Path:
     if not text.strip():
         raise argparse.ArgumentTypeError("must name a path, got an empty string")
     return Path(text)
-
-
-#: Device types a model can be trained or run on here.
-DEVICE_TYPES = ("cpu", "cuda", "mps")
-
-
-def device_problem(device: str) -> str | None:
-    """Why torch cannot run on `device` here ("cpu", "cuda", "cuda:N", "mps"), or None."""
-    import torch  # only callers that run torch pay for the import
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        return f"not a torch device (one of {', '.join(DEVICE_TYPES)}, or cuda:N)"
-    if dev.type not in DEVICE_TYPES:
-        return f"device type {dev.type!r} is not supported (one of {', '.join(DEVICE_TYPES)})"
-    if dev.type == "cuda":
-        if not torch.backends.cuda.is_built():
-            return f"CUDA is not available in this torch build (torch {torch.__version__}); use cpu"
-        if not torch.cuda.is_available():
-            return "CUDA is not available: this torch build has CUDA but finds no GPU; use cpu"
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            return f"no CUDA device {dev.index} (there are {torch.cuda.device_count()})"
-    if dev.type == "mps" and not torch.backends.mps.is_available():
-        return "MPS is not available in this torch build or on this machine; use cpu"
-    return None
 
 
 def out_dir_problem(out: str | os.PathLike[str]) -> str | None:
@@ -78,17 +52,6 @@ def out_dir_problem(out: str | os.PathLike[str]) -> str | None:
         except OSError as e:
             return f"cannot be written: {nearest} refuses new entries ({e.strerror or e})"
     return None
-
-
-def check_device(device: str, name: str = "device") -> None:
-    """Refuse a device `device_problem` finds unusable.
-
-    Raises:
-        ValueError: Naming `name`, the value and why.
-    """
-    why = device_problem(device)
-    if why is not None:
-        raise ValueError(f"{name} {device!r}: {why}")
 
 
 def check_out_dir(out: str | os.PathLike[str], name: str = "out") -> None:

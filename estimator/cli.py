@@ -20,13 +20,10 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
-#: Exit codes of `estimator serve` (the client reads them).
+#: Exit codes of every command (`estimator serve` also exits with
+#: `transport.protocol.EXIT_OPEN_FAILED`, which the client reads).
 EXIT_OK = 0
 EXIT_USAGE = 2  # bad arguments, unknown estimator
-EXIT_OPEN_FAILED = 3  # the zenoh session could not be opened (e.g. the port was taken)
-
-#: First word of the line `serve` prints on stdout once its token is declared; the rest is JSON.
-READY_MARKER = "estimator-service-ready"
 
 
 class Command(NamedTuple):
@@ -103,7 +100,7 @@ def positive_float(text: str) -> float:
 
 def torch_device(text: str) -> str:
     """argparse type: a torch device this torch build can run on (`checks.device_problem`)."""
-    from estimator.checks import device_problem
+    from estimator.torch_device import device_problem
 
     why = device_problem(text)
     if why is not None:
@@ -125,8 +122,8 @@ def _option(text: str) -> tuple[str, Any]:
 
 
 def _add_serve_args(p: argparse.ArgumentParser) -> None:
-    from estimator.protocol import DEFAULT_PREFIX
-    from estimator.zenoh_session import DEFAULT_LISTEN
+    from estimator.transport.protocol import DEFAULT_PREFIX
+    from estimator.transport.session import DEFAULT_LISTEN
 
     p.add_argument("--estimator", required=True, metavar="NAME", help="registered estimator name")
     p.add_argument("--model", metavar="PATH", help="model file, passed as option model=PATH")
@@ -196,7 +193,7 @@ def _option_problem(name: str, options: dict[str, Any]) -> str | None:
     if "model" in options and not isinstance(options["model"], str):
         return f"--option model={options['model']!r}: a model path must be a string"
     if "device" in options:
-        from estimator.checks import device_problem
+        from estimator.torch_device import device_problem
 
         why = device_problem(str(options["device"]))
         if why is not None:
@@ -208,10 +205,10 @@ def _run_serve(args: argparse.Namespace) -> int:
     import zenoh
 
     from estimator.exceptions import EstimatorError
-    from estimator.protocol import Keys
     from estimator.registry import create
-    from estimator.service import EstimatorService
-    from estimator.zenoh_session import (
+    from estimator.transport.protocol import EXIT_OPEN_FAILED, READY_MARKER, Keys
+    from estimator.transport.service import EstimatorService
+    from estimator.transport.session import (
         DEFAULT_LISTEN,
         check_endpoint,
         error_text,
@@ -305,9 +302,8 @@ def _run_list(args: argparse.Namespace) -> int:
     names = registry.available()
     width = max((len(n) for n in names), default=0)
     for name in names:
-        # The registry has no public lookup of a factory; instantiating one to read its
-        # docstring could load a model, so read the dict.
-        print(f"{name:<{width}}  {describe_factory(registry._REGISTRY[name])}")
+        # The factory, not an instance: building one to read its docstring could load a model.
+        print(f"{name:<{width}}  {describe_factory(registry.factory(name))}")
     return EXIT_OK
 
 
@@ -357,7 +353,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         hint = ""
         if getattr(args, "command", None) == "train" and getattr(args, "case", "") != "armax":
-            from estimator.training.trainer import run_dir_of
+            from estimator.model_info import run_dir_of
 
             run_dir = run_dir_of(args.out)
             hint = (

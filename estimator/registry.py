@@ -1,7 +1,12 @@
-"""Name -> estimator factory registry, extended by entry points of other packages."""
+"""Name -> estimator factory registry, extended by entry points of other packages.
+
+The built-in estimators load on first use (`BUILTIN` names the module of each): listing them,
+or running `oracle`, never imports torch, which only the learned estimators need.
+"""
 
 from __future__ import annotations
 
+import importlib
 import inspect
 from collections.abc import Callable
 from importlib.metadata import entry_points
@@ -16,7 +21,17 @@ ENTRY_POINT_GROUP = "haptic_rcnn_teleop.estimators"
 
 Factory = Callable[..., Estimator]
 _REGISTRY: dict[str, Factory] = {}
-_entry_points_loaded = False
+
+#: Built-in estimator name -> "module:class" that implements it (imported on first use).
+BUILTIN: dict[str, str] = {
+    "armax": "estimator.estimators.armax:ArmaxEstimator",
+    "momentum": "estimator.estimators.momentum:MomentumObserver",
+    "oracle": "estimator.estimators.oracle:OracleEstimator",
+    "rcnn": "estimator.estimators.rcnn:RCNNEstimator",
+    "tool-lstm": "estimator.estimators.rcnn:ToolLSTMEstimator",
+    "video-lstm": "estimator.estimators.rcnn:VideoLSTMEstimator",
+    "zero": "estimator.estimators.zero:ZeroEstimator",
+}
 
 
 def register(name: str) -> Callable[[Factory], Factory]:
@@ -33,31 +48,34 @@ def register(name: str) -> Callable[[Factory], Factory]:
     return deco
 
 
-def _load_builtin_and_plugins() -> None:
-    global _entry_points_loaded
-    import estimator.estimators  # noqa: F401  (registers the built-in estimators)
-
-    if _entry_points_loaded:
-        return
-    _entry_points_loaded = True
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name not in _REGISTRY:
-            _REGISTRY[ep.name] = ep.load()
+def _plugins() -> dict[str, Any]:
+    """The entry points of other packages, by name (loaded only when used)."""
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def available() -> list[str]:
-    """Names of every registered estimator, built-in and from entry points."""
-    _load_builtin_and_plugins()
-    return sorted(_REGISTRY)
+    """Names of every registered estimator, built-in and from entry points (none is loaded)."""
+    return sorted(set(_REGISTRY) | set(BUILTIN) | set(_plugins()))
 
 
-def _factory(name: str) -> Factory:
-    _load_builtin_and_plugins()
+def factory(name: str) -> Factory:
+    """The factory registered as `name`, importing its module on first use.
+
+    Raises:
+        UnknownEstimatorError: No estimator is registered as `name`.
+    """
+    if name not in _REGISTRY and name in BUILTIN:
+        module, _, attr = BUILTIN[name].partition(":")
+        _REGISTRY[name] = getattr(importlib.import_module(module), attr)
+    if name not in _REGISTRY:
+        plugin = _plugins().get(name)
+        if plugin is not None:
+            _REGISTRY[name] = plugin.load()
     try:
         return _REGISTRY[name]
     except KeyError:
         raise UnknownEstimatorError(
-            f"unknown estimator {name!r}; available: {', '.join(sorted(_REGISTRY))}"
+            f"unknown estimator {name!r}; available: {', '.join(available())}"
         ) from None
 
 
@@ -69,7 +87,7 @@ def takes_model(name: str) -> bool | None:
     Raises:
         UnknownEstimatorError: No estimator is registered as `name`.
     """
-    flag = getattr(_factory(name), "takes_model", None)
+    flag = getattr(factory(name), "takes_model", None)
     return flag if isinstance(flag, bool) else None
 
 
@@ -85,7 +103,7 @@ def option_names(name: str) -> frozenset[str] | None:
         UnknownEstimatorError: No estimator is registered as `name`.
     """
     try:
-        params = inspect.signature(_factory(name)).parameters.values()
+        params = inspect.signature(factory(name)).parameters.values()
     except (TypeError, ValueError):  # a builtin or C callable without a signature
         return None
     named = set()
@@ -99,7 +117,7 @@ def option_names(name: str) -> frozenset[str] | None:
 
 def create(name: str, **options: Any) -> Estimator:
     """Build the estimator registered as `name` with keyword options (e.g. model=PATH)."""
-    est = _factory(name)(**options)
+    est = factory(name)(**options)
     if not est.name:
         est.name = name
     return est

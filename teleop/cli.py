@@ -242,7 +242,7 @@ def register_command(
     run: Callable[[argparse.Namespace], int],
     help: str,
 ) -> None:
-    """Add a `teleop NAME` subcommand (used by teleop.record and teleop.study)."""
+    """Add a `teleop NAME` subcommand (used by teleop.commands.record and teleop.commands.study)."""
     COMMANDS[name] = (add_args, run, help)
 
 

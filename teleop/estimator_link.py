@@ -40,8 +40,8 @@ from typing import Any, Protocol
 import zenoh
 
 from estimator.base import Estimator
-from estimator.client import ClientStats, ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
+from estimator.transport.client import ClientStats, ServiceUnavailableError
 
 #: Consecutive refused answers after which the estimator is reset (0: never).
 RESET_AFTER_REFUSED = 25

@@ -52,7 +52,7 @@ class EstimatorSelection:
                 f"endpoint = {self.endpoint!r} (a service running elsewhere)"
             )
         if self.endpoint:
-            from estimator.zenoh_session import check_endpoint
+            from estimator.transport.session import check_endpoint
 
             check_endpoint(self.endpoint)  # before a run starts, not when it connects
 

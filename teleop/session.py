@@ -192,12 +192,12 @@ def default_model(scn: Scenario, models_dir: Path | None = None) -> Path | None:
 
 def scene_mismatch(model: str, texture: str) -> str | None:
     """Whether a video model learned from another tissue look than the scenario draws
-    (`estimator.evaluation.scene_mismatch` on the model's header; None for models that do not
+    (`estimator.model_info.scene_mismatch` on the model's header; None for models that do not
     say, tool-only models and files that are not model files: loading the model reports
     those)."""
-    from estimator.evaluation import describe_model
-    from estimator.evaluation import scene_mismatch as mismatch
     from estimator.exceptions import ModelFileError
+    from estimator.model_info import describe_model
+    from estimator.model_info import scene_mismatch as mismatch
 
     try:
         info = describe_model(model)
@@ -225,7 +225,7 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         link: EstimatorLink = InProcessLink(registry.create(sel.name, **kwargs))
         info.update(process="in-process", pid=os.getpid(), endpoint="")
         return link, info
-    from estimator.client import EstimatorClient
+    from estimator.transport.client import EstimatorClient
 
     if sel.endpoint:
         client = EstimatorClient.connect(sel.endpoint)

@@ -4,7 +4,7 @@ Prints, per task, the PCC of Fz against its least-squares fit on the tip's true 
 the tissue surface and the lift of a grasp (polynomials of degree 1, 2 or 3: the best is kept
 and named, each degree's PCC follows), without and with the true stiffness, and below the
 nominal surface instead of the true one: where the scenario put the tissue before the recorder
-moved it up or down, i.e. the depth that tool data alone can tell (estimator.ceiling). With
+moved it up or down, i.e. the depth that tool data alone can tell (estimator.analysis.ceiling). With
 `--fit-data` the fit comes from other episodes (e.g. the training set); otherwise from DATA
 itself (optimistic). The last line is one JSON object.
 Exit code 2, naming the file, for a missing or empty directory or a damaged episode file.
@@ -59,8 +59,8 @@ def _fmt(v: object) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator.ceiling import read_directory, reference_table
-    from estimator.dataset import DatasetError
+    from estimator.analysis.ceiling import read_directory, reference_table
+    from estimator.exceptions import DatasetError
 
     try:
         scored = read_directory(args.data)
@@ -112,8 +112,8 @@ def _model_fz(path: Path, data: Path, table: dict[str, dict[str, object]]) -> di
     Raises:
         ValueError: Not a metrics.json, or scored on other episodes than `data` holds.
     """
-    from estimator.dataset import episode_info, list_episodes
-    from estimator.metrics_file import read_metrics
+    from estimator.data.episode_file import episode_info, list_episodes
+    from estimator.evaluation.metrics_file import read_metrics
 
     doc = read_metrics(path)
     mine = sorted(episode_info(p).meta.episode_id for p in list_episodes(data))

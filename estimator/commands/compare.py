@@ -4,10 +4,10 @@ A and B are metrics.json files of `estimator evaluate` (or the directories holdi
 the same episodes. Per group (push, pull, all) and component the command prints both PCCs,
 their difference, its 95 % episode-bootstrap interval (paired: every resample draws the same
 episodes for both) and the share of resamples in which A comes out ahead
-(estimator.bootstrap); for a group of fewer than `bootstrap.MIN_EPISODES` episodes those two
-are n/a (null in the JSON), with a note. The last line is one JSON object with the same
-numbers. Exit code 2,
-naming the file, for a missing or foreign file or episodes that differ between A and B.
+(estimator.evaluation.bootstrap); for a group of fewer than `bootstrap.MIN_EPISODES`
+episodes those two are n/a (null in the JSON), with a note. The last line is one JSON object
+with the same numbers. Exit code 2, naming the file, for a missing or foreign file or episodes
+that differ between A and B.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(path: Path) -> dict[str, Any]:
-    from estimator.metrics_file import read_metrics
+    from estimator.evaluation.metrics_file import read_metrics
 
     doc = read_metrics(path)
     if not all("moments" in e for e in doc["per_episode"]):
@@ -50,7 +50,7 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def _moments(doc: dict[str, Any], row: dict[str, Any]) -> Any:
-    from estimator.bootstrap import EpisodeMoments
+    from estimator.evaluation.bootstrap import EpisodeMoments
 
     try:
         return EpisodeMoments.from_dict(row["moments"])
@@ -63,7 +63,7 @@ def _fmt(v: float) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator.bootstrap import MIN_EPISODES, paired_difference
+    from estimator.evaluation.bootstrap import MIN_EPISODES, paired_difference
     from estimator.signal_metrics import json_floats
 
     try:

@@ -80,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
     import torch
 
     from estimator.checks import check_out_dir
-    from estimator.evaluation import evaluate
+    from estimator.evaluation.evaluate import evaluate
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)

@@ -67,9 +67,9 @@ def _fail(message: str) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator import inspection
+    from estimator.analysis import inspection
     from estimator.checks import out_dir_problem
-    from estimator.dataset import EPISODE_SUFFIXES, list_episodes, read_episode
+    from estimator.data.episode_file import EPISODE_SUFFIXES, list_episodes, read_episode
     from estimator.exceptions import DatasetError
     from estimator.preprocessing import PreprocessConfig
 

@@ -3,7 +3,7 @@
 A and B hold the same episodes (same scenarios, --episodes and --seed) recorded with KEY
 drawn otherwise; MA and MB are `estimator evaluate`'s metrics.json of one model on each. Per
 pair it prints KEY in both, how far the inputs moved (tip path, pixels) and the ratio B / A
-of the true and of the estimated component's standard deviation (estimator.paired). The
+of the true and of the estimated component's standard deviation (estimator.analysis.paired). The
 last line is one JSON object. Exit code 2, naming the file, for folders of different
 episodes, a metrics.json of other episodes, or a damaged episode file.
 """
@@ -53,8 +53,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from estimator.dataset import DatasetError
-    from estimator.paired import pair_episodes, summarize
+    from estimator.analysis.paired import pair_episodes, summarize
+    from estimator.exceptions import DatasetError
 
     if args.camera < 0:
         print(f"estimator paired: --camera must be >= 0, got {args.camera}", file=sys.stderr)

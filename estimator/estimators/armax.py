@@ -42,10 +42,10 @@ from estimator.checkpoint import missing_file
 from estimator.estimators.rcnn import SignalScaling
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
+from estimator.model_info import ARMAX_FORMAT, armax_file
 from estimator.observation import TOOL_DIM, FloatArray, Observation
 from estimator.registry import register
 
-ARMAX_FORMAT = "haptic-rcnn-teleop/armax"
 ARMAX_FORMAT_VERSION = 1
 WRENCH_DIM = 6
 
@@ -343,12 +343,6 @@ def _stabilized(value: object) -> tuple[bool, ...]:
     if not all(isinstance(v, bool) for v in value):
         raise ValueError(f"stabilized: needs true or false per component, got {value!r}")
     return tuple(value)
-
-
-def armax_file(path: str | os.PathLike[str]) -> Path:
-    """The JSON file named by `path`: itself if it ends in .json, else ``<path>.json``."""
-    p = Path(path)
-    return p if p.suffix == ".json" else p.with_name(p.name + ".json")
 
 
 class ArmaxSimulator:

@@ -25,14 +25,12 @@ import torch
 from estimator.base import Estimator
 from estimator.checkpoint import load_model, read_model_header
 from estimator.exceptions import ModelFileError
+from estimator.model_info import CASE_ESTIMATORS
 from estimator.models.rcnn import RCNN
 from estimator.normalization import Normalizer
 from estimator.observation import TOOL_DIM, FloatArray, Observation
 from estimator.preprocessing import PreprocessConfig, RealtimePreprocessor
 from estimator.registry import register
-
-#: Estimator name that runs each RCNN case.
-CASE_ESTIMATORS: dict[str, str] = {"I": "tool-lstm", "II": "video-lstm", "III": "rcnn"}
 
 
 class SignalScaling(NamedTuple):

@@ -6,8 +6,8 @@
   growing sigma is added to its tool data; the tool-only models' means for contrast.
 - `plot_cells`: learning curves of LSTM-CIFG, vanilla LSTM and GRU (§5.3).
 
-Figures 10 and 11 (output vs target, traces) are `estimator.plots`'. Drawn with matplotlib's
-object API on an Agg canvas, like `estimator.plots`.
+Figures 10 and 11 (output vs target, traces) are `estimator.evaluation.plots`'. Drawn with
+matplotlib's object API on an Agg canvas, like `estimator.evaluation.plots`.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from estimator.evaluation import EpisodePrediction
+from estimator.evaluation.evaluate import EpisodePrediction
+from estimator.evaluation.plots import plot_output_vs_target, plot_traces
 from estimator.experiments.config import CASES, CELLS
 from estimator.observation import WRENCH_COMPONENTS
-from estimator.plots import plot_output_vs_target, plot_traces
 from estimator.training.presets import CELL_NAMES
 
 _DPI = 100

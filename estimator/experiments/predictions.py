@@ -23,10 +23,11 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from estimator.dataset import Episode
+from estimator.data.episode_file import Episode
 from estimator.estimators.armax import ArmaxModel
 from estimator.estimators.rcnn import LoadedRCNN, SignalScaling, load_rcnn
-from estimator.evaluation import EpisodePrediction, describe_model, predict_streaming
+from estimator.evaluation.evaluate import EpisodePrediction, predict_streaming
+from estimator.model_info import describe_model
 from estimator.models.rcnn import tool_inputs
 from estimator.observation import FloatArray
 from estimator.registry import create

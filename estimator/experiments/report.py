@@ -12,9 +12,9 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from estimator.evaluation.plots import WRENCH_UNITS
 from estimator.experiments.config import CASES, CELLS
 from estimator.observation import WRENCH_COMPONENTS
-from estimator.plots import WRENCH_UNITS
 from estimator.training.presets import CELL_NAMES, PAPER_CNN_ITERATIONS, PAPER_LSTM_ITERATIONS_K
 
 #: Figure files of the report, by role.

@@ -37,14 +37,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from estimator.checkpoint import checkpoint_files
-from estimator.checks import check_device, check_out_dir
-from estimator.dataset import Episode, episode_info, list_episodes, read_episode
-from estimator.evaluation import (
+from estimator.checks import check_out_dir
+from estimator.data.episode_file import Episode, episode_info, list_episodes, read_episode
+from estimator.evaluation.evaluate import (
     GROUPS,
     EpisodePrediction,
     default_paper_tables,
-    describe_model,
     group_metrics,
     observations,
     read_paper_tables,
@@ -59,10 +57,12 @@ from estimator.experiments.predictions import (
     tool_noise,
 )
 from estimator.experiments.synthetic import write_synthetic_episodes
+from estimator.model_info import checkpoint_files, describe_model, run_dir_of
 from estimator.registry import create
 from estimator.signal_metrics import json_floats, pcc, rmse
+from estimator.torch_device import check_device
 from estimator.training.cnn_reuse import read_cnn_source
-from estimator.training.trainer import TrainOptions, run_dir_of, train, train_armax
+from estimator.training.trainer import TrainOptions, train, train_armax
 
 Log = Callable[[str], None]
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.dataset import EpisodeMeta, EpisodeWriter
+from estimator.data.episode_file import EpisodeMeta, EpisodeWriter
 
 
 def write_synthetic_episodes(

@@ -184,7 +184,7 @@ class RealtimePreprocessor:
 
 class FrameSequence(Protocol):
     """RGB frames read one at a time, with a length: an array (N, H, W, 3), a list of
-    frames, or an episode file's frames (`estimator.dataset.FrameReader`)."""
+    frames, or an episode file's frames (`estimator.data.episode_file.FrameReader`)."""
 
     def __len__(self) -> int: ...
 

@@ -8,7 +8,7 @@ from estimator.training.presets import (
     TrainingPlan,
     resolve_plan,
 )
-from estimator.training.trainer import TrainOptions, TrainResult, run_dir_of, train, train_armax
+from estimator.training.trainer import TrainOptions, TrainResult, train, train_armax
 
 __all__ = [
     "PRESETS",
@@ -21,7 +21,6 @@ __all__ = [
     "cached_frames",
     "extract_features",
     "resolve_plan",
-    "run_dir_of",
     "train",
     "train_armax",
 ]

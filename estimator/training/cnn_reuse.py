@@ -18,10 +18,10 @@ import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from estimator.checkpoint import checkpoint_files, read_model_header
-from estimator.dataset import parse_frame_size
+from estimator.checkpoint import read_model_header
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
+from estimator.model_info import checkpoint_files, parse_frame_size
 from estimator.models.rcnn import RCNNConfig
 from estimator.preprocessing import PreprocessConfig
 

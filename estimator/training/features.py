@@ -27,7 +27,7 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from estimator.dataset import read_episode
+from estimator.data.episode_file import read_episode
 from estimator.models.rcnn import Backbone
 from estimator.preprocessing import PreprocessConfig, RealtimePreprocessor, preprocess_offline
 

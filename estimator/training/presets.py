@@ -25,9 +25,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from estimator.losses import CNN_STAGE, LOSS_A, LOSS_B
 from estimator.models.rcnn import BACKBONES, CASES, RCNNConfig
 from estimator.models.recurrent import PAPER_TABLE3
+from estimator.training.losses import CNN_STAGE, LOSS_A, LOSS_B
 
 #: LSTM-stage loss weights alpha by name (the paper's losses A and B).
 LOSSES: dict[str, float] = {"A": LOSS_A.alpha, "B": LOSS_B.alpha}

@@ -17,9 +17,9 @@ import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
-from estimator.dataset import SequenceDataset
-from estimator.losses import LossConfig, cnn_stage_loss
+from estimator.data.sequence_dataset import SequenceDataset
 from estimator.signal_metrics import summary
+from estimator.training.losses import LossConfig, cnn_stage_loss
 from estimator.training.presets import CNNStageConfig
 
 

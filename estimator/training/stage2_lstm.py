@@ -18,12 +18,12 @@ import numpy.typing as npt
 import torch
 from torch import Tensor, nn
 
-from estimator.dataset import SequenceDataset
-from estimator.losses import lstm_stage_loss
+from estimator.data.sequence_dataset import SequenceDataset
 from estimator.models.rcnn import RCNNConfig
 from estimator.models.recurrent import RecurrentRegressor, RecurrentState
 from estimator.normalization import Normalizer
 from estimator.signal_metrics import summary
+from estimator.training.losses import lstm_stage_loss
 from estimator.training.presets import LSTMStageConfig
 
 #: The stream of `numpy.random.default_rng` the position jitter draws from, beside the

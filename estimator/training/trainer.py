@@ -55,8 +55,6 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from estimator.checkpoint import (
-    CheckpointFiles,
-    checkpoint_files,
     load_model,
     load_training_state,
     read_model_header,
@@ -64,26 +62,27 @@ from estimator.checkpoint import (
     save_training_state,
     signals_deferred,
 )
-from estimator.checks import check_device, check_out_dir, out_dir_problem
-from estimator.dataset import (
+from estimator.checks import check_out_dir, out_dir_problem
+from estimator.data.episode_file import (
     Episode,
-    SequenceDataset,
     common_frame_size,
     episode_info,
     list_episodes,
     read_episode,
-    split_by_episode,
-    tissue_texture,
-    window_starts,
 )
+from estimator.data.sequence_dataset import SequenceDataset, window_starts
+from estimator.data.splits import split_by_episode
+from estimator.data.stored_scenario import tissue_texture
 from estimator.estimators.armax import ArmaxModel, ArmaxOrders
-from estimator.estimators.rcnn import CASE_ESTIMATORS, SignalScaling
+from estimator.estimators.rcnn import SignalScaling
 from estimator.exceptions import ModelFileError
+from estimator.model_info import CASE_ESTIMATORS, CheckpointFiles, checkpoint_files, run_dir_of
 from estimator.models.rcnn import RCNN, tool_inputs
 from estimator.models.vgg16 import VGG16Regressor, load_torchvision_weights
 from estimator.normalization import Normalizer
 from estimator.preprocessing import PAPER_K, PreprocessConfig
 from estimator.signal_metrics import summary
+from estimator.torch_device import check_device
 from estimator.training.cnn_reuse import CNNSource, check_reusable, read_cnn_source
 from estimator.training.features import MODES, Mode, cached_features, cached_frames, state_digest
 from estimator.training.presets import (
@@ -658,12 +657,6 @@ class TrainResult(NamedTuple):
     plan: TrainingPlan
     history: dict[str, list[dict[str, Any]]]
     completed: bool
-
-
-def run_dir_of(out: str | os.PathLike[str]) -> Path:
-    """``<out>.run`` next to the model files."""
-    stem = checkpoint_files(Path(out)).config.with_suffix("")
-    return stem.with_name(stem.name + ".run")
 
 
 def _run_has_checkpoint(run_dir: Path) -> bool:

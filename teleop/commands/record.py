@@ -92,15 +92,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from teleop.record import (
-        RecordError,
-        RecordRequest,
-        RecordWorkerError,
-        check_inside,
-        exit_on_sigterm,
-        parse_size,
-        record_dataset,
-    )
+    from teleop.randomization import check_inside
+    from teleop.record_errors import RecordError, RecordWorkerError
+    from teleop.recording import RecordRequest, parse_size, record_dataset
+    from teleop.worker_pool import exit_on_sigterm
 
     exit_on_sigterm()  # `kill` stops the workers and leaves only whole episodes, like Ctrl-C
     try:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from estimator.cli import main
-from estimator.dataset import read_episode
+from estimator.data.episode_file import read_episode
 from estimator.estimators.armax import (
     ArmaxEstimator,
     ArmaxModel,
@@ -19,7 +19,7 @@ from estimator.estimators.armax import (
     _stabilize,
 )
 from estimator.estimators.rcnn import SignalScaling
-from estimator.evaluation import observations
+from estimator.evaluation.evaluate import observations
 from estimator.exceptions import ModelFileError
 from estimator.registry import create
 from tests.estimator.test_training import write_synthetic_episodes

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.ceiling import (
+from estimator.analysis.ceiling import (
     EpisodeGeometry,
     best_reference,
     geometry_of,
@@ -129,7 +129,7 @@ def test_the_surface_shift_comes_from_the_recorders_draw_line() -> None:
 def _write_pressing_episodes(directory: Path) -> list[str]:
     """Four recorded-like pushing episodes: one press each into tissues whose surface the
     "recorder" moved by -3 .. +3 mm (its draw line says so) and whose stiffness differs."""
-    from estimator.dataset import EpisodeMeta, EpisodeWriter
+    from estimator.data.episode_file import EpisodeMeta, EpisodeWriter
 
     n, ids = 120, []
     z = SURFACE + 0.006 - 0.012 * np.sin(np.linspace(0, np.pi, n))

@@ -15,7 +15,6 @@ from torch import nn
 
 from estimator.checkpoint import (
     FORMAT_VERSION,
-    checkpoint_files,
     load_model,
     load_training_state,
     read_model_header,
@@ -24,6 +23,7 @@ from estimator.checkpoint import (
     signals_deferred,
 )
 from estimator.exceptions import ModelFileError
+from estimator.model_info import checkpoint_files
 from estimator.models import RCNN, CompactCNN, RCNNConfig, RecurrentRegressor
 
 SMALL = RCNNConfig(input_size_px=32, feature_dim=16, hidden=8)

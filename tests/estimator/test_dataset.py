@@ -10,22 +10,20 @@ import h5py
 import numpy as np
 import pytest
 
-from estimator.dataset import (
-    PRE_V4_TEXTURE,
+from estimator.data.episode_file import (
     SCHEMA,
     EpisodeMeta,
     EpisodeWriter,
-    SequenceDataset,
     episode_info,
     list_episodes,
-    load_episode_arrays,
     read_episode,
     software_versions,
-    split_by_episode,
-    texture_mismatch,
-    tissue_texture,
 )
+from estimator.data.sequence_dataset import SequenceDataset, load_episode_arrays
+from estimator.data.splits import split_by_episode
+from estimator.data.stored_scenario import PRE_V4_TEXTURE, tissue_texture
 from estimator.exceptions import DatasetError
+from estimator.model_info import texture_mismatch
 from estimator.normalization import Normalizer
 from estimator.observation import Observation
 from estimator.preprocessing import PreprocessConfig

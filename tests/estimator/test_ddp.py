@@ -10,7 +10,7 @@ from pathlib import Path
 
 from estimator.estimators.rcnn import load_rcnn
 from estimator.experiments.synthetic import write_synthetic_episodes
-from estimator.training.trainer import run_dir_of
+from estimator.model_info import run_dir_of
 
 
 def test_two_processes_train_one_model(tmp_path: Path) -> None:

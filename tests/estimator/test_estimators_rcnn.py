@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from estimator.dataset import read_episode
+from estimator.data.episode_file import read_episode
 from estimator.estimators.rcnn import RCNNEstimator, load_rcnn
-from estimator.evaluation import observations, predict_streaming
+from estimator.evaluation.evaluate import observations, predict_streaming
 from estimator.exceptions import ModelFileError
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.observation import Observation

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator import evaluation
 from estimator.cli import main
 from estimator.estimators.rcnn import load_rcnn
-from estimator.evaluation import describe_model, select_episodes
+from estimator.evaluation import evaluate as evaluation
+from estimator.evaluation.evaluate import select_episodes
 from estimator.experiments.synthetic import write_synthetic_episodes
+from estimator.model_info import describe_model
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
 from estimator.training.trainer import TrainOptions, train
 from tests.estimator.test_dataset import damage_frames
@@ -66,7 +67,7 @@ def test_episode_mean_pcc_ignores_the_amplitude_of_each_episode() -> None:
     """Two episodes whose force is the estimate times 1 and times 5 (a stiffer tissue): the
     pooled PCC falls below 1, each episode's PCC and their mean stay 1; a component constant
     in one episode is averaged over the other episode only."""
-    from estimator.evaluation import EpisodePrediction, group_metrics
+    from estimator.evaluation.evaluate import EpisodePrediction, group_metrics
 
     t = np.linspace(0.0, 4.0, 200)
     shape = np.column_stack([np.sin(t), np.cos(t), -np.abs(np.sin(2 * t))] + [np.sin(3 * t)] * 3)
@@ -259,7 +260,7 @@ def test_pooled_pcc_from_moments_equals_pcc_of_the_concatenated_samples() -> Non
     """Moments combine exactly: pooled PCC of episodes counted w times each equals the PCC of
     the samples repeated that often; the BCa interval holds the point estimate and is
     seeded."""
-    from estimator.bootstrap import episode_moments, pcc_interval, pooled_pcc
+    from estimator.evaluation.bootstrap import episode_moments, pcc_interval, pooled_pcc
 
     rng = np.random.default_rng(1)
     eps = _episodes(rng, [1.0, 3.0, 0.5, 2.0, 1.5], noise=0.5)
@@ -282,7 +283,7 @@ def test_pooled_pcc_from_moments_equals_pcc_of_the_concatenated_samples() -> Non
 def test_paired_difference_of_an_estimator_with_itself_and_with_a_worse_one() -> None:
     """A against itself: difference 0, interval [0, 0], never ahead; against a noisier copy:
     ahead in every resample; other episodes are refused."""
-    from estimator.bootstrap import episode_moments, paired_difference
+    from estimator.evaluation.bootstrap import episode_moments, paired_difference
 
     rng = np.random.default_rng(2)
     eps = _episodes(rng, [1.0, 2.0, 1.0, 3.0, 1.0, 2.0], noise=0.1)
@@ -336,7 +337,7 @@ def test_compare_gives_no_interval_for_a_group_of_too_few_episodes(
 ) -> None:
     """A group of fewer than MIN_EPISODES episodes gets n/a for the interval and the share
     (null in the JSON) and a note saying why; a larger group gets both."""
-    from estimator.bootstrap import MIN_EPISODES, episode_moments
+    from estimator.evaluation.bootstrap import MIN_EPISODES, episode_moments
 
     rng = np.random.default_rng(3)
     eps = _episodes(rng, [1.0, 2.0, 1.0, 3.0, 2.0], noise=0.1)
@@ -368,8 +369,8 @@ def test_pcc_interval_is_null_below_the_bootstrap_minimum() -> None:
     """A group of fewer than bootstrap.MIN_EPISODES episodes has nothing to resample: its
     pcc_ci95 is null (as compare's interval), not a zero-width interval that claims
     certainty; from the minimum on, the interval holds the pooled PCC."""
-    from estimator.bootstrap import MIN_EPISODES
-    from estimator.evaluation import EpisodePrediction, group_metrics
+    from estimator.evaluation.bootstrap import MIN_EPISODES
+    from estimator.evaluation.evaluate import EpisodePrediction, group_metrics
 
     rng = np.random.default_rng(0)
 

@@ -13,8 +13,8 @@ from PIL import Image
 from safetensors.numpy import load_file
 
 from estimator.cli import main
-from estimator.dataset import read_episode
-from estimator.evaluation import default_paper_tables
+from estimator.data.episode_file import read_episode
+from estimator.evaluation.evaluate import default_paper_tables
 from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS

@@ -11,8 +11,9 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from estimator import cli, inspection
-from estimator.dataset import EpisodeMeta, EpisodeWriter, read_episode
+from estimator import cli
+from estimator.analysis import inspection
+from estimator.data.episode_file import EpisodeMeta, EpisodeWriter, read_episode
 from estimator.preprocessing import PreprocessConfig, aspect_crop, preprocess_offline
 from tests.estimator.test_preprocessing import bar_scene
 

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from estimator.losses import (
+from estimator.training.losses import (
     CNN_STAGE,
     LOSS_A,
     LOSS_B,

@@ -10,10 +10,11 @@ import h5py
 import numpy as np
 import pytest
 
+from estimator.analysis.paired import pair_episodes, summarize
 from estimator.cli import main
-from estimator.dataset import DRAW_PREFIX, list_episodes, read_episode
+from estimator.data.episode_file import list_episodes, read_episode
+from estimator.data.stored_scenario import DRAW_PREFIX
 from estimator.experiments.synthetic import write_synthetic_episodes
-from estimator.paired import pair_episodes, summarize
 
 
 def _set_draw(path: Path, **draw: float) -> None:
@@ -25,7 +26,7 @@ def _set_draw(path: Path, **draw: float) -> None:
 def _metrics(directory: Path, out: Path, std_est: list[float]) -> Path:
     """A metrics.json whose target moments are each episode file's wrench (as `estimator
     evaluate` writes them) and whose Fz estimate of episode i has spread std_est[i]."""
-    from estimator.bootstrap import episode_moments
+    from estimator.evaluation.bootstrap import episode_moments
 
     eps = []
     for i, p in enumerate(list_episodes(directory)):

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from estimator.cli import READY_MARKER
 from estimator.exceptions import ProtocolError
 from estimator.observation import Observation, WrenchEstimate
-from estimator.protocol import (
+from estimator.transport.protocol import (
     HEADER_SIZE,
     MAGIC,
     PROTOCOL_VERSION,
+    READY_MARKER,
     UNKNOWN_SEQ,
     ControlCommand,
     Keys,
@@ -35,7 +35,7 @@ from estimator.protocol import (
     peek_header,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, TX_QUEUE_BATCHES, session_config
+from estimator.transport.session import PRIORITY, TX_QUEUE_BATCHES, session_config
 
 # Byte offsets in an observation (docs/protocol.md): header 12, fixed part 32, then float64s.
 X_TOOL_OFFSET = HEADER_SIZE + 32
@@ -124,7 +124,7 @@ def test_a_jpeg_frame_is_sized_from_its_header_before_it_is_decoded(
     being decoded."""
     import cv2
 
-    from estimator import protocol
+    from estimator.transport import protocol
 
     obs = make_obs(n_frames=1)
     obs.frames = [np.zeros((48, 64, 3), dtype=np.uint8)]

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.dataset import read_episode
+from estimator.data.episode_file import read_episode
 from estimator.preprocessing.pipeline import PreprocessConfig, RealtimePreprocessor, _input_box
 from estimator.preprocessing.roi import RoiConfig
 from robots.scene_builder import project_point
 from robots.scene_config import CameraConfig
-from teleop.record import RecordRequest, record_dataset
+from teleop.recording import RecordRequest, record_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 #: The first defaults, tuned on synthetic bars: the mask stayed empty on rendered episodes.

@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from estimator.cli import READY_MARKER
-from estimator.client import EstimatorClient, ServiceUnavailableError
 from estimator.observation import Observation
-from estimator.protocol import (
+from estimator.transport.client import EstimatorClient, ServiceUnavailableError
+from estimator.transport.protocol import (
     HEADER_SIZE,
+    READY_MARKER,
     UNKNOWN_SEQ,
     StatusKind,
     StatusMessage,
@@ -33,7 +33,7 @@ from estimator.protocol import (
     encode_observation,
     peek_seq,
 )
-from estimator.zenoh_session import free_loopback_port, session_config
+from estimator.transport.session import free_loopback_port, session_config
 from tests.plugin_env import listening_sockets
 
 X_TOOL_OFFSET = HEADER_SIZE + 32  # docs/protocol.md
@@ -442,7 +442,7 @@ def test_child_exits_when_its_parent_is_killed(tmp_path: Path) -> None:
     script = tmp_path / "parent.py"
     script.write_text(
         "import sys, time\n"
-        "from estimator.client import EstimatorClient\n"
+        "from estimator.transport.client import EstimatorClient\n"
         "c = EstimatorClient.spawn('zero')\n"
         "print(c.pid, flush=True)\n"
         "time.sleep(60)\n"
@@ -464,7 +464,7 @@ def test_exit_without_close_stops_the_child(tmp_path: Path) -> None:
     """A program that forgets close() still exits promptly, and its service is already gone."""
     script = tmp_path / "forgetful.py"
     script.write_text(
-        "from estimator.client import EstimatorClient\n"
+        "from estimator.transport.client import EstimatorClient\n"
         "c = EstimatorClient.spawn('zero')\n"
         "print(c.pid, flush=True)\n"
     )

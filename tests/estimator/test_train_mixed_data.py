@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 from estimator.cli import main
-from estimator.dataset import common_frame_size, episode_info, frame_size_mismatch
+from estimator.data.episode_file import common_frame_size, episode_info
 from estimator.exceptions import DatasetError
 from estimator.experiments.synthetic import write_synthetic_episodes
+from estimator.model_info import frame_size_mismatch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

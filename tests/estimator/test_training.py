@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from estimator.checkpoint import checkpoint_files, load_model, read_model_header
+from estimator.checkpoint import load_model, read_model_header
 from estimator.cli import main
-from estimator.estimators.armax import ARMAX_FORMAT
 from estimator.estimators.rcnn import load_rcnn
 from estimator.experiments.synthetic import write_synthetic_episodes
+from estimator.model_info import ARMAX_FORMAT, checkpoint_files, run_dir_of
 from estimator.models import RCNN
 from estimator.models.recurrent import PAPER_TABLE3
 from estimator.preprocessing import PreprocessConfig
@@ -36,7 +36,6 @@ from estimator.training.trainer import (
     epoch_batches,
     iterations_per_epoch,
     prepare_data,
-    run_dir_of,
     train,
     train_armax,
 )

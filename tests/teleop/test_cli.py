@@ -153,7 +153,7 @@ def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> Non
     """`teleop run` notes (stderr and report) when the scenario draws another tissue look
     than the video model's training frames showed; not for tool-only models, models that do
     not say, or files that are not model JSON (loading reports those)."""
-    from estimator.checkpoint import MODEL_FORMAT
+    from estimator.model_info import MODEL_FORMAT
     from teleop.session import scene_mismatch
 
     def model(name: str, case: str, textures: object) -> Path:
@@ -182,7 +182,7 @@ def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> Non
 def test_the_shipped_rcnn_says_what_it_learned_from() -> None:
     """The shipped RCNN records the tissue look of its training frames, and the default
     scene draws that look."""
-    from estimator.evaluation import describe_model, scene_mismatch
+    from estimator.model_info import describe_model, scene_mismatch
     from robots.scene_config import TissueConfig
 
     info = describe_model(ROOT / "models" / "rcnn_compact_IIIA.json")

@@ -32,11 +32,15 @@ import pytest
 import zenoh
 
 from estimator.base import Estimator
-from estimator.cli import READY_MARKER
-from estimator.client import ClientStats, EstimatorClient, ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
-from estimator.protocol import HEADER_SIZE, encode_observation, encode_wrench
-from estimator.zenoh_session import free_loopback_port, session_config
+from estimator.transport.client import ClientStats, EstimatorClient, ServiceUnavailableError
+from estimator.transport.protocol import (
+    HEADER_SIZE,
+    READY_MARKER,
+    encode_observation,
+    encode_wrench,
+)
+from estimator.transport.session import free_loopback_port, session_config
 from teleop.cli import main as teleop_main
 from teleop.estimator_link import InProcessLink, Supervisor
 from teleop.report import build_report, write_report
@@ -62,10 +66,9 @@ def plugins(plugin_env: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> None
     for path in reversed(plugin_env["PYTHONPATH"].split(os.pathsep)[:2]):
         monkeypatch.syspath_prepend(path)
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
-    monkeypatch.setattr(registry, "_entry_points_loaded", False)
-    # Load them now: the registry's lazy first load is not thread-safe (two loops starting
-    # at once in threads could see the flag set before the plugins are in).
+    # Load them now, before loops start in threads.
     assert "counter-estimator" in registry.available()
+    registry.factory("counter-estimator")
 
 
 class HookedLink:

@@ -17,21 +17,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.dataset import list_episodes, read_episode
-from teleop.record import (
-    LOCK_NAME,
-    EpisodeDraw,
-    RecordError,
+from estimator.data.episode_file import list_episodes, read_episode
+from teleop.randomization import EpisodeDraw, draw_episode, outside_bands
+from teleop.record_errors import RecordError
+from teleop.recording import (
     RecordRequest,
-    draw_episode,
-    lock_out_dir,
-    outside_bands,
     parse_size,
     plan_episodes,
     record_dataset,
     record_episode,
 )
 from teleop.scenario import Range, load_scenario
+from teleop.worker_pool import LOCK_NAME, lock_out_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 RECORD_SCENARIOS = [
@@ -171,7 +168,7 @@ def test_a_stop_before_the_writer_block_is_entered_leaves_no_tmp(
     """A worker's SIGTERM (SystemExit) between the writer creating its .tmp and its `with`
     block being entered (a recorder killed the moment its workers started) is past the
     writer's own clean-up: record_episode deletes the .tmp itself."""
-    from estimator.dataset import EpisodeWriter
+    from estimator.data.episode_file import EpisodeWriter
 
     plan = plan_episodes(RecordRequest(RECORD_SCENARIOS[:1], tmp_path, episodes=1))[0]
 
@@ -361,7 +358,7 @@ def test_exception_mid_episode_leaves_only_whole_episodes_and_resume_finishes(
 ) -> None:
     """An error inside episode 1 leaves episode 0 complete and no file of episode 1 (no .h5,
     no .tmp); the next run skips episode 0 and records the rest."""
-    from estimator.dataset import EpisodeWriter
+    from estimator.data.episode_file import EpisodeWriter
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     real_append = EpisodeWriter.append_observation
@@ -480,7 +477,7 @@ def test_a_rerun_removes_stale_tmp_files_and_notes_episodes_it_does_not_plan(
 
 KILL_SCRIPT = """
 import os, signal, sys
-from estimator.dataset import EpisodeWriter
+from estimator.data.episode_file import EpisodeWriter
 from teleop.cli import main
 real = EpisodeWriter.append_observation
 def append(self, obs):
@@ -527,7 +524,7 @@ def test_sigkilled_recorder_leaves_only_whole_episodes(tmp_path: Path) -> None:
 def _record_under_sigterm_handler(scns: list[Path], out: Path) -> object:
     """Record two episodes with the recorder's SIGTERM handler installed (as the CLI does);
     returns the exit code of the SystemExit it must end with."""
-    from teleop.record import exit_on_sigterm
+    from teleop.worker_pool import exit_on_sigterm
 
     previous = signal.getsignal(signal.SIGTERM)
     exit_on_sigterm()
@@ -544,7 +541,7 @@ def test_sigterm_unwinds_the_episode_being_written(
 ) -> None:
     """With exit_on_sigterm (the CLI and every worker install it), SIGTERM inside an episode
     exits with 143 and deletes that episode's .tmp: `kill` and Pool.terminate leave no debris."""
-    from estimator.dataset import EpisodeWriter
+    from estimator.data.episode_file import EpisodeWriter
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     real_append = EpisodeWriter.append_observation
@@ -566,7 +563,7 @@ def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
     """SIGTERM landing in a weakref callback, where Python drops the handler's SystemExit
     ("Exception ignored"), still ends the recording with 143 at the next observation and
     leaves no file of that episode (the audit's hang: the episode ran on and was renamed)."""
-    from estimator.dataset import EpisodeWriter
+    from estimator.data.episode_file import EpisodeWriter
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     real_append = EpisodeWriter.append_observation
@@ -598,12 +595,12 @@ def test_a_second_recorder_into_the_same_out_is_refused_naming_the_first(
 ) -> None:
     """While a recorder holds --out, `teleop record` into it exits 2 naming the holder's pid
     and writes nothing; a lock file whose holders are gone (left by kill -9) stops no one."""
-    from teleop import record
+    from teleop import recording
     from teleop.cli import main as teleop_main
 
     scns, out = tiny(tmp_path), tmp_path / "d"
     out.mkdir()
-    monkeypatch.setattr(record, "LOCK_WAIT_S", 0.0)
+    monkeypatch.setattr(recording, "LOCK_WAIT_S", 0.0)
     args = ["record", *map(str, scns), "--episodes", "1", "--out", str(out), "--quiet"]
     with lock_out_dir(out, wait_s=0.0):
         assert teleop_main(args) == 2
@@ -625,7 +622,7 @@ fault = os.environ.get("RECORD_FAULT")
 if fault:
     import time, weakref
     from pathlib import Path
-    from estimator.dataset import EpisodeWriter
+    from estimator.data.episode_file import EpisodeWriter
     real = EpisodeWriter.append_observation
 
     class Referent:

@@ -114,7 +114,7 @@ def test_sigterm_just_as_the_service_child_is_spawned_still_closes_it(
     """SIGTERM landing right after the `estimator serve` child is spawned, before the client
     has recorded it: exit 143 and the child gone when `teleop run` returns (it used to live
     on until its parent-pid watch saw the exit)."""
-    from estimator import client
+    from estimator.transport import client
 
     real_output = client._ChildOutput
     spawned: list[Any] = []

@@ -31,6 +31,13 @@ DEFAULT_PREFIX = "haptic_rcnn_teleop"
 #: `token` of a rejection notice when the rejected message's seq could not be read.
 UNKNOWN_SEQ = 2**64 - 1
 
+# The child-process handshake (docs/protocol.md, "Starting a service"): `estimator serve`
+# prints one line starting with READY_MARKER once its token is declared (the rest is JSON),
+# and exits with EXIT_OPEN_FAILED when its zenoh session could not be opened (e.g. the port
+# was taken), the one failure a client retries on another port.
+READY_MARKER = "estimator-service-ready"
+EXIT_OPEN_FAILED = 3
+
 WRENCH_DIM = 6
 MAX_FRAMES = 16
 MAX_FRAME_SIDE = 8192  # [px]

@@ -29,7 +29,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from estimator.dataset import DatasetError, list_episodes, read_episode, stored_draw
+from estimator.data.episode_file import list_episodes, read_episode
+from estimator.data.stored_scenario import stored_draw
+from estimator.exceptions import DatasetError
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from estimator.dataset import TASKS, Episode, PathLike
+from estimator.data.episode_file import TASKS, Episode, PathLike
 from estimator.observation import WRENCH_COMPONENTS
 from estimator.preprocessing import PreprocessConfig, Roi, RoiTracker, aspect_crop
 from estimator.preprocessing.spacetime import spacetime_indices_offline

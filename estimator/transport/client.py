@@ -32,11 +32,12 @@ import numpy as np
 import zenoh
 
 from estimator.atomic import signals_deferred
-from estimator.cli import EXIT_OPEN_FAILED, READY_MARKER
 from estimator.exceptions import EstimatorError, ProtocolError
 from estimator.observation import Observation, WrenchEstimate
-from estimator.protocol import (
+from estimator.transport.protocol import (
     DEFAULT_PREFIX,
+    EXIT_OPEN_FAILED,
+    READY_MARKER,
     UNKNOWN_SEQ,
     ControlCommand,
     Keys,
@@ -47,7 +48,7 @@ from estimator.protocol import (
     encode_observation,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, error_text, free_loopback_port, session_config
+from estimator.transport.session import PRIORITY, error_text, free_loopback_port, session_config
 
 #: Default wait for a spawned service to print its ready line (a model may load first) [s].
 START_TIMEOUT_S = 30.0

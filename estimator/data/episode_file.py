@@ -1,4 +1,4 @@
-"""Episode datasets: one HDF5 file per episode, written atomically, read lazily.
+"""The episode file format: one HDF5 file per episode, written atomically, read lazily.
 
 The schema is written down in docs/dataset.md. In short, per file: ``frames/cam{i}`` uint8
 (N, H, W, 3), chunked one frame per chunk and compressed; ``x_tool`` (N, 8), ``q`` (N, nq),
@@ -10,9 +10,8 @@ seed, resolved scenario (TOML text), software versions (JSON text), fps and came
   without error, so a crash never leaves a file that looks complete.
 - `read_episode`, `list_episodes` refuse corrupt and foreign files with `DatasetError` naming
   the file; so does reading frames (`Episode.open_frames`) from a damaged chunk.
-- `split_by_episode` splits whole episodes (never frames) into train and test.
-- `SequenceDataset` serves windows of T consecutive steps (T = 64 in the paper) as numpy arrays,
-  loading a few episodes at a time.
+Splits live in `estimator.data.splits`, training windows in `estimator.data.sequence_dataset`,
+what a stored scenario says in `estimator.data.stored_scenario`.
 """
 
 from __future__ import annotations
@@ -22,10 +21,7 @@ import json
 import math
 import os
 import platform
-import random
-import tomllib
-from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -37,13 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.exceptions import DatasetError
-from estimator.normalization import Normalizer
 from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, Observation
-from estimator.preprocessing.pipeline import (
-    PreprocessConfig,
-    RealtimePreprocessor,
-    preprocess_offline,
-)
 
 FloatArray = npt.NDArray[np.float64]
 ImageArray = npt.NDArray[np.uint8]
@@ -55,8 +45,6 @@ SCHEMA_VERSION = 1
 TASKS = ("push", "pull")
 #: File name endings `list_episodes` reads (``*.tmp`` leftovers of crashed writers are not).
 EPISODE_SUFFIXES = (".h5", ".hdf5")
-#: The paper's LSTM window [steps].
-PAPER_WINDOW = 64
 
 _SERIES_UNITS = {
     "x_tool": "m,m,m,1,1,1,rad,1",
@@ -80,56 +68,6 @@ _DEFAULT_PACKAGES = (
     "h5py",
     "torch",
 )
-
-
-#: The comment line of a recorded episode's `scenario_toml` that holds its randomized draw as
-#: JSON (`teleop record` writes it; docs/dataset.md).
-DRAW_PREFIX = "# draw: "
-
-
-def stored_draw(scenario_toml: str) -> dict[str, Any] | None:
-    """The draw recorded in a scenario's `DRAW_PREFIX` line, None without one.
-
-    Raises:
-        ValueError: The line's JSON is damaged or not an object.
-    """
-    for line in scenario_toml.splitlines():
-        if line.startswith(DRAW_PREFIX):
-            draw = json.loads(line[len(DRAW_PREFIX) :])
-            if not isinstance(draw, dict):
-                raise ValueError("the draw line is not a JSON object")
-            return draw
-    return None
-
-
-#: The tissue look of episodes recorded before `tissue.texture` existed (recipes v1-v3).
-PRE_V4_TEXTURE = "blotch"
-
-
-def tissue_texture(scenario_toml: str) -> str | None:
-    """The `tissue.texture` an episode's frames were drawn with, from its stored scenario:
-    `PRE_V4_TEXTURE` for a scenario written before the key existed (every recorded scenario
-    has every default written out), None for one without a tissue table (or no scenario)."""
-    try:
-        tissue = tomllib.loads(scenario_toml).get("tissue")
-    except tomllib.TOMLDecodeError:
-        return None
-    if not isinstance(tissue, dict):
-        return None
-    return str(tissue.get("texture", PRE_V4_TEXTURE))
-
-
-def texture_mismatch(trained: Sequence[str], shown: Iterable[str | None]) -> str | None:
-    """Why a video model that learned from frames of the tissue looks `trained` is not judged
-    on its own terms when shown `shown`, or None (also when `trained` is unknown, empty)."""
-    seen = sorted({t for t in shown if t is not None} - set(trained))
-    if not trained or not seen:
-        return None
-    return (
-        f"the model learned from frames with tissue.texture {', '.join(map(repr, trained))} "
-        f"and is shown {', '.join(map(repr, seen))}: its estimates include that mismatch (record "
-        "and train on that look, or set tissue.texture to the model's)"
-    )
 
 
 def software_versions(packages: Iterable[str] = _DEFAULT_PACKAGES) -> dict[str, str]:
@@ -692,15 +630,6 @@ def frame_size(info: EpisodeInfo, camera: int) -> tuple[int, int]:
     return (w, h)
 
 
-def parse_frame_size(value: Any) -> tuple[int, int] | None:
-    """A model file's ``meta.frame_size`` [width, height] [px] (None when absent or malformed:
-    models from before it was recorded)."""
-    if isinstance(value, list | tuple) and len(value) == 2:
-        if all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
-            return (value[0], value[1])
-    return None
-
-
 def common_frame_size(infos: Sequence[EpisodeInfo], camera: int) -> tuple[int, int]:
     """The (width, height) [px] camera `camera` has in every episode of `infos`.
 
@@ -730,293 +659,5 @@ def common_frame_size(infos: Sequence[EpisodeInfo], camera: int) -> tuple[int, i
     return next(iter(first))
 
 
-def frame_size_mismatch(
-    trained: Sequence[int] | None, shown: Iterable[tuple[int, int]]
-) -> str | None:
-    """Why a video model that learned from (width, height) [px] frames `trained` is not judged
-    on its own terms when shown frames of the sizes `shown`, or None (also when `trained` is
-    unknown: models trained before it was recorded).
-
-    Not an error: the preprocessing resizes any frame to the model's input, so the estimates
-    come, but the tissue and tool appear at another scale than the CNN learned.
-    """
-    if trained is None:
-        return None
-    t = (int(trained[0]), int(trained[1]))
-    other = sorted({(int(w), int(h)) for w, h in shown} - {t})
-    if not other:
-        return None
-    sizes = ", ".join(f"{w}x{h}" for w, h in other)
-    return (
-        f"the model learned from {t[0]}x{t[1]} frames and is shown {sizes} (width x height): "
-        "its estimates include that mismatch (record with --camera-size "
-        f"{t[0]}x{t[1]}, or train on this size)"
-    )
 
 
-# -- splitting ------------------------------------------------------------------------------
-
-
-class Split(NamedTuple):
-    """Episode files for training and for testing (disjoint)."""
-
-    train: tuple[Path, ...]
-    test: tuple[Path, ...]
-
-
-def split_by_episode(
-    paths: Sequence[PathLike],
-    test_fraction: float = 0.25,
-    *,
-    test: Iterable[str | PathLike] | None = None,
-    seed: int = 0,
-    stratify: bool = True,
-) -> Split:
-    """Split episodes, never frames, into train and test.
-
-    Args:
-        paths: Episode files.
-        test_fraction: Share of episodes for testing (per task if `stratify`); each task
-            with at least two episodes gets at least one test episode when > 0, and keeps at
-            least one training episode.
-        test: Explicit test episodes instead: episode ids, file names, stems or paths.
-        seed: Seed of the shuffle (the split is deterministic for a seed).
-        stratify: Split each task separately, so push and pull are both in train and test.
-
-    Raises:
-        ValueError: Unknown explicit test episodes, duplicate paths, or a bad fraction.
-        DatasetError: A file is corrupt or foreign.
-    """
-    ps = sorted(Path(p) for p in paths)
-    if len(set(ps)) != len(ps):
-        raise ValueError("split_by_episode: the same episode file is listed twice")
-    infos = [episode_info(p) for p in ps]
-    first_of: dict[str, Path] = {}
-    for info in infos:  # a copy under another name would sit on both sides of the split
-        other = first_of.setdefault(info.meta.episode_id, info.path)
-        if other != info.path:
-            raise ValueError(
-                f"{other} and {info.path} are the same episode {info.meta.episode_id!r} "
-                "(episode ids must be unique in a dataset: a copy, or two recordings merged?)"
-            )
-    if test is not None:
-        # each wanted name with the forms it may match: as given, and as a resolved path
-        wanted = {str(t): {str(t), str(Path(t).resolve())} for t in test}
-        chosen: set[Path] = set()
-        for info in infos:
-            keys = {info.meta.episode_id, info.path.name, info.path.stem, str(info.path)}
-            keys.add(str(info.path.resolve()))
-            for name in [n for n, forms in wanted.items() if forms & keys]:
-                chosen.add(info.path)
-                del wanted[name]
-        if wanted:
-            raise ValueError(f"unknown test episodes {sorted(wanted)} (ids, file names or paths)")
-        return Split(tuple(p for p in ps if p not in chosen), tuple(p for p in ps if p in chosen))
-    if not 0.0 <= test_fraction < 1.0:
-        raise ValueError(f"test_fraction must lie in [0, 1), got {test_fraction}")
-    groups: dict[str, list[Path]] = {}
-    for info in infos:
-        groups.setdefault(info.meta.task if stratify else "", []).append(info.path)
-    rng = random.Random(seed)
-    test_set: set[Path] = set()
-    for key in sorted(groups):
-        members = groups[key]
-        rng.shuffle(members)
-        n_test = round(test_fraction * len(members))
-        if test_fraction > 0 and len(members) >= 2:
-            n_test = min(max(n_test, 1), len(members) - 1)
-        test_set.update(members[:n_test])
-    return Split(tuple(p for p in ps if p not in test_set), tuple(p for p in ps if p in test_set))
-
-
-# -- training windows -----------------------------------------------------------------------
-
-EpisodeArrays = Mapping[str, npt.NDArray[Any]]
-
-
-class EpisodeSource(NamedTuple):
-    """One episode for `SequenceDataset`: its length and how to load its arrays."""
-
-    n_samples: int
-    load: Callable[[], EpisodeArrays]  # -> name -> (n_samples, ...) arrays
-    name: str = ""
-
-
-def load_episode_arrays(
-    path: PathLike,
-    normalizer: Normalizer | None = None,
-    camera: int | str | None = None,
-    preprocess: PreprocessConfig | None = None,
-    realtime: bool = False,
-) -> dict[str, npt.NDArray[Any]]:
-    """An episode's training arrays: float32, per step.
-
-    Keys: ``x_tool`` (N, 8) and ``wrench`` (N, 6), normalized if `normalizer` is given,
-    ``wrench_phys`` (N, 6) [N, N m]; with `camera` and `preprocess`, ``frames`` (N, 3, S, S):
-    offline space-time frames (the paper's training data) or, with `realtime`, the causal
-    ones the running estimator will see.
-    """
-    ep = read_episode(path)
-    x_tool, wrench = ep.x_tool, ep.wrench
-    if normalizer is not None:
-        x_tool, wrench = normalizer.normalize_tool(x_tool), normalizer.normalize_wrench(wrench)
-    out: dict[str, npt.NDArray[Any]] = {
-        "x_tool": x_tool.astype(np.float32),
-        "wrench": wrench.astype(np.float32),
-        "wrench_phys": ep.wrench.astype(np.float32),
-    }
-    if camera is not None:
-        cfg = preprocess or PreprocessConfig()
-        with ep.open_frames(camera) as ds:
-            if realtime:
-                pre = RealtimePreprocessor(cfg)
-                frames = np.empty((ep.n_samples, *cfg.output_shape), np.float32)
-                for t in range(ep.n_samples):
-                    frames[t] = pre.process(ds[t])
-            else:
-                frames = preprocess_offline(ds, cfg)
-        out["frames"] = frames
-    return out
-
-
-def window_starts(n_samples: int, window: int, stride: int = 1) -> range:
-    """Start indices of the windows of `window` steps inside an episode of `n_samples`."""
-    return range(0, max(0, n_samples - window + 1), stride)
-
-
-class SequenceDataset:
-    """Windows of `window` consecutive steps, never crossing an episode boundary.
-
-    Item i is a dict name -> (window, ...) array. Episodes shorter than `window` give no
-    window. Episodes are loaded on demand; `iter_batches` keeps at most
-    `episodes_in_memory` loaded at once.
-
-    Args:
-        sources: The episodes.
-        window: Steps per window T (paper: 64).
-        stride: Steps between the starts of consecutive windows.
-        cache_episodes: Episodes kept loaded for random access (`__getitem__`).
-    """
-
-    def __init__(
-        self,
-        sources: Sequence[EpisodeSource],
-        window: int = PAPER_WINDOW,
-        stride: int = 1,
-        cache_episodes: int = 1,
-    ) -> None:
-        if window < 1 or stride < 1 or cache_episodes < 1:
-            raise ValueError(
-                f"window, stride, cache_episodes must be >= 1, got "
-                f"{window}, {stride}, {cache_episodes}"
-            )
-        self.sources = list(sources)
-        self.window = window
-        self.stride = stride
-        self._starts = [window_starts(s.n_samples, window, stride) for s in self.sources]
-        self._offsets = np.cumsum([0] + [len(r) for r in self._starts])
-        self._cache: OrderedDict[int, EpisodeArrays] = OrderedDict()
-        self._cache_size = cache_episodes
-
-    @classmethod
-    def from_arrays(
-        cls, episodes: Sequence[EpisodeArrays], window: int = PAPER_WINDOW, stride: int = 1
-    ) -> SequenceDataset:
-        """Over in-memory episodes (e.g. CNN features per step)."""
-        sources = []
-        for i, arrays in enumerate(episodes):
-            lengths = {len(v) for v in arrays.values()}
-            if len(lengths) != 1:
-                raise ValueError(f"episode {i}: arrays of different lengths {sorted(lengths)}")
-            sources.append(EpisodeSource(lengths.pop(), _returns(arrays), f"episode {i}"))
-        return cls(sources, window, stride, cache_episodes=max(1, len(sources)))
-
-    @classmethod
-    def from_files(
-        cls,
-        paths: Sequence[PathLike],
-        normalizer: Normalizer | None = None,
-        window: int = PAPER_WINDOW,
-        stride: int = 1,
-        camera: int | str | None = None,
-        preprocess: PreprocessConfig | None = None,
-        realtime: bool = False,
-    ) -> SequenceDataset:
-        """Over episode files, loaded with `load_episode_arrays` when needed."""
-        sources = []
-        for p in paths:
-            info = episode_info(p)
-
-            def load(p: PathLike = p) -> EpisodeArrays:
-                return load_episode_arrays(p, normalizer, camera, preprocess, realtime)
-
-            sources.append(EpisodeSource(info.n_samples, load, str(p)))
-        return cls(sources, window, stride)
-
-    def __len__(self) -> int:
-        return int(self._offsets[-1])
-
-    def window_index(self, i: int) -> tuple[int, int]:
-        """(episode, start step) of window i."""
-        if not 0 <= i < len(self):
-            raise IndexError(f"window {i} out of range (0..{len(self) - 1})")
-        e = int(np.searchsorted(self._offsets, i, side="right")) - 1
-        return e, self._starts[e][i - int(self._offsets[e])]
-
-    def _episode(self, e: int) -> EpisodeArrays:
-        if e in self._cache:
-            self._cache.move_to_end(e)
-            return self._cache[e]
-        arrays = self.sources[e].load()
-        self._cache[e] = arrays
-        while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return arrays
-
-    def __getitem__(self, i: int) -> dict[str, npt.NDArray[Any]]:
-        e, s = self.window_index(i)
-        return {k: v[s : s + self.window] for k, v in self._episode(e).items()}
-
-    def iter_batches(
-        self,
-        batch_size: int,
-        *,
-        shuffle: bool = True,
-        seed: int = 0,
-        episodes_in_memory: int = 4,
-        drop_last: bool = False,
-    ) -> Iterator[dict[str, npt.NDArray[Any]]]:
-        """Batches name -> (B, window, ...), one pass over all windows.
-
-        With `shuffle`, episodes are visited in random order, `episodes_in_memory` at a time,
-        and windows are shuffled among the loaded ones (a batch mixes episodes).
-        """
-        if batch_size < 1 or episodes_in_memory < 1:
-            raise ValueError("batch_size and episodes_in_memory must be >= 1")
-        rng = random.Random(seed)
-        order = [e for e in range(len(self.sources)) if len(self._starts[e])]
-        if shuffle:
-            rng.shuffle(order)
-        pending: list[dict[str, npt.NDArray[Any]]] = []
-        for b in range(0, len(order), episodes_in_memory):
-            block = {e: self.sources[e].load() for e in order[b : b + episodes_in_memory]}
-            items = [(e, s) for e in block for s in self._starts[e]]
-            if shuffle:
-                rng.shuffle(items)
-            for e, s in items:
-                pending.append({k: v[s : s + self.window] for k, v in block[e].items()})
-                if len(pending) == batch_size:
-                    yield _collate(pending)
-                    pending = []
-            # windows still pending are views into this block: copy them before freeing it
-            pending = [{k: v.copy() for k, v in w.items()} for w in pending]
-        if pending and not drop_last:
-            yield _collate(pending)
-
-
-def _returns(arrays: EpisodeArrays) -> Callable[[], EpisodeArrays]:
-    return lambda: arrays
-
-
-def _collate(windows: list[dict[str, npt.NDArray[Any]]]) -> dict[str, npt.NDArray[Any]]:
-    return {k: np.stack([w[k] for w in windows]) for k in windows[0]}

@@ -18,8 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -28,30 +27,23 @@ import torch
 from tqdm import tqdm
 
 from estimator.base import Estimator
-from estimator.bootstrap import MIN_EPISODES, episode_moments, pcc_interval, pooled_pcc
-from estimator.checkpoint import MODEL_FORMAT, checkpoint_files
-from estimator.checks import check_device, check_out_dir
-from estimator.dataset import (
-    Episode,
-    frame_size_mismatch,
-    list_episodes,
-    parse_frame_size,
-    read_episode,
-    texture_mismatch,
-    tissue_texture,
-)
-from estimator.estimators.armax import ARMAX_FORMAT, ArmaxEstimator, armax_file
-from estimator.estimators.rcnn import (
-    CASE_ESTIMATORS,
-    LoadedRCNN,
-    RCNNEstimator,
-    load_rcnn,
-)
+from estimator.checks import check_out_dir
+from estimator.data.episode_file import Episode, list_episodes, read_episode
+from estimator.data.stored_scenario import tissue_texture
+from estimator.estimators.armax import ArmaxEstimator
+from estimator.estimators.rcnn import LoadedRCNN, RCNNEstimator, load_rcnn
+from estimator.evaluation.bootstrap import MIN_EPISODES, episode_moments, pcc_interval, pooled_pcc
+from estimator.evaluation.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
+from estimator.model_info import (
+    ModelInfo,
+    describe_model,
+    scene_mismatch,
+    size_mismatch,
+)
 from estimator.models.rcnn import tool_inputs
 from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
-from estimator.plots import WRENCH_UNITS, plot_output_vs_target, plot_traces
 from estimator.preprocessing import preprocess_offline
 from estimator.registry import create
 from estimator.signal_metrics import (
@@ -63,6 +55,7 @@ from estimator.signal_metrics import (
     rmse,
     summary,
 )
+from estimator.torch_device import check_device
 from estimator.training.features import extract_features
 
 EvalMode = Literal["realtime", "offline"]
@@ -70,109 +63,6 @@ EVAL_MODES: tuple[EvalMode, ...] = ("realtime", "offline")
 Selection = Literal["auto", "test", "all"]
 SELECTIONS: tuple[Selection, ...] = ("auto", "test", "all")
 GROUPS = ("push", "pull", "all")
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """What evaluation needs to know about a model file, read from its JSON.
-
-    Attributes:
-        path: The path given.
-        kind: "rcnn" (a checkpoint of `estimator train`) or "armax".
-        estimator: Registered estimator name that runs it.
-        uses_video: Whether it reads camera frames.
-        label: One line describing it (incl. "REDUCED" for reduced VGG16 runs).
-        fidelity: "paper", "reduced", "compact" or "" (ARMAX).
-        case: "I", "II", "III" or "armax".
-        loss: "A", "B" or "".
-        heldout: Episode ids held out in training ([] if unknown).
-        trained_on: The space-time frames its CNN learned from, "offline" or "realtime"
-            ("" when unknown or the model reads no video).
-        tissue_textures: The `tissue.texture` of its training episodes (() when unknown or
-            the model reads no video).
-        camera: Index of the camera whose frames it reads.
-        frame_size: (width, height) [px] of the frames it learned from (None when unknown or
-            the model reads no video).
-    """
-
-    path: str
-    kind: str
-    estimator: str
-    uses_video: bool
-    label: str
-    fidelity: str
-    case: str
-    loss: str
-    heldout: tuple[str, ...]
-    trained_on: str = ""
-    tissue_textures: tuple[str, ...] = ()
-    camera: int = 0
-    frame_size: tuple[int, int] | None = None
-
-
-def describe_model(path: str | os.PathLike[str]) -> ModelInfo:
-    """Read a model file's JSON and say how to run it.
-
-    Raises:
-        ModelFileError: Missing, unreadable, or neither an RCNN checkpoint nor an ARMAX model.
-    """
-    candidates = [checkpoint_files(Path(path)).config, armax_file(path)]
-    json_path = next((p for p in candidates if p.is_file()), None)
-    if json_path is None:
-        tried = " or ".join(dict.fromkeys(str(c) for c in candidates))
-        if Path(path).is_file():
-            raise ModelFileError(
-                f"{path}: not a model file; give MODEL.json (with MODEL.safetensors beside it "
-                f"for an RCNN) or its stem (looked for {tried})"
-            )
-        raise ModelFileError(f"{path}: no model file (looked for {tried})")
-    try:
-        data = json.loads(json_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{json_path}: not a readable JSON file ({exc})") from exc
-    fmt = data.get("format") if isinstance(data, dict) else None
-    meta = data.get("meta") or {} if isinstance(data, dict) else {}
-    heldout = tuple((meta.get("data") or {}).get("heldout", []))
-    if fmt == ARMAX_FORMAT:
-        label = str(meta.get("label", "ARMAX on tool data"))
-        return ModelInfo(str(path), "armax", "armax", False, label, "", "armax", "", heldout)
-    if fmt != MODEL_FORMAT or data.get("model_type") != "rcnn":
-        raise ModelFileError(
-            f"{json_path}: not an RCNN checkpoint nor an ARMAX model (format {fmt!r})"
-        )
-    config = data.get("config") or {}
-    case = str(config.get("case", "III"))
-    training = meta.get("training") or {}
-    return ModelInfo(
-        path=str(path),
-        kind="rcnn",
-        estimator=CASE_ESTIMATORS.get(case, "rcnn"),
-        uses_video=case in ("II", "III"),
-        label=str(training.get("label", "")),
-        fidelity=str(training.get("fidelity", "")),
-        case=case,
-        loss=str(training.get("loss", "")),
-        heldout=heldout,
-        trained_on=str(training.get("preprocessing") or "") if case in ("II", "III") else "",
-        tissue_textures=tuple(str(t) for t in (meta.get("data") or {}).get("tissue_textures", []))
-        if case in ("II", "III")
-        else (),
-        camera=int(meta.get("camera") or 0),
-        frame_size=parse_frame_size(meta.get("frame_size")) if case in ("II", "III") else None,
-    )
-
-
-def scene_mismatch(info: ModelInfo, textures: Iterable[str | None]) -> str | None:
-    """Why a video model's scores on episodes drawn with `textures` are not its own, or
-    None: a CNN that learned from one tissue look is shown another (docs/dataset.md, "The
-    tissue's look")."""
-    return texture_mismatch(info.tissue_textures, textures) if info.uses_video else None
-
-
-def size_mismatch(info: ModelInfo, sizes: Iterable[tuple[int, int]]) -> str | None:
-    """Why a video model's scores on frames of (width, height) `sizes` are not its own, or
-    None."""
-    return frame_size_mismatch(info.frame_size, sizes) if info.uses_video else None
 
 
 def select_episodes(

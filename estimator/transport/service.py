@@ -26,7 +26,7 @@ import zenoh
 from estimator.base import Estimator
 from estimator.exceptions import ProtocolError
 from estimator.observation import WrenchEstimate
-from estimator.protocol import (
+from estimator.transport.protocol import (
     UNKNOWN_SEQ,
     ControlCommand,
     Keys,
@@ -37,7 +37,7 @@ from estimator.protocol import (
     encode_wrench,
     peek_seq,
 )
-from estimator.zenoh_session import PRIORITY, session_config
+from estimator.transport.session import PRIORITY, session_config
 
 #: Most queued, not yet handled messages; beyond it observations are refused as overload.
 MAX_BACKLOG = 256

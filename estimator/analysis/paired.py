@@ -19,16 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from estimator.bootstrap import EpisodeMoments
-from estimator.dataset import (
-    DatasetError,
-    Episode,
-    episode_info,
-    list_episodes,
-    read_episode,
-    stored_draw,
-)
-from estimator.metrics_file import read_metrics
+from estimator.data.episode_file import Episode, episode_info, list_episodes, read_episode
+from estimator.data.stored_scenario import stored_draw
+from estimator.evaluation.bootstrap import EpisodeMoments
+from estimator.evaluation.metrics_file import read_metrics
+from estimator.exceptions import DatasetError
 from estimator.observation import WRENCH_COMPONENTS
 
 

@@ -1,0 +1,1 @@
+"""Research analyses: the tool-data ceiling, paired comparisons, dataset inspection."""

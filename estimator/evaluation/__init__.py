@@ -1,0 +1,1 @@
+"""Offline evaluation (research): scoring models on episodes, intervals, metrics.json, plots."""

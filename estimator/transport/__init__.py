@@ -1,0 +1,1 @@
+"""The process boundary: wire protocol, zenoh sessions, service, its child process, client."""
