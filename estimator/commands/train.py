@@ -215,7 +215,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from estimator.estimators.armax import ArmaxOrders
-    from estimator.training.trainer import TrainOptions, train, train_armax
+    from estimator.training.armax_fit import train_armax
+    from estimator.training.options import TrainOptions
+    from estimator.training.trainer import train
 
     cnn_epochs = args.cnn_epochs if args.cnn_epochs is not None else args.epochs
     lstm_epochs = args.lstm_epochs if args.lstm_epochs is not None else args.epochs

@@ -244,7 +244,7 @@ def paper_tables_candidates() -> list[Path]:
     ``docs/paper_tables.json``, then ``shared/paper/tables.json`` beside the repository (a
     clean clone in CI has shared/ next to it), then ``paper/tables.json`` in the working
     directory or the repository."""
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     return [
         repo / "docs" / "paper_tables.json",
         repo.parent / "shared" / "paper" / "tables.json",

@@ -61,8 +61,10 @@ from estimator.model_info import checkpoint_files, describe_model, run_dir_of
 from estimator.registry import create
 from estimator.signal_metrics import json_floats, pcc, rmse
 from estimator.torch_device import check_device
+from estimator.training.armax_fit import train_armax
 from estimator.training.cnn_reuse import read_cnn_source
-from estimator.training.trainer import TrainOptions, train, train_armax
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 
 Log = Callable[[str], None]
 

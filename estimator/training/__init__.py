@@ -1,6 +1,8 @@
 """Two-stage training of the paper's RCNN (§4-5): presets, stages, caches, orchestration."""
 
+from estimator.training.armax_fit import train_armax
 from estimator.training.features import cached_features, cached_frames, extract_features
+from estimator.training.options import TrainOptions, TrainResult
 from estimator.training.presets import (
     PRESETS,
     CNNStageConfig,
@@ -8,7 +10,7 @@ from estimator.training.presets import (
     TrainingPlan,
     resolve_plan,
 )
-from estimator.training.trainer import TrainOptions, TrainResult, train, train_armax
+from estimator.training.trainer import train
 
 __all__ = [
     "PRESETS",

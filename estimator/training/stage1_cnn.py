@@ -79,7 +79,7 @@ def _dataset(episodes: Sequence[FrameEpisode], clip: int) -> SequenceDataset:
 
 
 class CNNStage:
-    """Data, loss and held-out metrics of stage 1 (run by `trainer.run_stage`).
+    """Data, loss and held-out metrics of stage 1 (run by `stage_loop.run_stage`).
 
     Args:
         train: Training episodes.
@@ -114,10 +114,10 @@ class CNNStage:
         self._heldout = [held[int(i)] for i in picks] if len(held) else []
 
     def begin_epoch(self, epoch: int, seed: int) -> None:
-        """Nothing to draw per epoch (the `trainer.Stage` protocol)."""
+        """Nothing to draw per epoch (the `stage_loop.Stage` protocol)."""
 
     def refresh(self, model: nn.Module) -> None:
-        """Nothing to refresh: frames carry no state (the `trainer.Stage` protocol)."""
+        """Nothing to refresh: frames carry no state (the `stage_loop.Stage` protocol)."""
 
     def collate(self, indices: Iterable[int]) -> CNNBatch:
         """The batch of training clips `indices` (window indices of `windows`)."""

@@ -70,7 +70,7 @@ def _phi(arrays: Mapping[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
 
 
 class LSTMStage:
-    """Data, loss and held-out metrics of stage 2 (run by `trainer.run_stage`).
+    """Data, loss and held-out metrics of stage 2 (run by `stage_loop.run_stage`).
 
     Args:
         train: Training episodes.

@@ -22,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,10 +34,10 @@ import zenoh
 from estimator.atomic import signals_deferred
 from estimator.exceptions import EstimatorError, ProtocolError
 from estimator.observation import Observation, WrenchEstimate
+from estimator.transport.child_process import ChildOutput, ServiceChild, start_child, stop_process
 from estimator.transport.protocol import (
     DEFAULT_PREFIX,
     EXIT_OPEN_FAILED,
-    READY_MARKER,
     UNKNOWN_SEQ,
     ControlCommand,
     Keys,
@@ -48,7 +48,7 @@ from estimator.transport.protocol import (
     encode_observation,
     peek_seq,
 )
-from estimator.transport.session import PRIORITY, error_text, free_loopback_port, session_config
+from estimator.transport.session import PRIORITY, error_text, session_config
 
 #: Default wait for a spawned service to print its ready line (a model may load first) [s].
 START_TIMEOUT_S = 30.0
@@ -58,17 +58,14 @@ CONNECT_TIMEOUT_S = 10.0
 WAIT_TIMEOUT_S = 1.0
 #: Default wait for the service to acknowledge a reset [s].
 RESET_TIMEOUT_S = 2.0
-#: close(): wait after SHUTDOWN, then after SIGTERM, then after SIGKILL [s].
+#: close(): wait after SHUTDOWN before SIGTERM (then `child_process.stop_process`) [s].
 SHUTDOWN_WAIT_S = 2.0
-TERMINATE_WAIT_S = 2.0
-KILL_WAIT_S = 5.0
 #: Longest single block inside wait_for, so a child that died silently is noticed [s].
 _WAKE_S = 0.05
 #: Most observations waiting for an answer / remembered as given up, before the oldest go.
 _MAX_PENDING = 4096
 #: Spawn attempts when the chosen port was taken between choosing and binding.
 _SPAWN_ATTEMPTS = 3
-_OUTPUT_TAIL_LINES = 40
 #: How long a client waits for another client's claim on a service to go before it refuses
 #: the service [s] (a client that has just closed may still be withdrawing it).
 _CLAIM_S = 1.0
@@ -115,47 +112,6 @@ class ClientStats:
         return out
 
 
-class _ChildOutput:
-    """Drains a child's merged stdout/stderr on a thread; keeps a tail and the ready line."""
-
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
-        self.tail: deque[str] = deque(maxlen=_OUTPUT_TAIL_LINES)
-        self.ready: dict[str, Any] | None = None
-        self.ready_event = threading.Event()
-        self._thread = threading.Thread(target=self._drain, args=(proc,), daemon=True)
-        self._thread.start()
-
-    def _drain(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if self.ready is None and line.startswith(READY_MARKER):
-                try:
-                    self.ready = json.loads(line[len(READY_MARKER) :])
-                except json.JSONDecodeError:
-                    self.ready = {}
-                self.ready_event.set()
-            else:
-                self.tail.append(line.rstrip("\n"))
-        proc.stdout.close()
-        self.ready_event.set()  # EOF: the child is gone, wake the waiter
-
-    def join(self, timeout_s: float) -> None:
-        self._thread.join(timeout_s)
-
-    def text(self) -> str:
-        return "\n".join(self.tail) or "(no output)"
-
-
-@dataclass
-class _Child:
-    """A spawned service: its process, its output, where it listens, its keys."""
-
-    process: subprocess.Popen[str]
-    output: _ChildOutput
-    endpoint: str
-    keys: Keys
-
-
 class EstimatorClient:
     """Talks to one estimator service; build it with `spawn` or `connect`.
 
@@ -182,8 +138,8 @@ class EstimatorClient:
         self._start_timeout_s = start_timeout_s
         #: Keep a second service started, model loaded, for `restart` to take over.
         self._standby_wanted = standby and spawn_command is not None
-        self._standby: _Child | None = None
-        self._output: _ChildOutput | None = None
+        self._standby: ServiceChild | None = None
+        self._output: ChildOutput | None = None
         self._session: zenoh.Session | None = None
         self._obs_pub: zenoh.Publisher | None = None
         self._control_pub: zenoh.Publisher | None = None
@@ -289,7 +245,7 @@ class EstimatorClient:
             raise
         return client
 
-    def _start(self, standby: _Child | None = None) -> None:
+    def _start(self, standby: ServiceChild | None = None) -> None:
         """Start (or, given `standby`, take over) the child and open the session."""
         deadline = time.monotonic() + self._start_timeout_s
         self._starting = True
@@ -311,21 +267,10 @@ class EstimatorClient:
             self._starting = False
         self._alive = True
 
-    def _popen(self, keys: Keys) -> _Child:
+    def _popen(self, keys: Keys) -> ServiceChild:
         """Start one `estimator serve` child under `keys` on a free loopback port."""
         assert self._spawn_command is not None
-        env = dict(self._spawn_env if self._spawn_env is not None else os.environ)
-        env.setdefault("PYTHONUNBUFFERED", "1")
-        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        proc = subprocess.Popen(
-            [*self._spawn_command, "--run-id", keys.run_id, "--listen", endpoint],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-        )
-        return _Child(proc, _ChildOutput(proc), endpoint, keys)
+        return start_child(self._spawn_command, keys, self._spawn_env)
 
     def _launch_standby(self) -> None:
         """Start the standby child, if wanted and none runs; returns at once (it loads in
@@ -337,10 +282,10 @@ class EstimatorClient:
     def _stop_standby(self) -> None:
         standby, self._standby = self._standby, None
         if standby is not None:
-            _stop_process(standby.process, 0.0)
+            stop_process(standby.process, 0.0)
             standby.output.join(1.0)
 
-    def _adopt(self, standby: _Child, deadline: float) -> None:
+    def _adopt(self, standby: ServiceChild, deadline: float) -> None:
         """Make the standby child this client's service (its keys and endpoint)."""
         self.process, self._output = standby.process, standby.output
         self.keys, self.endpoints = standby.keys, [standby.endpoint]
@@ -607,7 +552,7 @@ class EstimatorClient:
         session, self._session = self._session, None
         self._obs_pub = self._control_pub = None
         if proc is not None:
-            _stop_process(proc, SHUTDOWN_WAIT_S if graceful else 0.0)
+            stop_process(proc, SHUTDOWN_WAIT_S if graceful else 0.0)
             if self._output is not None:
                 self._output.join(1.0)
             self.process = None
@@ -752,24 +697,6 @@ class EstimatorClient:
 
     def _output_note(self) -> str:
         return f"; its output ends with:\n{self._output.text()}" if self._output else ""
-
-
-def _stop_process(proc: subprocess.Popen[str], shutdown_wait_s: float) -> None:
-    """Wait for a SHUTDOWN to take effect, then SIGTERM, then SIGKILL; always reaps."""
-    for step, wait_s in (
-        (None, shutdown_wait_s),
-        (proc.terminate, TERMINATE_WAIT_S),
-        (proc.kill, KILL_WAIT_S),
-    ):
-        if proc.poll() is not None:
-            break
-        if step is not None:
-            step()
-        try:
-            proc.wait(timeout=wait_s)
-            break
-        except subprocess.TimeoutExpired:
-            continue
 
 
 def _open(endpoints: Sequence[str]) -> zenoh.Session:

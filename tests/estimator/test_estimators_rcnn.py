@@ -17,7 +17,8 @@ from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.observation import Observation
 from estimator.preprocessing import RealtimePreprocessor
 from estimator.registry import create
-from estimator.training.trainer import TrainOptions, train
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 

@@ -17,7 +17,8 @@ from estimator.evaluation.evaluate import select_episodes
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.model_info import describe_model
 from estimator.signal_metrics import json_floats, mre, pcc, rmse, signal_metrics, summary
-from estimator.training.trainer import TrainOptions, train
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 from tests.estimator.test_dataset import damage_frames
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread

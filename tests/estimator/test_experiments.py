@@ -19,7 +19,8 @@ from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
 from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
-from estimator.training.trainer import TrainOptions, train
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 

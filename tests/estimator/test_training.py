@@ -22,7 +22,9 @@ from estimator.models import RCNN
 from estimator.models.recurrent import PAPER_TABLE3
 from estimator.preprocessing import PreprocessConfig
 from estimator.training import features, trainer
+from estimator.training.armax_fit import train_armax
 from estimator.training.features import cached_features, cached_frames, extract_features
+from estimator.training.options import TrainOptions
 from estimator.training.presets import (
     CPU_TOOL_INPUT_SCALE,
     CPU_TOOL_ONLY_DROPOUT,
@@ -31,14 +33,8 @@ from estimator.training.presets import (
     resolve_plan,
 )
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode, augment_clips
-from estimator.training.trainer import (
-    TrainOptions,
-    epoch_batches,
-    iterations_per_epoch,
-    prepare_data,
-    train,
-    train_armax,
-)
+from estimator.training.stage_loop import epoch_batches, iterations_per_epoch
+from estimator.training.trainer import prepare_data, train
 from tests.estimator.test_dataset import damage_frames
 
 CPU = torch.device("cpu")

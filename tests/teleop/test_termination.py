@@ -114,9 +114,9 @@ def test_sigterm_just_as_the_service_child_is_spawned_still_closes_it(
     """SIGTERM landing right after the `estimator serve` child is spawned, before the client
     has recorded it: exit 143 and the child gone when `teleop run` returns (it used to live
     on until its parent-pid watch saw the exit)."""
-    from estimator.transport import client
+    from estimator.transport import child_process
 
-    real_output = client._ChildOutput
+    real_output = child_process.ChildOutput
     spawned: list[Any] = []
 
     def output_then_killed(proc: Any) -> Any:
@@ -125,7 +125,7 @@ def test_sigterm_just_as_the_service_child_is_spawned_still_closes_it(
         signal.raise_signal(signal.SIGTERM)
         return out
 
-    monkeypatch.setattr(client, "_ChildOutput", output_then_killed)
+    monkeypatch.setattr(child_process, "ChildOutput", output_then_killed)
     argv = ["run", str(PUSH), "--estimator", "oracle", "--set", "duration_s=0.05"]
     assert main([*argv, "--out", str(tmp_path / "out"), "--quiet"]) == 128 + signal.SIGTERM
     assert "stopped by SIGTERM" in capsys.readouterr().err
