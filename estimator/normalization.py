@@ -24,9 +24,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS
+from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, FloatArray
 
-FloatArray = npt.NDArray[np.float64]
 WrenchOffset = Literal["midrange", "none"]
 
 SCHEMA = "haptic-rcnn-teleop/normalizer"

@@ -3,13 +3,11 @@
 All inputs are time series sampled every `dt_s`, one row per tick: (N,) or (N, C). Results are
 small frozen dataclasses whose `to_dict` is JSON-ready (nan becomes None).
 
-Conventions for degenerate signals: a Pearson correlation whose *reference* (the true or ideal
-signal) is constant is undefined, nan, whatever the other side does: there is nothing to follow,
-so no estimator scores on it (as the NRMSE with a zero reference). A correlation whose
-*estimate* or *displayed* side is constant while the reference varies is 0.0: the reference moved
-and nothing followed it, so the `zero` estimator scores 0 rather than dropping out of tables.
-A lag, NRMSE or impedance ratio that is undefined (constant signals, zero reference, no motion)
-is nan.
+PCC, pooled PCC, RMSE and NRMSE, with their rule for constant signals, are
+`estimator.signal_metrics`' (the one implementation, shared with `estimator evaluate`): a PCC
+whose reference (true or ideal signal) is constant is nan, one whose estimate or displayed side
+alone is constant is 0.0. A lag, NRMSE or impedance ratio that is undefined (constant signals,
+zero reference, no motion) is nan.
 """
 
 from __future__ import annotations
@@ -20,9 +18,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from estimator.observation import FloatArray
+from estimator.signal_metrics import (
+    constant_columns,
+    json_safe,
+    nrmse,
+    pcc,
+    pooled_pcc,
+    rmse,
+    vector_rmse,
+)
 
 #: Tolerance of the passivity test: a run is passive if E(n) >= -PASSIVITY_EPSILON_J for all n.
 #: 1 mJ is about 2 % of the energy a 3 N press over 2 cm puts in, and well above the rounding
@@ -38,21 +44,11 @@ PASSIVITY_RELATIVE_EPSILON = 0.05
 OSCILLATION_CUTOFF_HZ = 10.0
 
 
-def _json(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, tuple | list):
-        return [_json(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _json(x) for k, x in v.items()}
-    return v
-
-
 class _Result:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists, nan and inf become None)."""
         assert dataclasses.is_dataclass(self)
-        return {f.name: _json(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return {f.name: json_safe(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
 def _2d(x: FloatArray) -> FloatArray:
@@ -72,51 +68,6 @@ def _same_shape(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
 # --- basic statistics -----------------------------------------------------------------------
 
 
-def rmse(actual: FloatArray, reference: FloatArray) -> FloatArray:
-    """Root-mean-square error per column, (C,)."""
-    a, r = _same_shape(actual, reference)
-    return np.sqrt(np.mean((a - r) ** 2, axis=0))
-
-
-def pcc(actual: FloatArray, reference: FloatArray) -> FloatArray:
-    """Pearson correlation per column, (C,).
-
-    nan where the reference column is constant (undefined); else 0.0 where the actual column
-    is constant.
-    """
-    a, r = _same_shape(actual, reference)
-    ref_constant = _constant(r)
-    ok = ~(_constant(a) | ref_constant)
-    a = a - a.mean(axis=0)
-    r = r - r.mean(axis=0)
-    out = np.zeros(a.shape[1])
-    out[ref_constant] = math.nan
-    num = np.sum(a * r, axis=0)[ok]
-    out[ok] = num / np.sqrt(np.sum(a * a, axis=0)[ok] * np.sum(r * r, axis=0)[ok])
-    return out
-
-
-def _constant(x: FloatArray) -> npt.NDArray[np.bool_]:
-    """Per column: constant up to rounding, (C,)."""
-    return np.ptp(x, axis=0) <= 1e-12 * np.maximum(np.max(np.abs(x), axis=0), 1.0)
-
-
-def pooled_pcc(actual: FloatArray, reference: FloatArray) -> float:
-    """Pearson correlation of vector signals, pooled over components (each centred on its mean).
-
-    Components weigh by their variance, so the dominant force axis dominates. nan if the
-    reference is constant in every component (undefined); else 0.0 if `actual` is.
-    """
-    a, r = _same_shape(actual, reference)
-    if np.all(_constant(r)):
-        return math.nan
-    if np.all(_constant(a)):
-        return 0.0
-    a = a - a.mean(axis=0)
-    r = r - r.mean(axis=0)
-    return float(np.sum(a * r)) / math.sqrt(float(np.sum(a * a)) * float(np.sum(r * r)))
-
-
 def lag_s(reference: FloatArray, delayed: FloatArray, dt_s: float, max_lag_s: float = 0.5) -> float:
     """Lag of `delayed` behind `reference` [s] from the peak of their cross-correlation.
 
@@ -127,7 +78,7 @@ def lag_s(reference: FloatArray, delayed: FloatArray, dt_s: float, max_lag_s: fl
     value would be the bound, not a measurement).
     """
     r, d = _same_shape(reference, delayed)
-    if np.all(_constant(r)) or np.all(_constant(d)):
+    if np.all(constant_columns(r)) or np.all(constant_columns(d)):
         return math.nan
     r = r - r.mean(axis=0)
     d = d - d.mean(axis=0)
@@ -164,8 +115,8 @@ class EstimationMetrics(_Result):
 def estimation_metrics(true_wrench: FloatArray, estimated_wrench: FloatArray) -> EstimationMetrics:
     """Per-component RMSE and PCC of estimates against ground truth, each (N, 6)."""
     return EstimationMetrics(
-        tuple(rmse(estimated_wrench, true_wrench).tolist()),
-        tuple(pcc(estimated_wrench, true_wrench).tolist()),
+        tuple(rmse(true_wrench, estimated_wrench).tolist()),
+        tuple(pcc(true_wrench, estimated_wrench).tolist()),
     )
 
 
@@ -202,16 +153,14 @@ def transparency_metrics(
         max_lag_s: Largest lag searched [s].
     """
     d, i = _same_shape(f_display_N, f_ideal_N)
-    err = float(np.sqrt(np.mean(np.sum((d - i) ** 2, axis=1))))
-    ref = float(np.sqrt(np.mean(np.sum(i * i, axis=1))))
     pos = math.nan
     if x_target_m is not None and x_tool_m is not None:
         a, b = _same_shape(x_target_m, x_tool_m)
         pos = float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
     return TransparencyMetrics(
-        force_rmse_N=err,
-        force_nrmse=err / ref if ref > 0.0 else math.nan,
-        force_pcc=pooled_pcc(d, i),
+        force_rmse_N=vector_rmse(i, d),
+        force_nrmse=nrmse(i, d),
+        force_pcc=pooled_pcc(i, d),
         lag_ms=lag_s(i, d, dt_s, max_lag_s) * 1e3,
         position_rmse_m=pos,
     )

@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from estimator.atomic import atomic_write  # noqa: E402
 from estimator.observation import WRENCH_COMPONENTS  # noqa: E402
+from estimator.signal_metrics import json_safe  # noqa: E402
 from teleop.feedback import MAX_AGE_SLACK_S  # noqa: E402
 from teleop.metrics import (  # noqa: E402
     PASSIVITY_EPSILON_J,
@@ -32,24 +33,6 @@ from teleop.metrics import (  # noqa: E402
 from teleop.operator import Palpate  # noqa: E402
 from teleop.runner import RunLog  # noqa: E402
 from teleop.scenario import Scenario  # noqa: E402
-
-
-def _clean(v: Any) -> Any:
-    """JSON-able: numpy to Python, nan/inf to None."""
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _clean(v.tolist())
-    if isinstance(v, np.bool_ | bool):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    return v
 
 
 def outage_spans(supervisor: dict[str, Any], end_s: float) -> list[tuple[float, float]]:
@@ -193,7 +176,7 @@ def build_report(
         "feedback": log.feedback_stats,
         "link": {k: v for k, v in log.link_stats.items()},
     }
-    return _clean(report)
+    return json_safe(report)
 
 
 def write_report(out: Path, report: dict[str, Any]) -> Path:

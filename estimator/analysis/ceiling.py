@@ -32,8 +32,7 @@ import numpy.typing as npt
 from estimator.data.episode_file import list_episodes, read_episode
 from estimator.data.stored_scenario import stored_draw
 from estimator.exceptions import DatasetError
-
-FloatArray = npt.NDArray[np.float64]
+from estimator.observation import FloatArray
 
 #: Grasper opening below which the jaws count as closed (X_tool's last entry, 1 = open).
 CLOSED_BELOW = 0.5

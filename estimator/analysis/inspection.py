@@ -26,11 +26,9 @@ import numpy.typing as npt
 from tqdm import tqdm
 
 from estimator.data.episode_file import TASKS, Episode, PathLike
-from estimator.observation import WRENCH_COMPONENTS
+from estimator.observation import WRENCH_COMPONENTS, FloatArray
 from estimator.preprocessing import PreprocessConfig, Roi, RoiTracker, aspect_crop
 from estimator.preprocessing.spacetime import spacetime_indices_offline
-
-FloatArray = npt.NDArray[np.float64]
 
 #: Unit of each wrench component, as printed and stored in stats.json.
 WRENCH_UNITS = {"Fx": "N", "Fy": "N", "Fz": "N", "Tx": "N·m", "Ty": "N·m", "Tz": "N·m"}

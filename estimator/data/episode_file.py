@@ -34,8 +34,8 @@ import numpy.typing as npt
 
 from estimator.exceptions import DatasetError
 from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, Observation
+from estimator.observation import FloatArray
 
-FloatArray = npt.NDArray[np.float64]
 ImageArray = npt.NDArray[np.uint8]
 PathLike = str | os.PathLike[str]
 

@@ -24,7 +24,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from estimator.observation import FloatArray
+from estimator.signal_metrics import constant_from_moments, correlation
 
 #: Episode resamples drawn by default, and the seed of their RNG (intervals are reproducible).
 DEFAULT_RESAMPLES = 2000
@@ -120,7 +121,8 @@ def pooled_pcc(
         weights: (E,) or (R, E) multiplicities (a bootstrap draw per row); None: once each.
 
     Returns:
-        (C,) or (R, C); NaN where the pooled target or estimate is constant.
+        (C,) or (R, C); NaN where the pooled target is constant, 0.0 where only the pooled
+        estimate is (the rule of `signal_metrics.pcc`).
     """
     n, my, mh, m2y, m2h, cyh = _stack(moments)
     w = np.ones(len(n)) if weights is None else np.asarray(weights, np.float64)
@@ -136,10 +138,10 @@ def pooled_pcc(
     syy = w @ m2y + np.einsum("re,rec->rc", wn, ey * ey)
     shh = w @ m2h + np.einsum("re,rec->rc", wn, eh * eh)
     syh = w @ cyh + np.einsum("re,rec->rc", wn, ey * eh)
-    den = np.sqrt(syy * shh)
-    r = np.full_like(den, np.nan)
-    np.divide(syh, den, out=r, where=(den > 0.0) & (total > 0))
-    r = np.clip(r, -1.0, 1.0)
+    # the constant-signal rule of `signal_metrics.correlation`: a target without spread (or a
+    # draw of no samples) has no PCC, an estimate without spread scores 0.0
+    y_const = constant_from_moments(total, gy, syy)
+    r = correlation(syy, shh, syh, y_const, constant_from_moments(total, gh, shh))
     return r[0] if single else r
 
 

@@ -35,11 +35,13 @@ def cli(words: str, **options: object) -> int:
 
 
 def test_pcc_of_perfect_inverted_and_constant_signals() -> None:
-    """PCC is 1 for a scaled copy, -1 for an inverted one, NaN for a constant estimate."""
-    y = np.sin(np.linspace(0, 6, 50))[:, None] * np.array([1.0, 2.0, 3.0])
-    y_hat = np.column_stack([3 * y[:, 0] + 1, -y[:, 1], np.zeros(50)])
+    """PCC is 1 for a scaled copy, -1 for an inverted one, 0 for a constant estimate of a
+    varying target and NaN for a constant target (docs/metrics.md's rule)."""
+    y = np.sin(np.linspace(0, 6, 50))[:, None] * np.array([1.0, 2.0, 3.0, 0.0])
+    y_hat = np.column_stack([3 * y[:, 0] + 1, -y[:, 1], np.zeros(50), y[:, 0]])
     r = pcc(y, y_hat)
-    assert r[0] == pytest.approx(1.0) and r[1] == pytest.approx(-1.0) and math.isnan(r[2])
+    assert r[0] == pytest.approx(1.0) and r[1] == pytest.approx(-1.0)
+    assert r[2] == 0.0 and math.isnan(r[3])
 
 
 def test_rmse_and_mre_by_hand() -> None:
@@ -66,21 +68,24 @@ def test_metrics_refuse_mismatched_shapes_and_write_json_nulls() -> None:
 
 def test_episode_mean_pcc_ignores_the_amplitude_of_each_episode() -> None:
     """Two episodes whose force is the estimate times 1 and times 5 (a stiffer tissue): the
-    pooled PCC falls below 1, each episode's PCC and their mean stay 1; a component constant
-    in one episode is averaged over the other episode only."""
+    pooled PCC falls below 1, each episode's PCC and their mean stay 1; a component whose
+    truth is constant in one episode is averaged over the other episode only, one whose
+    estimate alone is constant counts with PCC 0 (signal_metrics' rule)."""
     from estimator.evaluation.evaluate import EpisodePrediction, group_metrics
 
     t = np.linspace(0.0, 4.0, 200)
     shape = np.column_stack([np.sin(t), np.cos(t), -np.abs(np.sin(2 * t))] + [np.sin(3 * t)] * 3)
     preds = []
     for k, gain in enumerate((1.0, 5.0)):
-        est = shape.copy()
+        target, est = gain * shape, shape.copy()
         if k == 1:
-            est[:, 5] = 0.0  # constant: no PCC for Tz in this episode
-        preds.append(EpisodePrediction(f"e{k}", "push", t, gain * shape, est, gain * shape, est))
+            target[:, 5] = 0.3  # constant truth: no PCC for Tz in this episode
+            est[:, 4] = 0.0  # constant estimate of a varying Ty: PCC 0 in this episode
+        preds.append(EpisodePrediction(f"e{k}", "push", t, target, est, target, est))
     m = group_metrics(preds)
     assert m["pcc"][2] < 0.95  # pooled: the amplitude mismatch between episodes counts
-    assert m["pcc_episode_mean"][:5] == pytest.approx([1.0] * 5)
+    assert m["pcc_episode_mean"][:4] == pytest.approx([1.0] * 4)
+    assert m["pcc_episode_mean"][4] == pytest.approx(0.5)  # (1 + 0) / 2
     assert m["pcc_episode_mean"][5] == pytest.approx(1.0)  # from episode e0 alone
     json.dumps(m, allow_nan=False)
 

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from estimator.signal_metrics import pcc, rmse
 from teleop.metrics import (
     PASSIVITY_EPSILON_J,
     TimingStats,
@@ -14,9 +15,7 @@ from teleop.metrics import (
     lag_s,
     oscillation_index,
     passivity_summary,
-    pcc,
     percentile_ms,
-    rmse,
     safety_metrics,
     transparency_metrics,
 )
@@ -38,7 +37,7 @@ def test_pcc_of_a_constant_side_is_zero_or_undefined():
     """A constant estimate of a varying truth (e.g. zero feedback) has PCC 0.0; a constant
     truth makes it undefined (nan, null in reports), whatever the estimate does."""
     x = np.c_[np.sin(T), np.ones_like(T)]
-    out = pcc(np.zeros_like(x), x)
+    out = pcc(x, np.zeros_like(x))
     assert out[0] == 0.0 and math.isnan(out[1])
     m = estimation_metrics(np.c_[x, x, x], np.zeros((len(T), 6)))
     assert m.pcc[0::2] == (0.0,) * 3 and all(math.isnan(v) for v in m.pcc[1::2])
@@ -165,3 +164,35 @@ def test_feedback_lost_counts_each_outage_to_its_resumption_or_the_end():
     assert outage_spans(sup, 5.0) == [(1.0, 1.2), (3.0, 5.0)]
     assert feedback_lost_s(sup, 5.0) == pytest.approx(2.2)
     assert feedback_lost_s({}, 5.0) == 0.0
+
+
+def test_report_json_and_metrics_json_score_the_same_arrays_alike():
+    """report.json's estimation scores (teleop) and metrics.json's (estimator evaluate) come
+    from one implementation: the same true and estimated wrench give the same RMSE and PCC,
+    with the same rule for a constant estimate (0.0) and a constant truth (null)."""
+    from estimator.evaluation.evaluate import EpisodePrediction, group_metrics
+    from estimator.signal_metrics import json_safe
+
+    rng = np.random.default_rng(3)
+    t = np.arange(1500) * DT
+    truth = np.c_[
+        np.sin(2 * np.pi * t),
+        2.0 + np.cos(3 * t),
+        0.5 * t,
+        np.full_like(t, 0.2),  # a constant truth: PCC undefined
+        np.sin(5 * t) ** 2,
+        -np.sin(t),
+    ]
+    estimate = truth + 0.1 * rng.standard_normal(truth.shape)
+    estimate[:, 2] = 0.0  # a constant estimate of a varying truth: PCC 0
+    report = json_safe(estimation_metrics(truth, estimate).to_dict())
+    pred = EpisodePrediction("e0", "push", t, truth, estimate, truth / 5.0, estimate / 5.0)
+    metrics = json.loads(json.dumps(group_metrics([pred]), allow_nan=False))
+    assert report["rmse"] == metrics["rmse"]
+    assert report["pcc"] == metrics["pcc"]
+    assert report["pcc"][2] == 0.0 and report["pcc"][3] is None
+    # the per-episode PCC from stored moments (metrics.json) follows the same rule
+    per_episode = metrics["pcc_episode_mean"]
+    assert per_episode[2] == 0.0 and per_episode[3] is None
+    for a, b in zip(report["pcc"], per_episode, strict=True):
+        assert (a is None and b is None) or a == pytest.approx(b, rel=1e-12, abs=1e-12)

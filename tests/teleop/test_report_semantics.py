@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from estimator.signal_metrics import pcc, pooled_pcc
 from teleop.cli import summary_text
-from teleop.metrics import pcc, pooled_pcc, stale_time_s, transparency_metrics
+from teleop.metrics import stale_time_s, transparency_metrics
 from teleop.report import build_report
 from teleop.runner import RunLog
 from teleop.scenario import Scenario, load_scenario
@@ -108,7 +109,7 @@ def test_force_pcc_is_zero_for_a_constant_display_of_a_varying_force():
     t = np.arange(2000) * DT
     ideal = np.c_[np.zeros_like(t), np.zeros_like(t), 2.0 + np.sin(2 * np.pi * t)]
     assert transparency_metrics(np.zeros_like(ideal), ideal, DT).force_pcc == 0.0
-    assert pooled_pcc(np.ones_like(ideal), ideal) == 0.0
+    assert pooled_pcc(ideal, np.ones_like(ideal)) == 0.0
 
 
 def test_per_component_pcc_follows_the_same_rule():
@@ -117,7 +118,7 @@ def test_per_component_pcc_follows_the_same_rule():
     s = np.sin(2 * np.pi * 4 * t)
     reference = np.c_[s, np.ones_like(t), s, np.zeros_like(t)]
     actual = np.c_[np.zeros_like(t), s, s, s]
-    out = pcc(actual, reference)
+    out = pcc(reference, actual)
     assert out[0] == 0.0  # constant estimate of a varying truth
     assert math.isnan(out[1]) and math.isnan(out[3])  # constant truth, whatever the estimate
     assert out[2] == pytest.approx(1.0)
