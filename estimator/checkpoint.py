@@ -301,6 +301,15 @@ def load_model(path: str | Path) -> LoadedModel:
                 f"{files.tensors}: {name} has shape {list(t.shape)}, the {type_name} of "
                 f"{files.config.name} needs {list(own[name].shape)}"
             )
+    # A NaN or infinite weight makes every estimate non-finite, which the loop refuses one by
+    # one: the run would go on without feedback and no word of why.
+    bad = sorted(n for n, t in tensors.items() if t.is_floating_point() and not t.isfinite().all())
+    if bad:
+        raise ModelFileError(
+            f"{files.tensors}: weights that are not finite (NaN or Inf) in "
+            f"{_listed(bad)}: the model cannot give an estimate (a diverged training "
+            "run?)"
+        )
     model.load_state_dict(tensors, strict=True)
     model.eval()
     return LoadedModel(model=model, config=config)

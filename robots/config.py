@@ -78,11 +78,11 @@ def _convert(source: str, key: str, tp: Any, value: Any) -> Any:
             if len(value) != len(args):
                 raise ConfigError(source, key, f"must have {len(args)} values, got {len(value)}")
             return tuple(
-                _convert(source, f"{key}[{i}]", a, v)
+                _convert(source, f"{key}.{i}", a, v)
                 for i, (a, v) in enumerate(zip(args, value, strict=True))
             )
         inner = args[0] if args else Any
-        items = [_convert(source, f"{key}[{i}]", inner, v) for i, v in enumerate(value)]
+        items = [_convert(source, f"{key}.{i}", inner, v) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if origin is dict:
         if not isinstance(value, dict):

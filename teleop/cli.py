@@ -261,8 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (add_args, _, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_args(p)
-        if name in ("run", "study") and not p.epilog:  # record documents its own
-            p.epilog = EXIT_CODES_HELP
+        if not p.epilog:
+            p.epilog = RECORD_EXIT_CODES_HELP if name == "record" else EXIT_CODES_HELP
             p.formatter_class = argparse.RawDescriptionHelpFormatter
     return ap
 
@@ -278,6 +278,19 @@ Exit codes:
   143  stopped by SIGTERM (`kill`)
 Interrupted or stopped, a run leaves none of its outputs half-written and closes the
 estimator service it started; report.json (study.json for a study) is written last."""
+
+
+#: The exit codes of `teleop record`.
+RECORD_EXIT_CODES_HELP = """\
+Exit codes:
+  0    done: every episode asked for is in --out (recorded now or already there)
+  1    a worker process died (killed, or crashed below Python); finished episodes are kept
+  2    bad arguments or scenario files, or another recorder writing into --out (nothing
+       recorded)
+  130  interrupted (Ctrl-C)
+  143  stopped by SIGTERM (`kill`)
+Interrupted or stopped, a recording keeps the whole episodes written so far and leaves no
+partial one: the same command records the rest."""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -269,14 +269,14 @@ class Task:
         """Parse tables like ``{type = "press", depth_m = 0.01, duration_s = 2}``.
 
         Raises:
-            ConfigError: Naming `source`, the key (``task[2].depth_m``) and the reason, for an
+            ConfigError: Naming `source`, the key (``task.2.depth_m``) and the reason, for an
                 unknown or missing type, an unknown key, a missing or out-of-range value.
         """
         if not isinstance(items, list | tuple):
             raise ConfigError(source, prefix, "must be a list of primitive tables")
         prims: list[Primitive] = []
         for i, item in enumerate(items):
-            key = f"{prefix}[{i}]"
+            key = f"{prefix}.{i}"
             if not isinstance(item, dict):
                 raise ConfigError(source, key, f"must be a table, got {type(item).__name__}")
             kind = item.get("type")

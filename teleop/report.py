@@ -159,6 +159,7 @@ def build_report(
     report = {
         "scenario": scn.name,
         "description": scn.description,
+        "arm": scn.arm.name,
         "estimator": estimator,
         "clock": clock,
         "seed": seed,
@@ -359,6 +360,10 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
     _save_with_top_legend(fig, handles, labels, ncol=len(labels), top=0.95, path=path)
 
 
+#: What E(n) in report.json and energy.png integrates (docs/metrics.md, "Stability").
+METRIC_LEDGER = "the two-port with the hand and the true tissue force"
+
+
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
     """Passivity observer energy E(n) and the passivity controller's damping force."""
     t = log.t_s
@@ -372,7 +377,7 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
         log.energy_J * 1e3,
         color="k",
         lw=1.2,
-        label="E(n): energy into the two-port (hand and true tissue force; the metric)",
+        label=f"E(n): {METRIC_LEDGER} (the metric)",
     )
     a0.axhline(0.0, color="0.5", lw=0.6)
     a0.axhline(
@@ -388,15 +393,19 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     e_min = min(0.0, float(np.min(log.energy_J, initial=0.0)))
     verdict = "passive" if e_min >= -epsilon_J else "NOT passive"
     pc = scn.feedback.passivity
+    # The verdict is the metric's (the curve); the controller may keep another ledger, which
+    # the title names apart so the two are not read as one.
     ledger = {
-        "display": "its own ledger: the display port",
-        "two_port": "its own ledger: the two-port with the estimates",
-        "two_port_true": "its ledger: the two-port with the true force",
+        "display": "acting on its own ledger, the display port",
+        "two_port": "acting on its own ledger, the two-port with the estimates",
+        "two_port_true": f"acting on the same ledger, {METRIC_LEDGER}",
     }
     pc_text = f"on, {ledger.get(pc.observer, pc.observer)}" if pc.enabled else "off"
     a0.set_title(
-        f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ (passivity controller {pc_text})",
-        pad=14,
+        f"{scn.name}: {verdict} by E(n), {METRIC_LEDGER}: min E = {e_min * 1e3:.3g} mJ\n"
+        f"passivity controller {pc_text}",
+        pad=10,
+        fontsize=10,
     )
     # The damping force the controller asks for, |alpha v_m|: the device applies it within
     # its force limit and the feedback's rate limit, so the hand may feel less.

@@ -10,9 +10,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from robots.config import ConfigError, check_bounds, dumps_toml, field, from_dict, to_dict
 from robots.impedance_controller import ImpedanceGains
@@ -165,6 +166,13 @@ class Scenario:
                 f"{self.duration_s!r} s is shorter than one tick ({self.timestep_s} s); "
                 "0 runs the task's length",
             )
+        if not self.task:
+            raise ConfigError(
+                self.source,
+                "task",
+                "no task: a scenario needs at least one [[task]] primitive (see "
+                "scenarios/push.toml)",
+            )
 
     def parsed_task(self) -> Task:
         return Task.from_list(self.task, self.source, "task")
@@ -230,19 +238,47 @@ def _bare_word(raw: str) -> bool:
     return not (set(raw) & _TOML_MARKS) and not (first.isdigit() or first in ("+", "-"))
 
 
+class Override(NamedTuple):
+    """One value set over a scenario's: `--set dotted.key=value` or a command-line flag.
+
+    Attributes:
+        path: The dotted key split at its dots (`cameras.0.width` -> cameras, 0, width).
+        value: The value, already parsed (a flag's value is never re-read as TOML).
+        origin: Where it came from, as the user wrote it (`--set`, `--seed`), which an error
+            about this key names first (``--set (over push.toml)``), not the file alone.
+    """
+
+    path: list[str]
+    value: Any
+    origin: str = "--set"
+
+    @property
+    def key(self) -> str:
+        return ".".join(self.path)
+
+
 def parse_override(text: str, where: str = "--set") -> tuple[list[str], Any]:
     """`a.b.c=value` -> (["a", "b", "c"], value parsed as TOML, or as a string).
 
     A value that is not TOML is taken as a string when it is a bare word (`arm.name=ur5`).
 
     Raises:
-        ConfigError: No `=`, or a value that looks like TOML (brackets, braces, commas,
-            quotes, a leading digit or sign) but does not parse; `where` is its source.
+        ConfigError: No `=`; a value that holds a line break (a --set value is one line: TOML
+            would read what follows it as more keys, and the rest would be lost); or a value
+            that looks like TOML (brackets, braces, commas, quotes, a leading digit or sign)
+            but does not parse; `where` is its source.
     """
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise ConfigError(where, text, "expected dotted.key=value")
     raw = raw.strip()
+    if "\n" in raw or "\r" in raw:
+        raise ConfigError(
+            where,
+            key.strip(),
+            f"{raw!r} holds a line break: a --set value is one line (write \\n inside a "
+            "quoted TOML string for one)",
+        )
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError as e:
@@ -252,6 +288,14 @@ def parse_override(text: str, where: str = "--set") -> tuple[list[str], Any]:
             ) from None
         value = raw
     return [p.strip() for p in key.strip().split(".")], value
+
+
+def as_override(item: str | Override, source: str = "<scenario>") -> Override:
+    """`item` as an `Override` (a `--set` text is parsed; its errors name it over `source`)."""
+    if isinstance(item, Override):
+        return item
+    path, value = parse_override(item, f"--set (over {source})")
+    return Override(path, value, "--set")
 
 
 def _defaults() -> dict[str, Any]:
@@ -270,19 +314,20 @@ def _list_index(node: list[Any], part: str, where: str, key: str) -> int:
 
 
 def apply_overrides(
-    data: dict[str, Any], overrides: list[str], source: str = "<scenario>"
+    data: dict[str, Any], overrides: Sequence[str | Override], source: str = "<scenario>"
 ) -> dict[str, Any]:
-    """Apply `--set dotted.key=value` overrides to a raw scenario table.
+    """Apply `--set dotted.key=value` overrides (texts or `Override`s) to a raw scenario table.
 
     A number in the path indexes a list (`cameras.0.width`, `tissue.size_m.1`). A key the file
     leaves out starts from its default, so any field can be overridden, list elements of
-    defaults included; a key that is not a field is left for validation to refuse.
+    defaults included; a key that is not a field is left for validation to refuse. Errors
+    name the override's origin (`--set`, `--seed`), not the file.
     """
     data = copy.deepcopy(data)
     defaults = _defaults()
-    where = f"{source} (--set)"
-    for text in overrides:
-        path, value = parse_override(text, where)
+    for item in overrides:
+        ov = as_override(item, source)
+        path, value, where = ov.path, ov.value, f"{ov.origin} (over {source})"
         node: Any = data
         default: Any = defaults
         for i, part in enumerate(path):
@@ -312,11 +357,12 @@ def apply_overrides(
     return data
 
 
-def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+def load_scenario(path: str | Path, overrides: Sequence[str | Override] | None = None) -> Scenario:
     """Read, override and validate a scenario file.
 
     Raises:
-        ConfigError: naming the file, the key and the reason.
+        ConfigError: naming the file (or the override: `--set`, `--seed`), the key and the
+            reason.
         FileNotFoundError: if the file does not exist.
     """
     p = Path(path)
@@ -330,23 +376,60 @@ def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scena
         raise ConfigError(str(p), "<toml>", f"not UTF-8 text (TOML must be): {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(str(p), "<toml>", f"not valid TOML: {e}") from None
+    if not data:
+        raise ConfigError(
+            str(p),
+            "<toml>",
+            "the file sets nothing: a scenario needs at least its [[task]] (see "
+            "scenarios/push.toml)",
+        )
     return scenario_from_dict(data, str(p), overrides)
 
 
+def _blamed(e: ConfigError, overrides: list[Override]) -> ConfigError:
+    """`e` attributed to the override that set its key (the last one, or the one whose key
+    holds it: ``--seed (over push.toml)``), else as it is."""
+    for ov in reversed(overrides):
+        k = ov.key
+        if e.key == k or e.key.startswith(k + ".") or k.startswith(e.key + "."):
+            if e.source.startswith("--"):
+                return e
+            return ConfigError(f"{ov.origin} (over {e.source})", e.key, e.reason)
+    return e
+
+
+def _check_passivity_shorthand(data: dict[str, Any], source: str) -> None:
+    fb = data.get("feedback")
+    value = fb.get("passivity") if isinstance(fb, dict) else None
+    if value is not None and not isinstance(value, dict | bool):
+        raise ConfigError(
+            source,
+            "feedback.passivity",
+            f"must be true, false or a table (enabled, ...), got {value!r}",
+        )
+
+
 def scenario_from_dict(
-    data: dict[str, Any], source: str = "<scenario>", overrides: list[str] | None = None
+    data: dict[str, Any],
+    source: str = "<scenario>",
+    overrides: Sequence[str | Override] | None = None,
 ) -> Scenario:
     """Validate a raw scenario table (see load_scenario)."""
     if "source" in data:
         raise ConfigError(source, "source", "unknown key")
-    data = _normalize(apply_overrides(_normalize(copy.deepcopy(data)), overrides or [], source))
-    data["source"] = source
-    if "name" not in data:
-        data["name"] = Path(source).stem
+    ovs = [as_override(o, source) for o in overrides or []]
     try:
-        return from_dict(Scenario, data, source)
+        data = _normalize(apply_overrides(_normalize(copy.deepcopy(data)), list(ovs), source))
+        _check_passivity_shorthand(data, source)
+        data["source"] = source
+        if "name" not in data:
+            data["name"] = Path(source).stem
+        try:
+            return from_dict(Scenario, data, source)
+        except ConfigError as e:
+            if "." not in e.key and e.reason.startswith("unknown key"):
+                # `source` is the loader's bookkeeping, not a key a file may set
+                raise ConfigError(e.source, e.key, e.reason.replace("source, ", "")) from None
+            raise
     except ConfigError as e:
-        if "." not in e.key and e.reason.startswith("unknown key"):
-            # `source` is the loader's bookkeeping, not a key a file may set
-            raise ConfigError(e.source, e.key, e.reason.replace("source, ", "")) from None
-        raise
+        raise _blamed(e, ovs) from None

@@ -15,7 +15,7 @@ from robots.config import ConfigError
 from teleop.estimator_link import EstimatorLink, InProcessLink
 from teleop.report import build_report, write_plots, write_report
 from teleop.runner import RunLog, TeleopLoop, estimator_options
-from teleop.scenario import Scenario, load_scenario
+from teleop.scenario import Override, Scenario, load_scenario
 
 
 @dataclass
@@ -36,19 +36,20 @@ class RunRequest:
 
 
 def resolve(req: RunRequest, say: bool = True) -> Scenario:
-    """The scenario with the command line applied (command-line flags win over --set); with
-    `say`, a note on stderr when a learned estimator falls back to its shipped model."""
-    extra = list(req.overrides)
+    """The scenario with the command line applied (command-line flags win over --set), parsed
+    once; with `say`, a note on stderr when a learned estimator falls back to its shipped
+    model. An error in a flag's value names the flag, not the scenario file."""
+    extra: list[str | Override] = list(req.overrides)
     if req.estimator:
-        extra.append(f'estimator.name="{req.estimator}"')
+        extra.append(Override(["estimator", "name"], req.estimator, "--estimator"))
     if req.model:
-        extra.append(f'estimator.model="{Path(req.model).as_posix()}"')
+        extra.append(Override(["estimator", "model"], Path(req.model).as_posix(), "--model"))
     if req.clock:
-        extra.append(f'clock.kind="{req.clock}"')
+        extra.append(Override(["clock", "kind"], req.clock, "--clock"))
     if req.seed is not None:
-        extra.append(f"seed={req.seed}")
+        extra.append(Override(["seed"], req.seed, "--seed"))
     if req.endpoint:
-        extra.append(f'estimator.endpoint="{req.endpoint}"')
+        extra.append(Override(["estimator", "endpoint"], req.endpoint, "--estimator-endpoint"))
     scn = load_scenario(req.scenario, extra)
     shipped = default_model(scn)
     if shipped is not None:
@@ -58,7 +59,7 @@ def resolve(req: RunRequest, say: bool = True) -> Scenario:
                 "picks another)",
                 file=sys.stderr,
             )
-        scn = load_scenario(req.scenario, [*extra, f'estimator.model="{shipped.as_posix()}"'])
+        scn.estimator = dataclasses.replace(scn.estimator, model=shipped.as_posix())
     return scn
 
 
@@ -141,6 +142,13 @@ def check_estimator(scn: Scenario) -> None:
     sel = scn.estimator
     if sel.model and not Path(sel.model).exists():
         raise FileNotFoundError(f"model file not found: {sel.model}")
+    folder = Path(sel.model) if sel.model else None
+    if folder is not None and folder.is_dir() and not (folder / "model.json").is_file():
+        files = sorted(p.name for p in folder.glob("*.json"))
+        holds = f"; it holds {', '.join(files)}" if files else ", and it holds no .json file"
+        raise FileNotFoundError(
+            f"--model {sel.model} is a folder: give a model file (MODEL.json){holds}"
+        )
     if sel.endpoint and sel.name not in registry.available():
         return  # the service elsewhere may host a plugin this host lacks
     if registry.takes_model(sel.name) is False and sel.model:
@@ -226,6 +234,12 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         info.update(process="in-process", pid=os.getpid(), endpoint="")
         return link, info
     from estimator.transport.client import EstimatorClient
+    from estimator.transport.protocol import frame_bytes_problem
+
+    cam = scn.cameras[scn.estimator.camera]
+    problem = frame_bytes_problem([(cam.width, cam.height)])
+    if problem is not None:
+        raise ConfigError(scn.source, f"cameras.{scn.estimator.camera}", problem)
 
     if sel.endpoint:
         client = EstimatorClient.connect(sel.endpoint)

@@ -38,6 +38,13 @@ UNKNOWN_SEQ = 2**64 - 1
 READY_MARKER = "estimator-service-ready"
 EXIT_OPEN_FAILED = 3
 
+#: Largest sum of raw frame bytes an observation may carry over zenoh (8 MiB: a 1920x1440
+#: RGB frame). Measured on loopback with this project's session config (zenoh 1.10): a
+#: 9 MiB observation arrived every time, one of about 16 MiB or more was lost without a word,
+#: so a lockstep run with a 4096x4096 camera got no estimate at all. The loop refuses larger
+#: cameras before it starts (`frame_bytes_problem`); in-process estimators have no such limit.
+MAX_OBSERVATION_FRAME_BYTES = 8 * 2**20
+
 WRENCH_DIM = 6
 MAX_FRAMES = 16
 MAX_FRAME_SIDE = 8192  # [px]
@@ -58,6 +65,21 @@ _CONTROL = struct.Struct("<B7xQd")
 _STATUS = struct.Struct("<B7xQQdH")
 
 HEADER_SIZE = _HEADER.size  # 12
+
+
+def frame_bytes_problem(sizes: list[tuple[int, int]]) -> str | None:
+    """Why an observation of RGB frames of (width, height) `sizes` [px] cannot go over zenoh,
+    or None (`MAX_OBSERVATION_FRAME_BYTES`)."""
+    total = sum(3 * w * h for w, h in sizes)
+    if total <= MAX_OBSERVATION_FRAME_BYTES:
+        return None
+    shown = " + ".join(f"{w}x{h}" for w, h in sizes)
+    return (
+        f"{shown} px frames are {total / 2**20:.1f} MiB per observation, more than the "
+        f"{MAX_OBSERVATION_FRAME_BYTES / 2**20:g} MiB the zenoh link carries (larger ones are "
+        "lost, and no estimate comes): use a smaller camera (1920x1440 at most), or "
+        "--in-process"
+    )
 
 
 class MessageType(IntEnum):

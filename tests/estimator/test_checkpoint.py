@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import signal
 import stat
 from pathlib import Path
@@ -311,3 +312,34 @@ def test_a_file_that_is_not_a_model_is_named_as_such(tmp_path: Path) -> None:
             load(other)
         with pytest.raises(ModelFileError, match=r"nothing\.json: file not found"):
             load(tmp_path / "nothing")
+
+
+def test_a_model_with_nan_weights_is_refused_naming_the_tensors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A checkpoint whose weights hold NaN is refused when it loads, naming the file and the
+    tensor, and `teleop run` with it exits 2 printing that reason (it used to run on without
+    feedback and without a word)."""
+    import shutil
+
+    import safetensors.torch
+
+    from estimator.checkpoint import load_model
+    from teleop.cli import main as teleop_main
+
+    shipped = Path(__file__).resolve().parents[2] / "models" / "rcnn_compact_IIIA"
+    stem = tmp_path / "nan_model"
+    shutil.copy(shipped.with_suffix(".json"), stem.with_suffix(".json"))
+    tensors = safetensors.torch.load_file(str(shipped.with_suffix(".safetensors")))
+    name = sorted(n for n, t in tensors.items() if t.is_floating_point())[0]
+    tensors[name] = tensors[name].clone()
+    tensors[name].view(-1)[0] = float("nan")
+    safetensors.torch.save_file(tensors, str(stem.with_suffix(".safetensors")))
+    with pytest.raises(ModelFileError, match=f"not finite.*{re.escape(name)}"):
+        load_model(stem.with_suffix(".json"))
+    push = Path(__file__).resolve().parents[2] / "scenarios" / "push.toml"
+    argv = ["run", str(push), "--estimator", "rcnn", "--model", str(stem.with_suffix(".json"))]
+    argv += ["--in-process", "--quiet", "--set", "duration_s=0.05", "--out", str(tmp_path / "o")]
+    assert teleop_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "not finite" in err and name in err

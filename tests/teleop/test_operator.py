@@ -60,18 +60,18 @@ def test_parses_primitives_from_tables():
 @pytest.mark.parametrize(
     ("items", "key"),
     [
-        ([{"type": "poke"}], "task[0].type"),
-        ([{"depth_m": 0.01}], "task[0].type"),
-        ([{"type": "hold", "duration_s": 1}, {"type": "press", "duration_s": 1}], "task[1]"),
-        ([{"type": "press", "depth_m": 0.01, "force_N": 1.0}], "task[0]"),
-        ([{"type": "press", "depth_m": -0.01}], "task[0].depth_m"),
-        ([{"type": "hold", "duration_s": 1, "speed": 2}], "task[0].speed"),
-        ([{"type": "approach"}], "task[0].target_m"),
+        ([{"type": "poke"}], "task.0.type"),
+        ([{"depth_m": 0.01}], "task.0.type"),
+        ([{"type": "hold", "duration_s": 1}, {"type": "press", "duration_s": 1}], "task.1"),
+        ([{"type": "press", "depth_m": 0.01, "force_N": 1.0}], "task.0"),
+        ([{"type": "press", "depth_m": -0.01}], "task.0.depth_m"),
+        ([{"type": "hold", "duration_s": 1, "speed": 2}], "task.0.speed"),
+        ([{"type": "approach"}], "task.0.target_m"),
         (
             [{"type": "palpate", "amplitude_m": 0.001, "frequencies_hz": [0.0], "cycles": 1}],
-            "task[0].frequencies_hz",
+            "task.0.frequencies_hz",
         ),
-        ([{"type": "palpate", "amplitude_m": 0.001}], "task[0]"),
+        ([{"type": "palpate", "amplitude_m": 0.001}], "task.0"),
     ],
 )
 def test_bad_primitives_are_refused_with_key(items, key):
