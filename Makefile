@@ -8,7 +8,7 @@ APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 libglu1-mesa
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test lint bench clean apt data model
+.PHONY: setup demo test lint bench clean apt data model install-check
 
 setup: $(STAMP)
 
@@ -65,6 +65,17 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . && $(VENV)/bin/mypy
 	$(VENV)/bin/lint-imports
+
+# The installed package, not the checkout: build the wheel (`pip install .`, not editable)
+# into a fresh venv and run a shipped scenario with the shipped model from another folder.
+WHEEL_VENV := build/wheel-venv
+install-check:
+	rm -rf $(WHEEL_VENV)
+	$(PYTHON) -m venv $(WHEEL_VENV)
+	$(WHEEL_VENV)/bin/python -m pip install -q .
+	run=$$(mktemp -d) && venv=$$(cd $(WHEEL_VENV) && pwd) && cd $$run && \
+	  $$venv/bin/teleop run scenarios/push.toml --estimator rcnn --out out/push --quiet && \
+	  test -s out/push/report.json && rm -rf $$run
 
 bench: setup
 	for b in bench/*.py; do $(PY) $$b || exit 1; done

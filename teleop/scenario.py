@@ -12,6 +12,7 @@ import dataclasses
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -357,6 +358,26 @@ def apply_overrides(
     return data
 
 
+def find_scenario(path: str | Path) -> Path:
+    """The scenario file `path` names: the file itself, or, when it does not exist and reads
+    ``scenarios/NAME.toml`` (or ``NAME.toml``), the shipped scenario of that name (found
+    through importlib.resources, so an installed package runs its scenarios from any folder).
+
+    Raises:
+        FileNotFoundError: Neither exists, or `path` is a folder.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise FileNotFoundError(f"{p} is a folder, not a scenario file")
+    if p.is_file():
+        return p
+    if not p.is_absolute() and p.parent in (Path("."), Path("scenarios")):
+        shipped = Path(str(files("teleop") / "scenarios" / p.name))
+        if shipped.is_file():
+            return shipped
+    raise FileNotFoundError(f"scenario file not found: {p}")
+
+
 def load_scenario(path: str | Path, overrides: Sequence[str | Override] | None = None) -> Scenario:
     """Read, override and validate a scenario file.
 
@@ -365,11 +386,7 @@ def load_scenario(path: str | Path, overrides: Sequence[str | Override] | None =
             reason.
         FileNotFoundError: if the file does not exist.
     """
-    p = Path(path)
-    if p.is_dir():
-        raise FileNotFoundError(f"{p} is a folder, not a scenario file")
-    if not p.is_file():
-        raise FileNotFoundError(f"scenario file not found: {p}")
+    p = find_scenario(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError as e:

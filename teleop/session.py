@@ -63,16 +63,6 @@ def resolve(req: RunRequest, say: bool = True) -> Scenario:
     return scn
 
 
-#: Shipped model files of the learned estimators, in `models/` (`teleop run` without --model)
-#: or `teleop study --models-dir` (without --model-for).
-DEFAULT_MODEL_FILES = {
-    "rcnn": "rcnn_compact_IIIA.json",
-    "tool-lstm": "tool_lstm_IA.json",
-    "video-lstm": "video_lstm_IIA.json",
-    "armax": "armax.json",
-}
-
-
 #: The files a run writes into its output folder (video.mp4 with --video only). They, and
 #: nothing else, are removed before a run writes, so a reused folder keeps no stale output.
 RUN_OUTPUTS = (
@@ -176,26 +166,19 @@ def prepare(req: RunRequest, say: bool = True) -> Scenario:
     return scn
 
 
-#: The checkout's models/ (beside the teleop package), where the shipped models lie.
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-
-
 def default_model(scn: Scenario, models_dir: Path | None = None) -> Path | None:
-    """The shipped model file of a learned estimator that names none, if it is there: in
-    `models_dir`, by default in models/ of the current folder, else in the checkout's
-    models/, so a run started from another folder finds it too.
+    """The shipped model file of a learned estimator that names none, if it is there
+    (`estimator.resources.shipped_model`: `models_dir`, else models/ of the current folder,
+    else the shipped copy, so a run from another folder or an installed package finds it).
 
     None when the scenario names a model or an endpoint, or the estimator needs no model.
     """
+    from estimator.resources import shipped_model
+
     sel = scn.estimator
-    if sel.model or sel.endpoint or sel.name not in DEFAULT_MODEL_FILES:
+    if sel.model or sel.endpoint:
         return None
-    folders = (Path("models"), SHIPPED_MODELS_DIR) if models_dir is None else (models_dir,)
-    for folder in folders:
-        path = folder / DEFAULT_MODEL_FILES[sel.name]
-        if path.is_file():
-            return path
-    return None
+    return shipped_model(sel.name, models_dir)
 
 
 def scene_mismatch(model: str, texture: str) -> str | None:

@@ -54,8 +54,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--paper-tables",
         type=Path,
         metavar="PATH",
-        help="the paper's tables for its column (default: docs/paper_tables.json, else "
-        "../shared/paper/tables.json, else paper/tables.json, if one is there)",
+        help="the paper's tables for its column (default: the shipped docs/paper_tables.json)",
     )
     p.add_argument("--no-plots", action="store_true", help="metrics.json only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

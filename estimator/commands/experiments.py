@@ -73,8 +73,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--paper-tables",
         type=Path,
         metavar="PATH",
-        help="the paper's tables (default docs/paper_tables.json, else "
-        "../shared/paper/tables.json beside the repository)",
+        help="the paper's tables (default: the shipped docs/paper_tables.json)",
     )
     p.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed, >= 0 (default %(default)s)"

@@ -46,6 +46,7 @@ from estimator.models.rcnn import tool_inputs
 from estimator.observation import WRENCH_COMPONENTS, FloatArray, Observation
 from estimator.preprocessing import preprocess_offline
 from estimator.registry import create
+from estimator.resources import paper_tables as shipped_paper_tables
 from estimator.signal_metrics import (
     PAPER_MRE_DELTA,
     json_floats,
@@ -239,25 +240,6 @@ def read_paper_tables(path: str | os.PathLike[str]) -> dict[str, Any]:
     return read_json_object(p)
 
 
-def paper_tables_candidates() -> list[Path]:
-    """Where the paper's tables are looked for, first found wins: the repository's copy
-    ``docs/paper_tables.json``, then ``shared/paper/tables.json`` beside the repository (a
-    clean clone in CI has shared/ next to it), then ``paper/tables.json`` in the working
-    directory or the repository."""
-    repo = Path(__file__).resolve().parents[2]
-    return [
-        repo / "docs" / "paper_tables.json",
-        repo.parent / "shared" / "paper" / "tables.json",
-        Path.cwd() / "paper" / "tables.json",
-        repo / "paper" / "tables.json",
-    ]
-
-
-def default_paper_tables() -> Path | None:
-    """The first of `paper_tables_candidates` that exists, if any."""
-    return next((p for p in paper_tables_candidates() if p.is_file()), None)
-
-
 def preprocessing_mismatch(info: ModelInfo, mode: str) -> str | None:
     """Why the scores of `info`'s model evaluated in `mode` are not its own, or None: a CNN
     that learned from one kind of space-time frames and is shown the other (their means and
@@ -303,7 +285,7 @@ def evaluate(
     offline = mode == "offline" and info.kind == "rcnn"
     mode_name: EvalMode = "offline" if offline else "realtime"
     paper: dict[str, Any] | None = None
-    tables_path = Path(paper_tables) if paper_tables else default_paper_tables()
+    tables_path = Path(paper_tables) if paper_tables else shipped_paper_tables()
     if tables_path is not None:  # read before any scoring, so a bad file costs nothing
         try:
             paper = paper_reference(read_paper_tables(tables_path), info, mode_name)

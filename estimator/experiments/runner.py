@@ -42,7 +42,6 @@ from estimator.data.episode_file import Episode, episode_info, list_episodes, re
 from estimator.evaluation.evaluate import (
     GROUPS,
     EpisodePrediction,
-    default_paper_tables,
     group_metrics,
     observations,
     read_paper_tables,
@@ -59,6 +58,7 @@ from estimator.experiments.predictions import (
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.model_info import checkpoint_files, describe_model, run_dir_of
 from estimator.registry import create
+from estimator.resources import paper_tables as shipped_paper_tables
 from estimator.signal_metrics import json_floats, pcc, rmse
 from estimator.torch_device import check_device
 from estimator.training.armax_fit import train_armax
@@ -85,7 +85,7 @@ class ExperimentOptions:
         quick: Tiny budgets (`BUDGETS["quick"]`) instead of the full ones.
         reuse_cnn: A trained compact CNN to reuse (a case II/III model or a run's ``cnn``
             checkpoint) instead of training stage 1 here.
-        paper_tables: The paper's tables (None: `evaluation.default_paper_tables`).
+        paper_tables: The paper's tables (None: the shipped ones, `resources.paper_tables`).
         seed: Seeds the split, training and the tool noise.
         device: Torch device.
         lstm_epochs: Override of the budget's stage-2 epochs.
@@ -538,11 +538,10 @@ def paper_tables(path: Path | None) -> tuple[dict[str, Any], Path]:
     Raises:
         ValueError: No file given or found, or it is not the tables' JSON.
     """
-    p = Path(path) if path is not None else default_paper_tables()
+    p = Path(path) if path is not None else shipped_paper_tables()
     if p is None:
         raise ValueError(
-            "paper tables: neither docs/paper_tables.json nor ../shared/paper/tables.json "
-            "found (pass --paper-tables)"
+            "paper tables: the shipped docs/paper_tables.json is missing (pass --paper-tables)"
         )
     data = read_paper_tables(p)
     if not isinstance(data.get("table4_metric_statistics"), dict):

@@ -6,8 +6,9 @@ import argparse
 from pathlib import Path
 
 from estimator.checks import path_arg
+from estimator.resources import SHIPPED_MODEL_FILES, shipped_models_dir
 from teleop.cli import UsageError, _dump, register_command  # noqa: F401
-from teleop.session import DEFAULT_MODEL_FILES, SHIPPED_MODELS_DIR
+from teleop.scenario import find_scenario
 from teleop.study import StudyRequest, run_study
 
 
@@ -65,8 +66,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--estimators names none")
     models: dict[str, str] = {}
     if args.models_dir is None:
-        args.models_dir = "models" if Path("models").is_dir() else str(SHIPPED_MODELS_DIR)
-    for name, fname in DEFAULT_MODEL_FILES.items():
+        args.models_dir = "models" if Path("models").is_dir() else str(shipped_models_dir())
+    for name, fname in SHIPPED_MODEL_FILES.items():
         path = Path(args.models_dir) / fname
         if name in estimators and path.exists():
             models[name] = str(path)
@@ -76,15 +77,16 @@ def _run(args: argparse.Namespace) -> int:
             raise UsageError(f"--model-for expects NAME=PATH, got {item!r}")
         models[name.strip()] = path.strip()
     for name in estimators:
-        if name in DEFAULT_MODEL_FILES and name not in models:
+        if name in SHIPPED_MODEL_FILES and name not in models:
             raise UsageError(
                 f"estimator {name!r} needs a model: put "
-                f"{DEFAULT_MODEL_FILES[name]} in {args.models_dir} or pass "
+                f"{SHIPPED_MODEL_FILES[name]} in {args.models_dir} or pass "
                 f"--model-for {name}=PATH"
             )
-    for s in args.scenarios:
-        if not Path(s).is_file():
-            raise UsageError(f"scenario file not found: {s}")
+    try:
+        args.scenarios = [str(find_scenario(s)) for s in args.scenarios]
+    except FileNotFoundError as e:
+        raise UsageError(str(e)) from None
     study = run_study(
         StudyRequest(
             scenarios=list(args.scenarios),

@@ -14,11 +14,11 @@ from safetensors.numpy import load_file
 
 from estimator.cli import main
 from estimator.data.episode_file import read_episode
-from estimator.evaluation.evaluate import default_paper_tables
 from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
 from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
+from estimator.resources import paper_tables as shipped_paper_tables
 from estimator.training.options import TrainOptions
 from estimator.training.trainer import train
 
@@ -33,7 +33,7 @@ class QuickRun:
         self.work = work
         self.report = (out / "report.md").read_text()
         self.results: dict[str, Any] = json.loads((out / "results.json").read_text())
-        tables = default_paper_tables()
+        tables = shipped_paper_tables()
         assert tables is not None, "docs/paper_tables.json is part of the repository"
         self.paper: dict[str, Any] = json.loads(tables.read_text())
 

@@ -8,7 +8,7 @@ import pytest
 from estimator import registry
 from estimator.base import Estimator
 from estimator.exceptions import UnknownEstimatorError
-from teleop.session import DEFAULT_MODEL_FILES
+from estimator.resources import SHIPPED_MODEL_FILES
 
 
 def test_built_in_estimators_say_whether_they_read_a_model_file() -> None:
@@ -16,7 +16,7 @@ def test_built_in_estimators_say_whether_they_read_a_model_file() -> None:
     shipped model file) reads one."""
     for name in ("oracle", "zero", "momentum"):
         assert registry.takes_model(name) is False, name
-    for name in ("rcnn", "tool-lstm", "video-lstm", "armax", *DEFAULT_MODEL_FILES):
+    for name in ("rcnn", "tool-lstm", "video-lstm", "armax", *SHIPPED_MODEL_FILES):
         assert registry.takes_model(name) is True, name
 
 

@@ -332,14 +332,19 @@ def test_an_empty_out_is_refused(
 def test_the_shipped_model_is_found_from_another_folder(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Run from a folder without models/, a learned estimator still gets the checkout's
-    shipped model."""
-    from teleop.scenario import load_scenario
+    """Run from a folder without models/, a learned estimator still gets the shipped model
+    (through importlib.resources: the checkout's models/ here, the installed copy in a
+    wheel), and a shipped scenario is found by its scenarios/NAME.toml path."""
+    from teleop.scenario import find_scenario, load_scenario
     from teleop.session import default_model
 
     monkeypatch.chdir(tmp_path)
     rcnn = load_scenario(PUSH, ['estimator.name="rcnn"'])
-    assert default_model(rcnn) == ROOT / "models" / "rcnn_compact_IIIA.json"
+    assert default_model(rcnn) == (ROOT / "models" / "rcnn_compact_IIIA.json").resolve()
+    assert find_scenario("scenarios/push.toml").resolve() == PUSH.resolve()
+    assert load_scenario("scenarios/push.toml").name == "push"
+    with pytest.raises(FileNotFoundError, match="scenario file not found"):
+        find_scenario("scenarios/no_such.toml")
 
 
 def test_record_refuses_a_scenario_without_record_ranges(
