@@ -7,9 +7,9 @@ lifted the grasped point. It fits Fz by least squares on polynomials of those tw
 per task, and reports the PCC of the fit, optionally also with the true stiffness
 E / thickness as a factor (what no estimator here can know). The polynomials' degree is 1, 2
 or 3, whichever scores best on the scored episodes: a cubic fitted on one set's depths can
-swing away at depths outside them (docs/training.md gives the figures), and a reference that
-a lower degree beats would understate what the geometry tells. Picking the degree on the
-scored episodes makes the reference slightly optimistic, as a ceiling should be.
+swing away at depths outside them (docs/results/training_log.md gives the figures), and a
+reference that a lower degree beats would understate what the geometry tells. Picking the
+degree on the scored episodes makes the reference slightly optimistic, as a ceiling should be.
 
 The surface height, Young's modulus and thickness come from the scenario stored in every
 episode file (`tissue.pos_m`, `youngs_modulus_Pa`, `thickness_m`), so the reference needs no

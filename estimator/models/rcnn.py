@@ -76,11 +76,12 @@ class RCNNConfig:
             inputs of about unit size beside 256 video features get a small share of the
             first layer's input, and the video-first fit learned the pulling forces' lateral
             components (which the tool path determines, in world axes, whatever the view)
-            poorly; see docs/training.md.
+            poorly; see docs/results/training_log.md.
         tool_readout: False (the paper): the wrench is a linear function of the last
             recurrent layer's output. True (case I and III): plus phi_tool times a matrix
             that output sets (`RecurrentRegressor`'s `readout_inputs`), so the estimate can
-            grow with the tool's travel beyond the forces of training; see docs/training.md.
+            grow with the tool's travel beyond the forces of training; see
+            docs/results/training_log.md.
         normalization: Placeholder for the scales the estimator applies outside the model,
             normalized = (physical - offset) * scale, per key in `NORMALIZATION_KEYS`
             (tool_* of length tool_dim, wrench_* of length 6). Empty: identity.

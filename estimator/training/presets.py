@@ -334,7 +334,7 @@ def _recurrent_table3(case: str) -> dict[str, Any]:
 #: III) of `cpu` and `quick`: with a constant one the RCNN's held-out mean PCC swung by up to
 #: 0.28 from one epoch to the next over the last 20 of 40. The tool-only LSTM (case I) and
 #: the paper preset keep a constant step: with the cosine, case I's held-out mean PCC after
-#: 40 epochs was 0.62 instead of 0.83 (docs/training.md).
+#: 40 epochs was 0.62 instead of 0.83 (docs/results/training_log.md).
 CPU_LR_FINAL_FRACTION = 0.05
 
 
@@ -367,11 +367,12 @@ def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
 TOOL_VELOCITY_GAIN = 20.0
 #: Recurrent dropout of the cpu compact case I plan (the paper's table 3: 0.75). The video
 #: cases (II, III) keep table 3's 0.25: on 80 out-of-range test episodes it followed the
-#: lateral forces better than 0.1 did (docs/training.md, "Recurrent dropout").
+#: lateral forces better than 0.1 did (docs/results/training_log.md, "Recurrent dropout").
 CPU_TOOL_ONLY_DROPOUT = 0.1
 #: `RCNNConfig.tool_input_scale` of the cpu compact case III plan. With 1, the LSTM on 256
 #: video features and 11 tool inputs reached held-out pull Fx / Fy PCC of only 0.65 / 0.66
-#: (tool-lstm: 0.91 / 0.90 on the same episodes); with 4, 0.88 / 0.88 (docs/training.md).
+#: (tool-lstm: 0.91 / 0.90 on the same episodes); with 4, 0.88 / 0.88
+#: (docs/results/training_log.md).
 CPU_TOOL_INPUT_SCALE = 4.0
 
 
@@ -380,10 +381,10 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     if uses_video and backbone == "vgg16":
         return _cpu_vgg16(case, loss)
     rec = _recurrent_table3(case)
-    # Velocity inputs (departure from the paper's phi_tool, docs/training.md): the LSTM did not
-    # learn the drag forces from positions that move ~0.01 normalized units per step.
+    # Velocity inputs (departure from the paper's phi_tool, docs/results/training_log.md): the
+    # LSTM did not learn the drag forces from positions that move ~0.01 normalized units per step.
     # Case I: recurrent dropout 0.1 instead of table 3's 0.75, with which the tool-only
-    # LSTM's held-out mean PCC stayed at 0.20 (0.54 with 0.1), docs/training.md.
+    # LSTM's held-out mean PCC stayed at 0.20 (0.54 with 0.1), docs/results/training_log.md.
     if not uses_video:
         rec["dropout"] = CPU_TOOL_ONLY_DROPOUT
     model = RCNNConfig(
@@ -398,7 +399,8 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
     )
     cnn: CNNStageConfig | None = None
     if uses_video:
-        # Departures from the paper's stage 1, measured in docs/training.md: rho(x) = x (with
+        # Departures from the paper's stage 1, measured in docs/results/training_log.md:
+        # rho(x) = x (with
         # ln(x^2 + eps) the CNN fits the contact-free majority of frames and learns nothing
         # of contact), clips of 2 frames (16 per batch: batch norm sees 16 moments, not 4)
         # and shift/gain augmentation (a few hundred episodes from four viewpoints).
@@ -406,7 +408,8 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
             learning_rate=3e-4,  # 1e-3 killed every ReLU of the feature layer in epoch 0
             batch_frames=32,
             clip_frames=2,
-            epochs=8,  # held-out Fz PCC 0.71 after 4, 0.77 after 8 in one run (docs/training.md)
+            # held-out Fz PCC 0.71 after 4, 0.77 after 8 in one run (docs/results/training_log.md)
+            epochs=8,
             eval_max_frames=2000,
             checkpoint_every=500,
             loss_log_rho=False,
