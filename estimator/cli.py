@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
 import json
 import os
@@ -18,7 +19,9 @@ import secrets
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
+
+T = TypeVar("T")
 
 #: Exit codes of every command (`estimator serve` also exits with
 #: `transport.protocol.EXIT_OPEN_FAILED`, which the client reads).
@@ -96,6 +99,23 @@ def positive_float(text: str) -> float:
     if not (value > 0.0 and value < float("inf")):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return value
+
+
+def options_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
+    """Options dataclass `cls` from parsed arguments, without copying them one by one: each
+    field takes the argument of its name (an option's dest), `given` the fields whose
+    argument is named or shaped otherwise; a field with neither keeps its default.
+
+    Raises:
+        TypeError: `given` names a field `cls` lacks.
+    """
+    names = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    unknown = sorted(set(given) - names)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}")
+    values = {n: getattr(args, n) for n in names if hasattr(args, n)}
+    values.update(given)
+    return cls(**values)
 
 
 def torch_device(text: str) -> str:

@@ -23,6 +23,7 @@ from estimator.cli import (
     EXIT_OK,
     EXIT_USAGE,
     non_negative_int,
+    options_from_args,
     positive_int,
     register_command,
     torch_device,
@@ -109,19 +110,13 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    opts = ExperimentOptions(
+    opts = options_from_args(
+        ExperimentOptions,
+        args,
         out_dir=args.out,
         work_dir=args.work,
         data_dir=args.data,
         test_dir=args.test_data,
-        quick=args.quick,
-        reuse_cnn=args.reuse_cnn,
-        paper_tables=args.paper_tables,
-        seed=args.seed,
-        device=args.device,
-        lstm_epochs=args.lstm_epochs,
-        vgg16_iterations=args.vgg16_iterations,
-        fresh=args.fresh,
         command=_command_line(args),
     )
     try:

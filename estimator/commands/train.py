@@ -22,6 +22,7 @@ from estimator.cli import (
     EXIT_OK,
     EXIT_USAGE,
     non_negative_int,
+    options_from_args,
     positive_int,
     register_command,
     torch_device,
@@ -223,40 +224,17 @@ def _run(args: argparse.Namespace) -> int:
     lstm_epochs = args.lstm_epochs if args.lstm_epochs is not None else args.epochs
     tests = tuple(t for t in args.test_episodes.split(",") if t) if args.test_episodes else None
     try:
-        opts = TrainOptions(
+        # every option whose dest is a TrainOptions field goes across by name
+        opts = options_from_args(
+            TrainOptions,
+            args,
             data_dir=args.data,
-            out=args.out,
-            case=args.case,
-            loss=args.loss,
-            backbone=args.backbone,
-            preset=args.preset,
-            seed=args.seed,
-            camera=args.camera,
-            init_weights=args.init_weights,
-            reuse_cnn=args.reuse_cnn,
-            cell=args.cell,
-            video_dropout=args.video_dropout,
-            stored_state=args.stored_state,
-            stored_state_share=args.stored_state_share,
-            tool_position_jitter_m=args.tool_position_jitter_m,
-            time_steps=args.time_steps,
-            tool_readout=args.tool_readout,
-            max_train_episodes=args.max_train_episodes,
-            max_heldout_episodes=args.max_heldout_episodes,
-            resume=args.resume,
-            overwrite=args.overwrite,
-            test_fraction=args.test_fraction,
             test_episodes=tests,
             cnn_epochs=cnn_epochs if args.cnn_iterations is None else None,
-            cnn_iterations=args.cnn_iterations,
             lstm_epochs=lstm_epochs if args.lstm_iterations is None else None,
-            lstm_iterations=args.lstm_iterations,
             cache_dir=args.cache,
-            device=args.device,
             preprocessing=args.train_preprocessing,
             progress=not args.no_progress,
-            threads=args.threads,
-            stop_after=args.stop_after,
         )
         if args.case == "armax":
             path = train_armax(opts, ArmaxOrders.parse(args.armax_orders))

@@ -49,6 +49,7 @@ def test_listen_and_connect_are_exclusive() -> None:
 
 def test_registered_command_is_parsed_and_run(monkeypatch: pytest.MonkeyPatch) -> None:
     """A verb added with register_command shows in the parser and its exit code is returned."""
+    cli._load_command_modules()  # the real verbs into the real table before it is copied
     monkeypatch.setattr(cli, "COMMANDS", dict(cli.COMMANDS))
     seen: list[int] = []
 
@@ -145,3 +146,30 @@ def test_thread_counts_below_one_are_refused_at_parsing(capsys: pytest.CaptureFi
             cli.main(["serve", "--estimator", "zero", "--threads", n])
         assert stop.value.code == 2
         assert f"argument --threads: must be >= 1, got {n}" in capsys.readouterr().err
+
+
+def test_train_options_are_built_from_the_parsed_arguments_by_name() -> None:
+    """`estimator train`'s arguments reach TrainOptions by field name (no hand copy): every
+    field is an option's dest or one of the few derived ones, and a parsed command line
+    gives the options it says."""
+    import dataclasses
+    from pathlib import Path
+
+    from estimator.training.options import TrainOptions
+
+    derived = {"data_dir", "test_episodes", "cnn_epochs", "lstm_epochs", "cache_dir"}
+    derived |= {"preprocessing", "progress"}
+    from estimator.commands import train as train_command
+
+    parser = argparse.ArgumentParser()
+    train_command._add_args(parser)
+    argv = ["--data", "d", "--out", "m", "--case", "I", "--seed", "3"]
+    argv += ["--stored-state-share", "0.5", "--test-episodes", "a,b", "--epochs", "2"]
+    args = parser.parse_args(argv)
+    fields = {f.name for f in dataclasses.fields(TrainOptions)}
+    assert fields - derived <= set(vars(args)), fields - derived - set(vars(args))
+    opts = cli.options_from_args(TrainOptions, args, data_dir=args.data, test_episodes=("a", "b"))
+    assert opts.data_dir == Path("d") and opts.case == "I" and opts.seed == 3
+    assert opts.stored_state_share == 0.5 and opts.test_episodes == ("a", "b")
+    with pytest.raises(TypeError, match="no field bogus"):
+        cli.options_from_args(TrainOptions, args, bogus=1)
