@@ -167,7 +167,7 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     """Metrics of the concatenated samples of `preds` (physical and normalized RMSE),
     `pcc_episode_mean`: the mean over episodes of each episode's PCC (episodes where a
     component is constant are left out of that component's mean), and `pcc_ci95`: per
-    component the 95 % episode-bootstrap interval of the pooled PCC (estimator.bootstrap), null
+    component the 95 % episode-bootstrap interval of the pooled PCC (evaluation.bootstrap), null
     for a group of fewer than `bootstrap.MIN_EPISODES` episodes."""
     if not preds:
         return {"n_episodes": 0, "n_samples": 0}
@@ -188,7 +188,7 @@ def group_metrics(preds: Sequence[EpisodePrediction]) -> dict[str, Any]:
     out["pcc_episode_mean"] = json_floats(
         np.where(counted > 0, sums / np.maximum(counted, 1), np.nan)
     )
-    # How much the pooled PCC depends on which episodes were drawn (estimator.bootstrap);
+    # How much the pooled PCC depends on which episodes were drawn (evaluation.bootstrap);
     # with fewer than MIN_EPISODES there is nothing to resample: null, as in `compare`.
     if len(moments) >= MIN_EPISODES:
         out["pcc_ci95"] = [json_floats(row) for row in pcc_interval(moments)]
