@@ -2,7 +2,8 @@
 the file, the key and the reason.
 
 Every config dataclass field may carry ``metadata={"min": x, "max": y, "choices": (...),
-"gt": x}`` bounds; `from_dict` enforces them and refuses unknown keys.
+"gt": x, "lt": y}`` bounds (`field`); `from_dict` enforces them and refuses unknown keys, and
+`check_fields` checks them (and the field types) on a config built in code or from JSON.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ class ConfigError(ValueError):
 
 
 def check_bounds(source: str, key: str, value: Any, meta: typing.Mapping[str, Any]) -> None:
-    """Enforce a field's bounds (`field`'s min, max, gt, choices, length) on `value`.
+    """Enforce a field's bounds (`field`'s min, max, gt, lt, choices, length) on `value`.
 
     Raises:
         ConfigError: Naming `source`, `key` and the bound broken.
@@ -45,6 +46,8 @@ def check_bounds(source: str, key: str, value: Any, meta: typing.Mapping[str, An
             raise ConfigError(source, key, f"must be > {meta['gt']}, got {v!r}")
         if "max" in meta and v > meta["max"]:
             raise ConfigError(source, key, f"must be <= {meta['max']}, got {v!r}")
+        if "lt" in meta and v >= meta["lt"]:
+            raise ConfigError(source, key, f"must be < {meta['lt']}, got {v!r}")
     if "length" in meta and isinstance(value, list | tuple) and len(value) != meta["length"]:
         raise ConfigError(source, key, f"must have {meta['length']} values, got {len(value)}")
 
@@ -156,6 +159,24 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     return obj
 
 
+def check_fields(obj: Any) -> None:
+    """Check every field of config dataclass instance `obj` against its type and its `field`
+    bounds, as `from_dict` checks a TOML table: for configs built in code or read from JSON
+    (call it from ``__post_init__``).
+
+    Raises:
+        ValueError: ``"<field>: <reason>"`` for the first field that breaks its type or bounds.
+    """
+    hints = get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        try:
+            _convert("", f.name, hints[f.name], value)
+            check_bounds("", f.name, value, f.metadata)
+        except ConfigError as e:
+            raise ValueError(f"{e.key}: {e.reason}") from None
+
+
 def to_dict(obj: Any) -> Any:
     """Plain TOML-able dict of a config dataclass (tuples become lists, None dropped)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
@@ -174,7 +195,7 @@ def to_dict(obj: Any) -> Any:
 def field(
     default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **bounds: Any
 ) -> Any:
-    """A dataclass field with validation bounds (min, max, gt, choices, length)."""
+    """A dataclass field with validation bounds (min, max, gt, lt, choices, length)."""
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=bounds)
     return dataclasses.field(default=default, metadata=bounds)

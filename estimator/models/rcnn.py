@@ -23,6 +23,8 @@ from estimator.models.compact import CompactCNN
 from estimator.models.recurrent import CELLS, PAPER_TABLE3, RecurrentRegressor, RecurrentState
 from estimator.models.vgg16 import FC_DIM, VGG16Regressor
 from estimator.observation import TOOL_DIM
+from robots.config import check_fields
+from robots.config import field as config_field
 
 #: Input cases of the paper and whether each uses (video, tool).
 CASES: dict[str, tuple[bool, bool]] = {"I": (False, True), "II": (True, False), "III": (True, True)}
@@ -87,61 +89,35 @@ class RCNNConfig:
             (tool_* of length tool_dim, wrench_* of length 6). Empty: identity.
     """
 
-    backbone: str = "compact"
-    case: str = "III"
-    input_size_px: int = 112
-    in_channels: int = 3
-    feature_dim: int = 256
-    cnn_dropout: float = 0.5
-    cnn_pool_size: int = 1
-    hidden: int = 256
-    layers: int = 2
-    cell: str = "cifg"
-    dropout: float = 0.25
+    backbone: str = "compact"  # a key of BACKBONES (checked in __post_init__)
+    case: str = config_field("III", choices=tuple(CASES))
+    input_size_px: int = config_field(112, min=32)  # [px] five 2x downsamplings
+    in_channels: int = config_field(3, min=1)
+    feature_dim: int = config_field(256, min=1)
+    cnn_dropout: float = config_field(0.5, min=0.0, lt=1.0)
+    cnn_pool_size: int = config_field(1, min=1)
+    hidden: int = config_field(256, min=1)
+    layers: int = config_field(2, min=1)
+    cell: str = config_field("cifg", choices=tuple(CELLS))
+    dropout: float = config_field(0.25, min=0.0, lt=1.0)
     peephole: bool = False
-    tool_dim: int = TOOL_DIM
-    time_steps: int = 64
-    tool_velocity_gain: float = 0.0
-    tool_input_scale: float = 1.0
+    tool_dim: int = config_field(TOOL_DIM, min=1)
+    time_steps: int = config_field(64, min=1)
+    tool_velocity_gain: float = config_field(0.0, min=0.0, lt=1e6)
+    tool_input_scale: float = config_field(1.0, gt=0.0, lt=1e6)
     tool_readout: bool = False
     normalization: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        check_fields(self)  # types and the bounds declared on the fields
         if self.backbone not in BACKBONES:
             raise ValueError(
                 f"backbone: unknown {self.backbone!r}; choose from {sorted(BACKBONES)}"
             )
-        if self.case not in CASES:
-            raise ValueError(f"case: unknown {self.case!r}; choose from {sorted(CASES)}")
-        if self.cell not in CELLS:
-            raise ValueError(f"cell: unknown {self.cell!r}; choose from {sorted(CELLS)}")
-        for name in ("input_size_px", "in_channels", "feature_dim", "hidden", "layers",
-                     "tool_dim", "time_steps", "cnn_pool_size"):  # fmt: skip
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
-        if self.input_size_px < 32:
-            raise ValueError(
-                f"input_size_px: must be >= 32 (five 2x downsamplings), got {self.input_size_px}"
-            )
-        g = self.tool_velocity_gain
-        if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g < 1e6:
-            raise ValueError(f"tool_velocity_gain: must be a number >= 0, got {g!r}")
-        g = self.tool_input_scale
-        if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 < g < 1e6:
-            raise ValueError(f"tool_input_scale: must be a number > 0, got {g!r}")
-        for name in ("dropout", "cnn_dropout"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not 0.0 <= value < 1.0:
-                raise ValueError(f"{name}: must be in [0, 1), got {value!r}")
         if self.backbone == "vgg16" and self.feature_dim != FC_DIM:
             raise ValueError(
                 f"feature_dim: vgg16 extracts FC7, so it must be {FC_DIM}, got {self.feature_dim}"
             )
-        if not isinstance(self.peephole, bool):
-            raise ValueError(f"peephole: must be true or false, got {self.peephole!r}")
-        if not isinstance(self.tool_readout, bool):
-            raise ValueError(f"tool_readout: must be true or false, got {self.tool_readout!r}")
         if self.tool_readout and not self.uses_tool:
             raise ValueError(f"tool_readout: case {self.case} has no tool data to read out")
         lengths = {"tool": self.tool_dim, "wrench": 6}

@@ -528,3 +528,16 @@ def test_rcnn_tool_readout_streams_like_the_sequence_and_round_trips() -> None:
         RCNNConfig(case="II", tool_readout=True)
     with pytest.raises(ValueError, match="tool_readout: must be true or false"):
         RCNNConfig.from_dict({"tool_readout": "yes"})
+
+
+def test_rcnn_config_bounds_are_declared_on_its_fields() -> None:
+    """RCNNConfig's value checks are the one config system's (`robots.config.field` bounds,
+    checked by `check_fields`), with the field named first, in code as from JSON."""
+    bounds = {f.name: dict(f.metadata) for f in dataclasses.fields(RCNNConfig)}
+    assert bounds["dropout"] == {"min": 0.0, "lt": 1.0} and bounds["hidden"] == {"min": 1}
+    with pytest.raises(ValueError, match=r"^dropout: must be < 1.0, got 1.0"):
+        RCNNConfig(dropout=1.0)
+    with pytest.raises(ValueError, match=r"^cell: must be one of 'cifg', "):
+        RCNNConfig.from_dict({"cell": "rnn"})
+    with pytest.raises(ValueError, match=r"^hidden: must be an integer"):
+        RCNNConfig(hidden=2.5)  # type: ignore[arg-type]
