@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
 import json
 import os
@@ -18,15 +19,14 @@ import secrets
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
-#: Exit codes of `estimator serve` (the client reads them).
+T = TypeVar("T")
+
+#: Exit codes of every command (`estimator serve` also exits with
+#: `transport.protocol.EXIT_OPEN_FAILED`, which the client reads).
 EXIT_OK = 0
 EXIT_USAGE = 2  # bad arguments, unknown estimator
-EXIT_OPEN_FAILED = 3  # the zenoh session could not be opened (e.g. the port was taken)
-
-#: First word of the line `serve` prints on stdout once its token is declared; the rest is JSON.
-READY_MARKER = "estimator-service-ready"
 
 
 class Command(NamedTuple):
@@ -101,9 +101,26 @@ def positive_float(text: str) -> float:
     return value
 
 
+def options_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
+    """Options dataclass `cls` from parsed arguments, without copying them one by one: each
+    field takes the argument of its name (an option's dest), `given` the fields whose
+    argument is named or shaped otherwise; a field with neither keeps its default.
+
+    Raises:
+        TypeError: `given` names a field `cls` lacks.
+    """
+    names = {f.name for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    unknown = sorted(set(given) - names)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}")
+    values = {n: getattr(args, n) for n in names if hasattr(args, n)}
+    values.update(given)
+    return cls(**values)
+
+
 def torch_device(text: str) -> str:
     """argparse type: a torch device this torch build can run on (`checks.device_problem`)."""
-    from estimator.checks import device_problem
+    from estimator.torch_device import device_problem
 
     why = device_problem(text)
     if why is not None:
@@ -125,8 +142,8 @@ def _option(text: str) -> tuple[str, Any]:
 
 
 def _add_serve_args(p: argparse.ArgumentParser) -> None:
-    from estimator.protocol import DEFAULT_PREFIX
-    from estimator.zenoh_session import DEFAULT_LISTEN
+    from estimator.transport.protocol import DEFAULT_PREFIX
+    from estimator.transport.session import DEFAULT_LISTEN
 
     p.add_argument("--estimator", required=True, metavar="NAME", help="registered estimator name")
     p.add_argument("--model", metavar="PATH", help="model file, passed as option model=PATH")
@@ -196,7 +213,7 @@ def _option_problem(name: str, options: dict[str, Any]) -> str | None:
     if "model" in options and not isinstance(options["model"], str):
         return f"--option model={options['model']!r}: a model path must be a string"
     if "device" in options:
-        from estimator.checks import device_problem
+        from estimator.torch_device import device_problem
 
         why = device_problem(str(options["device"]))
         if why is not None:
@@ -208,10 +225,10 @@ def _run_serve(args: argparse.Namespace) -> int:
     import zenoh
 
     from estimator.exceptions import EstimatorError
-    from estimator.protocol import Keys
     from estimator.registry import create
-    from estimator.service import EstimatorService
-    from estimator.zenoh_session import (
+    from estimator.transport.protocol import EXIT_OPEN_FAILED, READY_MARKER, Keys
+    from estimator.transport.service import EstimatorService
+    from estimator.transport.session import (
         DEFAULT_LISTEN,
         check_endpoint,
         error_text,
@@ -305,9 +322,8 @@ def _run_list(args: argparse.Namespace) -> int:
     names = registry.available()
     width = max((len(n) for n in names), default=0)
     for name in names:
-        # The registry has no public lookup of a factory; instantiating one to read its
-        # docstring could load a model, so read the dict.
-        print(f"{name:<{width}}  {describe_factory(registry._REGISTRY[name])}")
+        # The factory, not an instance: building one to read its docstring could load a model.
+        print(f"{name:<{width}}  {describe_factory(registry.factory(name))}")
     return EXIT_OK
 
 
@@ -357,7 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         hint = ""
         if getattr(args, "command", None) == "train" and getattr(args, "case", "") != "armax":
-            from estimator.training.trainer import run_dir_of
+            from estimator.model_info import run_dir_of
 
             run_dir = run_dir_of(args.out)
             hint = (

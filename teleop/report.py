@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from estimator.atomic import atomic_write  # noqa: E402
 from estimator.observation import WRENCH_COMPONENTS  # noqa: E402
+from estimator.signal_metrics import json_safe  # noqa: E402
 from teleop.feedback import MAX_AGE_SLACK_S  # noqa: E402
 from teleop.metrics import (  # noqa: E402
     PASSIVITY_EPSILON_J,
@@ -32,24 +33,6 @@ from teleop.metrics import (  # noqa: E402
 from teleop.operator import Palpate  # noqa: E402
 from teleop.runner import RunLog  # noqa: E402
 from teleop.scenario import Scenario  # noqa: E402
-
-
-def _clean(v: Any) -> Any:
-    """JSON-able: numpy to Python, nan/inf to None."""
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _clean(v.tolist())
-    if isinstance(v, np.bool_ | bool):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    return v
 
 
 def outage_spans(supervisor: dict[str, Any], end_s: float) -> list[tuple[float, float]]:
@@ -177,6 +160,7 @@ def build_report(
     report = {
         "scenario": scn.name,
         "description": scn.description,
+        "arm": scn.arm.name,
         "estimator": estimator,
         "clock": clock,
         "seed": seed,
@@ -194,7 +178,7 @@ def build_report(
         "feedback": log.feedback_stats,
         "link": {k: v for k, v in log.link_stats.items()},
     }
-    return _clean(report)
+    return json_safe(report)
 
 
 def write_report(out: Path, report: dict[str, Any]) -> Path:
@@ -377,6 +361,10 @@ def plot_positions(log: RunLog, scn: Scenario, path: Path) -> None:
     _save_with_top_legend(fig, handles, labels, ncol=len(labels), top=0.95, path=path)
 
 
+#: What E(n) in report.json and energy.png integrates (docs/metrics.md, "Stability").
+METRIC_LEDGER = "the two-port with the hand and the true tissue force"
+
+
 def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> None:
     """Passivity observer energy E(n) and the passivity controller's damping force."""
     t = log.t_s
@@ -390,7 +378,7 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
         log.energy_J * 1e3,
         color="k",
         lw=1.2,
-        label="E(n): energy into the two-port (hand and true tissue force; the metric)",
+        label=f"E(n): {METRIC_LEDGER} (the metric)",
     )
     a0.axhline(0.0, color="0.5", lw=0.6)
     a0.axhline(
@@ -406,15 +394,19 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
     e_min = min(0.0, float(np.min(log.energy_J, initial=0.0)))
     verdict = "passive" if e_min >= -epsilon_J else "NOT passive"
     pc = scn.feedback.passivity
+    # The verdict is the metric's (the curve); the controller may keep another ledger, which
+    # the title names apart so the two are not read as one.
     ledger = {
-        "display": "its own ledger: the display port",
-        "two_port": "its own ledger: the two-port with the estimates",
-        "two_port_true": "its ledger: the two-port with the true force",
+        "display": "acting on its own ledger, the display port",
+        "two_port": "acting on its own ledger, the two-port with the estimates",
+        "two_port_true": f"acting on the same ledger, {METRIC_LEDGER}",
     }
     pc_text = f"on, {ledger.get(pc.observer, pc.observer)}" if pc.enabled else "off"
     a0.set_title(
-        f"{scn.name}: {verdict}, min E = {e_min * 1e3:.3g} mJ (passivity controller {pc_text})",
-        pad=14,
+        f"{scn.name}: {verdict} by E(n), {METRIC_LEDGER}: min E = {e_min * 1e3:.3g} mJ\n"
+        f"passivity controller {pc_text}",
+        pad=10,
+        fontsize=10,
     )
     # The damping force the controller asks for, |alpha v_m|: the device applies it within
     # its force limit and the feedback's rate limit, so the hand may feel less.

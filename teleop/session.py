@@ -15,7 +15,7 @@ from robots.config import ConfigError
 from teleop.estimator_link import EstimatorLink, InProcessLink
 from teleop.report import build_report, write_plots, write_report
 from teleop.runner import RunLog, TeleopLoop, estimator_options
-from teleop.scenario import Scenario, load_scenario
+from teleop.scenario import Override, Scenario, load_scenario
 
 
 @dataclass
@@ -36,19 +36,20 @@ class RunRequest:
 
 
 def resolve(req: RunRequest, say: bool = True) -> Scenario:
-    """The scenario with the command line applied (command-line flags win over --set); with
-    `say`, a note on stderr when a learned estimator falls back to its shipped model."""
-    extra = list(req.overrides)
+    """The scenario with the command line applied (command-line flags win over --set), parsed
+    once; with `say`, a note on stderr when a learned estimator falls back to its shipped
+    model. An error in a flag's value names the flag, not the scenario file."""
+    extra: list[str | Override] = list(req.overrides)
     if req.estimator:
-        extra.append(f'estimator.name="{req.estimator}"')
+        extra.append(Override(["estimator", "name"], req.estimator, "--estimator"))
     if req.model:
-        extra.append(f'estimator.model="{Path(req.model).as_posix()}"')
+        extra.append(Override(["estimator", "model"], Path(req.model).as_posix(), "--model"))
     if req.clock:
-        extra.append(f'clock.kind="{req.clock}"')
+        extra.append(Override(["clock", "kind"], req.clock, "--clock"))
     if req.seed is not None:
-        extra.append(f"seed={req.seed}")
+        extra.append(Override(["seed"], req.seed, "--seed"))
     if req.endpoint:
-        extra.append(f'estimator.endpoint="{req.endpoint}"')
+        extra.append(Override(["estimator", "endpoint"], req.endpoint, "--estimator-endpoint"))
     scn = load_scenario(req.scenario, extra)
     shipped = default_model(scn)
     if shipped is not None:
@@ -58,18 +59,8 @@ def resolve(req: RunRequest, say: bool = True) -> Scenario:
                 "picks another)",
                 file=sys.stderr,
             )
-        scn = load_scenario(req.scenario, [*extra, f'estimator.model="{shipped.as_posix()}"'])
+        scn.estimator = dataclasses.replace(scn.estimator, model=shipped.as_posix())
     return scn
-
-
-#: Shipped model files of the learned estimators, in `models/` (`teleop run` without --model)
-#: or `teleop study --models-dir` (without --model-for).
-DEFAULT_MODEL_FILES = {
-    "rcnn": "rcnn_compact_IIIA.json",
-    "tool-lstm": "tool_lstm_IA.json",
-    "video-lstm": "video_lstm_IIA.json",
-    "armax": "armax.json",
-}
 
 
 #: The files a run writes into its output folder (video.mp4 with --video only). They, and
@@ -141,6 +132,13 @@ def check_estimator(scn: Scenario) -> None:
     sel = scn.estimator
     if sel.model and not Path(sel.model).exists():
         raise FileNotFoundError(f"model file not found: {sel.model}")
+    folder = Path(sel.model) if sel.model else None
+    if folder is not None and folder.is_dir() and not (folder / "model.json").is_file():
+        files = sorted(p.name for p in folder.glob("*.json"))
+        holds = f"; it holds {', '.join(files)}" if files else ", and it holds no .json file"
+        raise FileNotFoundError(
+            f"--model {sel.model} is a folder: give a model file (MODEL.json){holds}"
+        )
     if sel.endpoint and sel.name not in registry.available():
         return  # the service elsewhere may host a plugin this host lacks
     if registry.takes_model(sel.name) is False and sel.model:
@@ -168,36 +166,29 @@ def prepare(req: RunRequest, say: bool = True) -> Scenario:
     return scn
 
 
-#: The checkout's models/ (beside the teleop package), where the shipped models lie.
-SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
-
-
 def default_model(scn: Scenario, models_dir: Path | None = None) -> Path | None:
-    """The shipped model file of a learned estimator that names none, if it is there: in
-    `models_dir`, by default in models/ of the current folder, else in the checkout's
-    models/, so a run started from another folder finds it too.
+    """The shipped model file of a learned estimator that names none, if it is there
+    (`estimator.resources.shipped_model`: `models_dir`, else models/ of the current folder,
+    else the shipped copy, so a run from another folder or an installed package finds it).
 
     None when the scenario names a model or an endpoint, or the estimator needs no model.
     """
+    from estimator.resources import shipped_model
+
     sel = scn.estimator
-    if sel.model or sel.endpoint or sel.name not in DEFAULT_MODEL_FILES:
+    if sel.model or sel.endpoint:
         return None
-    folders = (Path("models"), SHIPPED_MODELS_DIR) if models_dir is None else (models_dir,)
-    for folder in folders:
-        path = folder / DEFAULT_MODEL_FILES[sel.name]
-        if path.is_file():
-            return path
-    return None
+    return shipped_model(sel.name, models_dir)
 
 
 def scene_mismatch(model: str, texture: str) -> str | None:
     """Whether a video model learned from another tissue look than the scenario draws
-    (`estimator.evaluation.scene_mismatch` on the model's header; None for models that do not
+    (`estimator.model_info.scene_mismatch` on the model's header; None for models that do not
     say, tool-only models and files that are not model files: loading the model reports
     those)."""
-    from estimator.evaluation import describe_model
-    from estimator.evaluation import scene_mismatch as mismatch
     from estimator.exceptions import ModelFileError
+    from estimator.model_info import describe_model
+    from estimator.model_info import scene_mismatch as mismatch
 
     try:
         info = describe_model(model)
@@ -225,7 +216,13 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         link: EstimatorLink = InProcessLink(registry.create(sel.name, **kwargs))
         info.update(process="in-process", pid=os.getpid(), endpoint="")
         return link, info
-    from estimator.client import EstimatorClient
+    from estimator.transport.client import EstimatorClient
+    from estimator.transport.protocol import frame_bytes_problem
+
+    cam = scn.cameras[scn.estimator.camera]
+    problem = frame_bytes_problem([(cam.width, cam.height)])
+    if problem is not None:
+        raise ConfigError(scn.source, f"cameras.{scn.estimator.camera}", problem)
 
     if sel.endpoint:
         client = EstimatorClient.connect(sel.endpoint)

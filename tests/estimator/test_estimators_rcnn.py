@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from estimator.dataset import read_episode
+from estimator.data.episode_file import read_episode
 from estimator.estimators.rcnn import RCNNEstimator, load_rcnn
-from estimator.evaluation import observations, predict_streaming
+from estimator.evaluation.evaluate import observations, predict_streaming
 from estimator.exceptions import ModelFileError
 from estimator.experiments.synthetic import write_synthetic_episodes
 from estimator.observation import Observation
 from estimator.preprocessing import RealtimePreprocessor
 from estimator.registry import create
-from estimator.training.trainer import TrainOptions, train
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 

@@ -13,13 +13,14 @@ from PIL import Image
 from safetensors.numpy import load_file
 
 from estimator.cli import main
-from estimator.dataset import read_episode
-from estimator.evaluation import default_paper_tables
+from estimator.data.episode_file import read_episode
 from estimator.experiments import CASES, CELLS, runner
 from estimator.experiments.predictions import tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
 from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
-from estimator.training.trainer import TrainOptions, train
+from estimator.resources import paper_tables as shipped_paper_tables
+from estimator.training.options import TrainOptions
+from estimator.training.trainer import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # conftest: one torch thread
 
@@ -32,7 +33,7 @@ class QuickRun:
         self.work = work
         self.report = (out / "report.md").read_text()
         self.results: dict[str, Any] = json.loads((out / "results.json").read_text())
-        tables = default_paper_tables()
+        tables = shipped_paper_tables()
         assert tables is not None, "docs/paper_tables.json is part of the repository"
         self.paper: dict[str, Any] = json.loads(tables.read_text())
 

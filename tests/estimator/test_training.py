@@ -13,16 +13,18 @@ import numpy as np
 import pytest
 import torch
 
-from estimator.checkpoint import checkpoint_files, load_model, read_model_header
+from estimator.checkpoint import load_model, read_model_header
 from estimator.cli import main
-from estimator.estimators.armax import ARMAX_FORMAT
 from estimator.estimators.rcnn import load_rcnn
 from estimator.experiments.synthetic import write_synthetic_episodes
+from estimator.model_info import ARMAX_FORMAT, checkpoint_files, run_dir_of
 from estimator.models import RCNN
 from estimator.models.recurrent import PAPER_TABLE3
 from estimator.preprocessing import PreprocessConfig
 from estimator.training import features, trainer
+from estimator.training.armax_fit import train_armax
 from estimator.training.features import cached_features, cached_frames, extract_features
+from estimator.training.options import TrainOptions
 from estimator.training.presets import (
     CPU_TOOL_INPUT_SCALE,
     CPU_TOOL_ONLY_DROPOUT,
@@ -31,15 +33,8 @@ from estimator.training.presets import (
     resolve_plan,
 )
 from estimator.training.stage1_cnn import CNNStage, FrameEpisode, augment_clips
-from estimator.training.trainer import (
-    TrainOptions,
-    epoch_batches,
-    iterations_per_epoch,
-    prepare_data,
-    run_dir_of,
-    train,
-    train_armax,
-)
+from estimator.training.stage_loop import epoch_batches, iterations_per_epoch
+from estimator.training.trainer import prepare_data, train
 from tests.estimator.test_dataset import damage_frames
 
 CPU = torch.device("cpu")

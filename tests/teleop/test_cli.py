@@ -153,7 +153,7 @@ def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> Non
     """`teleop run` notes (stderr and report) when the scenario draws another tissue look
     than the video model's training frames showed; not for tool-only models, models that do
     not say, or files that are not model JSON (loading reports those)."""
-    from estimator.checkpoint import MODEL_FORMAT
+    from estimator.model_info import MODEL_FORMAT
     from teleop.session import scene_mismatch
 
     def model(name: str, case: str, textures: object) -> Path:
@@ -182,7 +182,7 @@ def test_a_video_model_shown_another_tissue_look_is_noted(tmp_path: Path) -> Non
 def test_the_shipped_rcnn_says_what_it_learned_from() -> None:
     """The shipped RCNN records the tissue look of its training frames, and the default
     scene draws that look."""
-    from estimator.evaluation import describe_model, scene_mismatch
+    from estimator.model_info import describe_model, scene_mismatch
     from robots.scene_config import TissueConfig
 
     info = describe_model(ROOT / "models" / "rcnn_compact_IIIA.json")
@@ -332,14 +332,19 @@ def test_an_empty_out_is_refused(
 def test_the_shipped_model_is_found_from_another_folder(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Run from a folder without models/, a learned estimator still gets the checkout's
-    shipped model."""
-    from teleop.scenario import load_scenario
+    """Run from a folder without models/, a learned estimator still gets the shipped model
+    (through importlib.resources: the checkout's models/ here, the installed copy in a
+    wheel), and a shipped scenario is found by its scenarios/NAME.toml path."""
+    from teleop.scenario import find_scenario, load_scenario
     from teleop.session import default_model
 
     monkeypatch.chdir(tmp_path)
     rcnn = load_scenario(PUSH, ['estimator.name="rcnn"'])
-    assert default_model(rcnn) == ROOT / "models" / "rcnn_compact_IIIA.json"
+    assert default_model(rcnn) == (ROOT / "models" / "rcnn_compact_IIIA.json").resolve()
+    assert find_scenario("scenarios/push.toml").resolve() == PUSH.resolve()
+    assert load_scenario("scenarios/push.toml").name == "push"
+    with pytest.raises(FileNotFoundError, match="scenario file not found"):
+        find_scenario("scenarios/no_such.toml")
 
 
 def test_record_refuses_a_scenario_without_record_ranges(

@@ -7,9 +7,9 @@ lifted the grasped point. It fits Fz by least squares on polynomials of those tw
 per task, and reports the PCC of the fit, optionally also with the true stiffness
 E / thickness as a factor (what no estimator here can know). The polynomials' degree is 1, 2
 or 3, whichever scores best on the scored episodes: a cubic fitted on one set's depths can
-swing away at depths outside them (docs/training.md gives the figures), and a reference that
-a lower degree beats would understate what the geometry tells. Picking the degree on the
-scored episodes makes the reference slightly optimistic, as a ceiling should be.
+swing away at depths outside them (docs/results/training_log.md gives the figures), and a
+reference that a lower degree beats would understate what the geometry tells. Picking the
+degree on the scored episodes makes the reference slightly optimistic, as a ceiling should be.
 
 The surface height, Young's modulus and thickness come from the scenario stored in every
 episode file (`tissue.pos_m`, `youngs_modulus_Pa`, `thickness_m`), so the reference needs no
@@ -29,9 +29,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from estimator.dataset import DatasetError, list_episodes, read_episode, stored_draw
-
-FloatArray = npt.NDArray[np.float64]
+from estimator.data.episode_file import list_episodes, read_episode
+from estimator.data.stored_scenario import stored_draw
+from estimator.exceptions import DatasetError
+from estimator.observation import FloatArray
 
 #: Grasper opening below which the jaws count as closed (X_tool's last entry, 1 = open).
 CLOSED_BELOW = 0.5
