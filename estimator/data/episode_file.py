@@ -33,8 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.exceptions import DatasetError
-from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, Observation
-from estimator.observation import FloatArray
+from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, FloatArray, Observation
 
 ImageArray = npt.NDArray[np.uint8]
 PathLike = str | os.PathLike[str]
@@ -657,7 +656,3 @@ def common_frame_size(infos: Sequence[EpisodeInfo], camera: int) -> tuple[int, i
             "model learns one size: keep each --camera-size in a folder of its own"
         )
     return next(iter(first))
-
-
-
-

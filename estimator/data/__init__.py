@@ -1,0 +1,1 @@
+"""Episode datasets (research side): the HDF5 episode format, splits and training windows."""
