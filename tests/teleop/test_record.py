@@ -45,7 +45,7 @@ duration_s = 0.3
 task = "{task}"
 speed_scale = {{ lo = 1.0, hi = 1.0 }}  # every episode 0.3 s long
 [tissue]
-resolution = 4
+mesh_spacing_m = 0.01  # a coarse render mesh: the tiny cameras show no more
 [scaling]
 offset_m = [0.5, 0.0, 0.105]
 [[cameras]]
