@@ -1,22 +1,19 @@
 """`estimator` command line: one subcommand per verb, registered in `COMMANDS`.
 
-Built in: `serve` (host an estimator in a zenoh session) and `list`. Other verbs (`train`,
-`evaluate`, `inspect`, `experiments`, ...) live in their own modules under `estimator/commands/`;
-each calls `register_command(name, add_args, run, help)` at import, and `main` imports every
-module of that package before parsing, so adding a verb never means editing this file.
+Built in: `serve` (host an estimator in a zenoh session: the service's child process, whose
+code is `estimator.transport.serve`) and `list`. Other verbs (`train`, `evaluate`, `inspect`,
+`experiments`, ...) live in their own modules under `estimator/commands/`; each calls
+`register_command(name, add_args, run, help)` at import, and `main` imports every module of
+that package before parsing, so adding a verb never means editing this file.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import importlib
-import json
 import os
 import pkgutil
-import secrets
-import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, TypeVar
@@ -129,177 +126,20 @@ def torch_device(text: str) -> str:
 
 
 # --------------------------------------------------------------------------- serve
-
-
-def _option(text: str) -> tuple[str, Any]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value  # a bare string
+# The service's child process lives in estimator.transport.serve; imported when `serve` runs,
+# so the other verbs do not load zenoh (and that module imports this one's argument types).
 
 
 def _add_serve_args(p: argparse.ArgumentParser) -> None:
-    from estimator.transport.protocol import DEFAULT_PREFIX
-    from estimator.transport.session import DEFAULT_LISTEN
+    from estimator.transport import serve
 
-    p.add_argument("--estimator", required=True, metavar="NAME", help="registered estimator name")
-    p.add_argument("--model", metavar="PATH", help="model file, passed as option model=PATH")
-    p.add_argument(
-        "--option",
-        action="append",
-        type=_option,
-        default=[],
-        metavar="KEY=VALUE",
-        help="estimator option (VALUE parsed as JSON, else a string); repeatable",
-    )
-    where = p.add_mutually_exclusive_group()
-    where.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        help=f"zenoh endpoint to listen on (default {DEFAULT_LISTEN}: loopback, a free port)",
-    )
-    where.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        help="zenoh endpoint to dial instead of listening, e.g. a router tcp/HOST:7447",
-    )
-    p.add_argument(
-        "--prefix", default=DEFAULT_PREFIX, help="first key segment (default %(default)s)"
-    )
-    p.add_argument("--run-id", help="key namespace of the run (default: random, printed)")
-    p.add_argument(
-        "--threads",
-        type=positive_int,
-        default=1,
-        metavar="N",
-        help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
-        "at a time is latency-bound, and extra threads contend with the loop)",
-    )
-    # Used by EstimatorClient.spawn: exit when the spawning process is gone.
-    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
-
-
-def _limit_threads(n: int) -> None:
-    """Cap the math libraries' thread pools (only those the estimator imported) at n >= 1."""
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(n)
-    if "cv2" in sys.modules:
-        sys.modules["cv2"].setNumThreads(n)
-
-
-def _option_problem(name: str, options: dict[str, Any]) -> str | None:
-    """Why `options` cannot go to estimator `name`, or None: a key its factory does not read
-    (`registry.option_names`), or a `device` torch cannot run on. Checked before the
-    estimator is built, which may load a model.
-
-    Raises:
-        UnknownEstimatorError: No estimator is registered as `name`.
-    """
-    import difflib
-
-    from estimator.registry import option_names
-
-    known = option_names(name)
-    if known is not None:
-        for key in sorted(set(options) - known):
-            what = "--model" if key == "model" else f"--option {key}"
-            close = difflib.get_close_matches(key, sorted(known), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            takes = ", ".join(sorted(known)) or "none"
-            return f"{what}: estimator {name!r} takes no option {key!r} (it takes: {takes}){hint}"
-    if "model" in options and not isinstance(options["model"], str):
-        return f"--option model={options['model']!r}: a model path must be a string"
-    if "device" in options:
-        from estimator.torch_device import device_problem
-
-        why = device_problem(str(options["device"]))
-        if why is not None:
-            return f"--option device={options['device']}: {why}"
-    return None
+    serve.add_args(p)
 
 
 def _run_serve(args: argparse.Namespace) -> int:
-    import zenoh
+    from estimator.transport import serve
 
-    from estimator.exceptions import EstimatorError
-    from estimator.registry import create
-    from estimator.transport.protocol import EXIT_OPEN_FAILED, READY_MARKER, Keys
-    from estimator.transport.service import EstimatorService
-    from estimator.transport.session import (
-        DEFAULT_LISTEN,
-        check_endpoint,
-        error_text,
-        is_loopback,
-        resolve_port,
-    )
-
-    options = dict(args.option)
-    if args.model is not None:
-        options["model"] = args.model
-    try:
-        keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
-        check_endpoint(args.connect or args.listen or DEFAULT_LISTEN)  # before a model loads
-        problem = _option_problem(args.estimator, options)
-        if problem is not None:
-            raise ValueError(problem)
-        est = create(args.estimator, **options)
-        # port 0 is resolved last: the less time between picking a free port and binding it,
-        # the less chance another process takes it
-        listen = [] if args.connect else [resolve_port(args.listen or DEFAULT_LISTEN)]
-    except (EstimatorError, TypeError, ValueError) as e:  # unknown name, bad model or options
-        print(f"estimator serve: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    _limit_threads(args.threads)
-    connect = [args.connect] if args.connect else []
-    for ep in listen:
-        if not is_loopback(ep):
-            print(f"estimator serve: note: listening on {ep}, beyond loopback", file=sys.stderr)
-
-    service = EstimatorService(
-        est, keys, listen=listen, connect=connect, parent_pid=args.parent_pid
-    )
-    try:
-        service.open()
-    except zenoh.ZError as e:
-        print(
-            f"estimator serve: cannot open the zenoh session on {listen or connect}: "
-            f"{error_text(e)}",
-            file=sys.stderr,
-        )
-        return EXIT_OPEN_FAILED
-    # From here the session is open: whatever ends this function closes it, or zenoh's
-    # callback threads keep the interpreter from exiting (a parent killed while this started
-    # left a service that never exited, writing the ready line into a broken pipe).
-    try:
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(signum, lambda *_: service.stop())
-        ready = {
-            "prefix": keys.prefix,
-            "run_id": keys.run_id,
-            "estimator": args.estimator,
-            "listen": listen,
-            "connect": connect,
-            "pid": os.getpid(),
-        }
-        try:
-            print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
-        except OSError:  # whoever started it is gone: nobody will ever connect
-            return 141  # 128 + SIGPIPE, as a shell reports it
-        service.serve()
-        s = service.stats
-        with contextlib.suppress(OSError):
-            print(
-                f"estimator serve: stopped; received {s.received}, published {s.published}, "
-                f"rejected {s.rejected}, estimator errors {s.estimator_errors}, "
-                f"resets {s.resets}",
-                file=sys.stderr,
-            )
-        return EXIT_OK
-    finally:
-        service.close()
+    return serve.run(args)
 
 
 # --------------------------------------------------------------------------- list

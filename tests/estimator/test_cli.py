@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from estimator import cli
+from estimator.transport import serve
 
 
 def run_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -69,10 +70,10 @@ def test_registered_command_is_parsed_and_run(monkeypatch: pytest.MonkeyPatch) -
 
 def test_option_values_are_json_or_strings() -> None:
     """--option KEY=VALUE reads VALUE as JSON when it is JSON, else as a string."""
-    assert cli._option("hang_after=2") == ("hang_after", 2)
-    assert cli._option("backbone=vgg16") == ("backbone", "vgg16")
+    assert serve._option("hang_after=2") == ("hang_after", 2)
+    assert serve._option("backbone=vgg16") == ("backbone", "vgg16")
     with pytest.raises(argparse.ArgumentTypeError):
-        cli._option("novalue")
+        serve._option("novalue")
 
 
 def test_ctrl_c_exits_130_and_says_how_train_resumes(
