@@ -22,3 +22,7 @@ class ProtocolError(EstimatorError):
 
 class DatasetError(EstimatorError):
     """A dataset file is corrupt, foreign or of an unknown schema."""
+
+
+class ServiceUnavailableError(EstimatorError):
+    """The estimator service did not start, cannot be reached, or did not answer a command."""

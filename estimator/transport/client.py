@@ -4,7 +4,7 @@ The client either spawns `estimator serve` as a child process on a free loopback
 connects to a service that already runs (on this host or, through a zenoh router, another).
 It publishes observations, and hands back only estimates it has checked: decodable, of our
 protocol version, finite, answering an observation it published and has not yet given up on.
-Everything else is counted in `stats` and dropped.
+Everything else is counted in `stats` and dropped (`estimate_ledger`).
 
 zenoh calls back on its own threads; those callbacks only queue what arrived. All state is
 touched by the caller's thread inside `poll`, `wait_for`, `reset`, `ping`, so the client needs
@@ -22,33 +22,32 @@ import subprocess
 import sys
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from estimator.atomic import signals_deferred
-from estimator.exceptions import EstimatorError, ProtocolError
+from estimator.exceptions import ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
 from estimator.transport.child_process import ChildOutput, ServiceChild, start_child, stop_process
+from estimator.transport.client_stats import ClientStats
+from estimator.transport.discovery import discover_run_id, open_session
+from estimator.transport.estimate_ledger import EstimateLedger
 from estimator.transport.protocol import (
     DEFAULT_PREFIX,
     EXIT_OPEN_FAILED,
-    UNKNOWN_SEQ,
     ControlCommand,
     Keys,
     StatusKind,
-    decode_status,
-    decode_wrench,
     encode_control,
     encode_observation,
-    peek_seq,
 )
-from estimator.transport.session import PRIORITY, error_text, session_config
+from estimator.transport.session import PRIORITY
+
+# ClientStats and ServiceUnavailableError are part of the client's API (teleop imports them here)
+__all__ = ["ClientStats", "EstimatorClient", "ServiceUnavailableError"]
 
 #: Default wait for a spawned service to print its ready line (a model may load first) [s].
 START_TIMEOUT_S = 30.0
@@ -62,54 +61,13 @@ RESET_TIMEOUT_S = 2.0
 SHUTDOWN_WAIT_S = 2.0
 #: Longest single block inside wait_for, so a child that died silently is noticed [s].
 _WAKE_S = 0.05
-#: Most observations waiting for an answer / remembered as given up, before the oldest go.
-_MAX_PENDING = 4096
 #: Spawn attempts when the chosen port was taken between choosing and binding.
 _SPAWN_ATTEMPTS = 3
 #: How long a client waits for another client's claim on a service to go before it refuses
 #: the service [s] (a client that has just closed may still be withdrawing it).
 _CLAIM_S = 1.0
-#: connect() without a run id: pause between the two liveliness queries that must agree [s].
-_DISCOVERY_SETTLE_S = 0.1
 
 _LIVE_CLIENTS: set[EstimatorClient] = set()
-
-
-class ServiceUnavailableError(EstimatorError):
-    """The estimator service did not start, cannot be reached, or did not answer a command."""
-
-
-@dataclass
-class ClientStats:
-    """What the client saw since it was created (across restarts)."""
-
-    published: int = 0  # observations sent
-    received: int = 0  # estimates accepted and handed out
-    rejected: int = 0  # messages refused: malformed, other version, non-finite, unknown seq
-    late: int = 0  # valid estimates that came after wait_for gave up on them (dropped)
-    skipped: int = 0  # observations left unanswered when a later one was answered (lost)
-    timeouts: int = 0  # wait_for calls that ran out of time with the service alive
-    lost: int = 0  # wait_for calls answered None early: outage, service refusal or error
-    outages: int = 0  # times the service went from alive to gone
-    restarts: int = 0
-    standby_takeovers: int = 0  # restarts that took over the warm standby service
-    service_rejections: int = 0  # our messages the service reported as refused
-    estimator_errors: int = 0  # observations whose update() raised in the service
-    last_rejection: str = ""  # reason of the last refusal, either side
-    latencies_s: list[float] = field(default_factory=list)  # published -> received [s]
-    compute_times_s: list[float] = field(default_factory=list)  # estimator.update [s]
-
-    def summary(self) -> dict[str, Any]:
-        """Counters and p50/p99 of latency and compute time [ms], JSON-able."""
-        out: dict[str, Any] = {
-            k: v for k, v in vars(self).items() if k not in ("latencies_s", "compute_times_s")
-        }
-        for name, values in (("latency", self.latencies_s), ("compute", self.compute_times_s)):
-            for p in (50, 99):
-                out[f"{name}_p{p}_ms"] = (
-                    float(np.percentile(values, p) * 1e3) if values else float("nan")
-                )
-        return out
 
 
 class EstimatorClient:
@@ -149,11 +107,7 @@ class EstimatorClient:
         self._alive = False  # what the caller has been told; outages count its falls
         self._closing = False
         self._starting = False  # in _start: a child that exits is a start failure
-        self._pending: OrderedDict[int, float] = OrderedDict()  # seq -> published perf time
-        self._expired: OrderedDict[int, None] = OrderedDict()  # seqs wait_for gave up on
-        self._ready: OrderedDict[int, WrenchEstimate] = OrderedDict()  # accepted, not handed out
-        self._failed: OrderedDict[int, None] = OrderedDict()  # seqs refused or failed on
-        self._answers: dict[tuple[StatusKind, int], float] = {}  # (PONG|RESET_DONE, token)
+        self._ledger = EstimateLedger(self.stats)  # observations out, answers in
         self._token_counter = 0
         self._client_id = secrets.token_hex(6)  # names this client's claim on a service
 
@@ -235,7 +189,7 @@ class EstimatorClient:
         """
         endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
         if run_id is None:
-            run_id = _discover_run_id(endpoints, prefix, timeout_s)
+            run_id = discover_run_id(endpoints, prefix, timeout_s)
         client = cls(Keys(prefix, run_id), endpoints, start_timeout_s=timeout_s)
         _LIVE_CLIENTS.add(client)
         try:
@@ -326,7 +280,7 @@ class EstimatorClient:
         )
 
     def _open_session(self) -> None:
-        session = _open(self.endpoints)
+        session = open_session(self.endpoints)
         self._session = session
         inbox = self._inbox
 
@@ -415,20 +369,15 @@ class EstimatorClient:
         if self._obs_pub is None:
             raise ServiceUnavailableError("the client is closed")
         payload = encode_observation(obs, jpeg_quality=jpeg_quality)
-        self._expired.pop(obs.seq, None)
-        self._failed.pop(obs.seq, None)
-        self._pending[obs.seq] = time.perf_counter()
-        self._pending.move_to_end(obs.seq)
-        while len(self._pending) > _MAX_PENDING:
-            self._expire(next(iter(self._pending)))
+        self._ledger.published(obs.seq, time.perf_counter())
         self._obs_pub.put(payload)
         self.stats.published += 1
 
     def poll(self) -> list[WrenchEstimate]:
         """Accepted estimates that arrived since the last call, oldest first; never blocks."""
         self._drain(0.0)
-        out = list(self._ready.values())
-        self._ready.clear()
+        out = list(self._ledger.ready.values())
+        self._ledger.ready.clear()
         return out
 
     def wait_for(self, seq: int, timeout_s: float = WAIT_TIMEOUT_S) -> WrenchEstimate | None:
@@ -444,22 +393,23 @@ class EstimatorClient:
         """
         deadline = time.perf_counter() + timeout_s
         self._drain(0.0)
-        if seq not in self._pending and seq not in self._ready and seq not in self._failed:
+        ledger = self._ledger
+        if seq not in ledger.pending and seq not in ledger.ready and seq not in ledger.failed:
             raise ValueError(f"observation {seq} is not awaiting an estimate")
         while True:
-            if seq in self._ready:
-                return self._ready.pop(seq)
-            if seq in self._failed:
-                del self._failed[seq]
+            if seq in ledger.ready:
+                return ledger.ready.pop(seq)
+            if seq in ledger.failed:
+                del ledger.failed[seq]
                 self.stats.lost += 1
                 return None
             if not self._alive:
-                self._expire(seq)
+                ledger.expire(seq)
                 self.stats.lost += 1
                 return None
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
-                self._expire(seq)
+                ledger.expire(seq)
                 self.stats.timeouts += 1
                 return None
             self._drain(min(remaining, _WAKE_S))
@@ -474,17 +424,14 @@ class EstimatorClient:
         Raises:
             ServiceUnavailableError: No confirmation within `timeout_s` [s].
         """
-        for seq in list(self._pending):
-            self._expire(seq)
+        for seq in list(self._ledger.pending):
+            self._ledger.expire(seq)
         if self._command(ControlCommand.RESET, StatusKind.RESET_DONE, timeout_s) is None:
             raise ServiceUnavailableError(
                 f"the estimator service did not confirm the reset within {timeout_s:g} s"
                 + self._output_note()
             )
-        self._pending.clear()
-        self._expired.clear()
-        self._ready.clear()
-        self._failed.clear()
+        self._ledger.clear()
 
     def ping(self, timeout_s: float = WAIT_TIMEOUT_S) -> float | None:
         """Round trip of a PING through the service's worker [s]; None if no answer in time."""
@@ -504,10 +451,7 @@ class EstimatorClient:
         """
         self._teardown(graceful=False)
         self._closing = False
-        self._pending.clear()
-        self._expired.clear()
-        self._ready.clear()
-        self._failed.clear()
+        self._ledger.clear()
         self._inbox = queue.SimpleQueue()
         if self._spawn_command is not None:
             self.endpoints = []
@@ -576,12 +520,12 @@ class EstimatorClient:
         t0 = time.perf_counter()
         self._control_pub.put(encode_control(command, token, time.time()))
         deadline = t0 + timeout_s
-        while (answer, token) not in self._answers:
+        while (answer, token) not in self._ledger.answers:
             remaining = deadline - time.perf_counter()
             if remaining <= 0 or not self._alive:
                 return None
             self._drain(min(remaining, _WAKE_S))
-        return self._answers.pop((answer, token)) - t0
+        return self._ledger.answers.pop((answer, token)) - t0
 
     def _drain(self, block_s: float) -> None:
         """Handle everything queued; wait up to `block_s` [s] for the first item."""
@@ -599,85 +543,14 @@ class EstimatorClient:
 
     def _handle(self, kind: str, payload: Any, t_perf: float) -> None:
         if kind == "wrench":
-            self._on_wrench(payload, t_perf)
+            self._ledger.on_wrench(payload, t_perf)
         elif kind == "status":
-            self._on_status(payload, t_perf)
+            self._ledger.on_status(payload, t_perf)
         elif kind == "alive":
             if payload:
                 self._alive = True
             else:
                 self._fall("its liveliness token went away")
-
-    def _on_wrench(self, payload: bytes, t_perf: float) -> None:
-        try:
-            msg = decode_wrench(payload)
-        except ProtocolError as e:
-            seq = peek_seq(payload)
-            self._refuse(f"wrench refused: {e}")
-            if seq in self._pending:  # its answer was unusable: stop waiting for it
-                self._pending.pop(seq)
-                self._mark_failed(seq)
-            return
-        seq = msg.estimate.seq
-        if seq in self._pending:
-            self._skip_before(seq)
-            self.stats.latencies_s.append(t_perf - self._pending.pop(seq))
-            self.stats.compute_times_s.append(msg.compute_time_s)
-            self.stats.received += 1
-            self._ready[seq] = msg.estimate
-        elif seq in self._expired:
-            self.stats.late += 1
-        else:
-            self._refuse(f"wrench for seq {seq}, which is not awaiting an estimate")
-
-    def _on_status(self, payload: bytes, t_perf: float) -> None:
-        try:
-            msg = decode_status(payload)
-        except ProtocolError as e:
-            self._refuse(f"status refused: {e}")
-            return
-        if msg.kind in (StatusKind.PONG, StatusKind.RESET_DONE):
-            self._answers[(msg.kind, msg.token)] = t_perf
-        elif msg.kind in (StatusKind.REJECTED, StatusKind.ESTIMATOR_ERROR):
-            if msg.kind == StatusKind.REJECTED:
-                self.stats.service_rejections += 1
-                self.stats.last_rejection = f"service: {msg.text}"
-            else:
-                self.stats.estimator_errors += 1
-            if msg.token != UNKNOWN_SEQ and msg.token in self._pending:
-                self._pending.pop(msg.token)
-                self._mark_failed(msg.token)
-
-    def _skip_before(self, seq: int) -> None:
-        """Give up on the observations published before `seq` that are still unanswered.
-
-        The service answers in arrival order and both ends publish at one priority, so once
-        `seq` is answered no earlier one will be: zenoh's `drop` congestion control lost the
-        observation or its answer (docs/protocol.md). Counted in `skipped`; `wait_for` on one
-        returns None at once.
-        """
-        while self._pending:
-            first = next(iter(self._pending))
-            if first == seq:
-                return
-            del self._pending[first]
-            self.stats.skipped += 1
-            self._mark_failed(first)
-
-    def _refuse(self, reason: str) -> None:
-        self.stats.rejected += 1
-        self.stats.last_rejection = reason
-
-    def _mark_failed(self, seq: int) -> None:
-        self._failed[seq] = None
-        while len(self._failed) > _MAX_PENDING:  # poll() users never collect them
-            self._failed.popitem(last=False)
-
-    def _expire(self, seq: int) -> None:
-        self._pending.pop(seq, None)
-        self._expired[seq] = None
-        while len(self._expired) > _MAX_PENDING:
-            self._expired.popitem(last=False)
 
     def _check_child_running(self) -> None:
         if self.process is not None and self.process.poll() is not None:
@@ -697,48 +570,6 @@ class EstimatorClient:
 
     def _output_note(self) -> str:
         return f"; its output ends with:\n{self._output.text()}" if self._output else ""
-
-
-def _open(endpoints: Sequence[str]) -> zenoh.Session:
-    try:
-        return zenoh.open(session_config(connect=endpoints))
-    except zenoh.ZError as e:
-        raise ServiceUnavailableError(
-            f"cannot reach {', '.join(endpoints)}: {error_text(e)}"
-        ) from None
-
-
-def _discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> str:
-    """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`.
-
-    One service must be the only one in two queries `_DISCOVERY_SETTLE_S` apart: tokens of
-    services that started a moment ago may still be on their way through a router.
-    """
-    deadline = time.monotonic() + timeout_s
-    session = _open(endpoints)
-    previous: set[str] = set()
-    try:
-        while True:
-            found = set()
-            for reply in session.liveliness().get(f"{prefix}/*/alive", timeout=0.5):
-                if reply.ok is not None:
-                    found.add(str(reply.ok.key_expr).split("/")[-2])
-            if len(found) == 1 and found == previous:
-                return found.pop()
-            previous = found
-            if len(found) > 1:
-                raise ServiceUnavailableError(
-                    f"several estimator services under {prefix!r}: {sorted(found)}; "
-                    "pick one with run_id"
-                )
-            if time.monotonic() > deadline:
-                raise ServiceUnavailableError(
-                    f"no estimator service announced itself under {prefix!r} at "
-                    f"{', '.join(endpoints)} within {timeout_s:g} s"
-                )
-            time.sleep(_DISCOVERY_SETTLE_S)
-    finally:
-        session.close()
 
 
 def _close_all() -> None:
