@@ -1,7 +1,8 @@
 """`EstimatorClient`: the teleop side of the estimator service (it must not import teleop).
 
-The client either spawns `estimator serve` as a child process on a free loopback port or
-connects to a service that already runs (on this host or, through a zenoh router, another).
+The client either spawns `estimator serve` as a child process on a free loopback port (its
+children, a warm standby too: `spawned_service`) or connects to a service that already runs
+(on this host or, through a zenoh router, another: `discovery`).
 It publishes observations, and hands back only estimates it has checked: decodable, of our
 protocol version, finite, answering an observation it published and has not yet given up on.
 Everything else is counted in `stats` and dropped (`estimate_ledger`).
@@ -28,16 +29,14 @@ from typing import Any
 
 import zenoh
 
-from estimator.atomic import signals_deferred
 from estimator.exceptions import ServiceUnavailableError
 from estimator.observation import Observation, WrenchEstimate
-from estimator.transport.child_process import ChildOutput, ServiceChild, start_child, stop_process
+from estimator.transport.child_process import ServiceChild
 from estimator.transport.client_stats import ClientStats
 from estimator.transport.discovery import discover_run_id, open_session
 from estimator.transport.estimate_ledger import EstimateLedger
 from estimator.transport.protocol import (
     DEFAULT_PREFIX,
-    EXIT_OPEN_FAILED,
     ControlCommand,
     Keys,
     StatusKind,
@@ -45,6 +44,7 @@ from estimator.transport.protocol import (
     encode_observation,
 )
 from estimator.transport.session import PRIORITY
+from estimator.transport.spawned_service import SpawnedService
 
 # ClientStats and ServiceUnavailableError are part of the client's API (teleop imports them here)
 __all__ = ["ClientStats", "EstimatorClient", "ServiceUnavailableError"]
@@ -61,8 +61,6 @@ RESET_TIMEOUT_S = 2.0
 SHUTDOWN_WAIT_S = 2.0
 #: Longest single block inside wait_for, so a child that died silently is noticed [s].
 _WAKE_S = 0.05
-#: Spawn attempts when the chosen port was taken between choosing and binding.
-_SPAWN_ATTEMPTS = 3
 #: How long a client waits for another client's claim on a service to go before it refuses
 #: the service [s] (a client that has just closed may still be withdrawing it).
 _CLAIM_S = 1.0
@@ -90,14 +88,13 @@ class EstimatorClient:
         self.keys = keys
         self.endpoints = list(endpoints)
         self.stats = ClientStats()
-        self.process: subprocess.Popen[str] | None = None
-        self._spawn_command = spawn_command
-        self._spawn_env = dict(spawn_env) if spawn_env is not None else None
+        #: The children of a client that spawns its service; None for one it connects to.
+        self._spawned = (
+            SpawnedService(spawn_command, spawn_env, standby=standby)
+            if spawn_command is not None
+            else None
+        )
         self._start_timeout_s = start_timeout_s
-        #: Keep a second service started, model loaded, for `restart` to take over.
-        self._standby_wanted = standby and spawn_command is not None
-        self._standby: ServiceChild | None = None
-        self._output: ChildOutput | None = None
         self._session: zenoh.Session | None = None
         self._obs_pub: zenoh.Publisher | None = None
         self._control_pub: zenoh.Publisher | None = None
@@ -205,9 +202,12 @@ class EstimatorClient:
         self._starting = True
         try:
             if standby is not None:
-                self._adopt(standby, deadline)
-            elif self._spawn_command is not None:
-                self._start_child(deadline)
+                assert self._spawned is not None
+                self.keys, self.endpoints = standby.keys, [standby.endpoint]
+                self._spawned.adopt(standby, deadline)
+            elif self._spawned is not None:
+                endpoint = self._spawned.start(self.keys, deadline, self._start_timeout_s)
+                self.endpoints = [endpoint]
             self._open_session()
             while not self._token_alive:
                 if time.monotonic() > deadline:
@@ -221,63 +221,9 @@ class EstimatorClient:
             self._starting = False
         self._alive = True
 
-    def _popen(self, keys: Keys) -> ServiceChild:
-        """Start one `estimator serve` child under `keys` on a free loopback port."""
-        assert self._spawn_command is not None
-        return start_child(self._spawn_command, keys, self._spawn_env)
-
     def _launch_standby(self) -> None:
-        """Start the standby child, if wanted and none runs; returns at once (it loads in
-        the background, and `restart` waits for it if it is not ready yet)."""
-        if self._standby_wanted and self._standby is None:
-            with signals_deferred():  # as in `_start_child`
-                self._standby = self._popen(Keys(self.keys.prefix, secrets.token_hex(6)))
-
-    def _stop_standby(self) -> None:
-        standby, self._standby = self._standby, None
-        if standby is not None:
-            stop_process(standby.process, 0.0)
-            standby.output.join(1.0)
-
-    def _adopt(self, standby: ServiceChild, deadline: float) -> None:
-        """Make the standby child this client's service (its keys and endpoint)."""
-        self.process, self._output = standby.process, standby.output
-        self.keys, self.endpoints = standby.keys, [standby.endpoint]
-        standby.output.ready_event.wait(max(0.0, deadline - time.monotonic()))
-        if standby.output.ready is None:
-            code = standby.process.poll()
-            raise ServiceUnavailableError(
-                "the standby estimator service "
-                + (f"exited with code {code}" if code is not None else "was not ready in time")
-                + self._output_note()
-            )
-
-    def _start_child(self, deadline: float) -> None:
-        for _ in range(_SPAWN_ATTEMPTS):
-            # Ctrl-C or SIGTERM held until the child is this client's: one landing between
-            # Popen and here left a child no close() knew of (it lived on until its
-            # parent-pid watch noticed the exit)
-            with signals_deferred():
-                child = self._popen(self.keys)
-                self.process, self._output = child.process, child.output
-            endpoint, proc = child.endpoint, child.process
-            self._output.ready_event.wait(max(0.0, deadline - time.monotonic()))
-            if self._output.ready is not None:
-                self.endpoints = [endpoint]
-                return
-            try:  # its output ended (it is exiting) or the deadline passed
-                code = proc.wait(timeout=1.0)
-            except subprocess.TimeoutExpired:
-                raise ServiceUnavailableError(
-                    f"estimator service did not come up within {self._start_timeout_s:g} s"
-                    + self._output_note()
-                ) from None
-            if code != EXIT_OPEN_FAILED:  # only a taken port is worth another try
-                break
-        raise ServiceUnavailableError(
-            f"estimator service exited with code {self.process.returncode if self.process else '?'}"
-            " before it was ready" + self._output_note()
-        )
+        if self._spawned is not None:
+            self._spawned.launch_standby(self.keys.prefix)
 
     def _open_session(self) -> None:
         session = open_session(self.endpoints)
@@ -299,7 +245,7 @@ class EstimatorClient:
             session.declare_subscriber(self.keys.status, on_status),
             session.liveliness().declare_subscriber(self.keys.alive, on_alive, history=True),
         ]
-        if self._spawn_command is None:  # a service of its own needs no claim
+        if self._spawned is None:  # a service of its own needs no claim
             self._claim(session)
         self._obs_pub = session.declare_publisher(self.keys.obs, express=True, priority=PRIORITY)
         self._control_pub = session.declare_publisher(
@@ -352,6 +298,11 @@ class EstimatorClient:
     @property
     def run_id(self) -> str:
         return self.keys.run_id
+
+    @property
+    def process(self) -> subprocess.Popen[str] | None:
+        """The spawned service's process while it runs; None when connected to one."""
+        return self._spawned.process if self._spawned is not None else None
 
     @property
     def pid(self) -> int | None:
@@ -453,13 +404,10 @@ class EstimatorClient:
         self._closing = False
         self._ledger.clear()
         self._inbox = queue.SimpleQueue()
-        if self._spawn_command is not None:
+        if self._spawned is not None:
             self.endpoints = []
         _LIVE_CLIENTS.add(self)
-        standby, self._standby = self._standby, None
-        if standby is not None and standby.process.poll() is not None:
-            standby.output.join(1.0)  # it died idle: start one from scratch instead
-            standby = None
+        standby = self._spawned.take_standby() if self._spawned is not None else None
         self._start(standby)
         self.stats.restarts += 1
         self.stats.standby_takeovers += standby is not None
@@ -472,7 +420,8 @@ class EstimatorClient:
         Idempotent; also run at interpreter exit for every client not closed. A standby
         child is killed (it holds no work).
         """
-        self._stop_standby()
+        if self._spawned is not None:
+            self._spawned.stop_standby()
         self._teardown(graceful=True)
         _LIVE_CLIENTS.discard(self)
 
@@ -495,11 +444,8 @@ class EstimatorClient:
                 pass
         session, self._session = self._session, None
         self._obs_pub = self._control_pub = None
-        if proc is not None:
-            stop_process(proc, SHUTDOWN_WAIT_S if graceful else 0.0)
-            if self._output is not None:
-                self._output.join(1.0)
-            self.process = None
+        if self._spawned is not None:
+            self._spawned.stop(SHUTDOWN_WAIT_S if graceful else 0.0)
         if session is not None:
             for entity in self._declared:
                 try:
@@ -569,7 +515,7 @@ class EstimatorClient:
         self._alive = False
 
     def _output_note(self) -> str:
-        return f"; its output ends with:\n{self._output.text()}" if self._output else ""
+        return self._spawned.output_note() if self._spawned is not None else ""
 
 
 def _close_all() -> None:

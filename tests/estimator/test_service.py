@@ -158,7 +158,7 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
     the kill), resets it, and starts another standby; a standby that died meanwhile is
     passed over (the restart starts a service from scratch); close() stops both."""
     client = spawn(clients, "counter-estimator", env=plugin_env, standby=True)
-    first = client._standby
+    first = client._spawned.standby
     assert first is not None and first.process.poll() is None
     assert first.keys.run_id != client.run_id and [first.endpoint] != client.endpoints
     old_pid = count_then_kill(client)
@@ -166,7 +166,7 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
     assert client.pid == first.process.pid and client.run_id == first.keys.run_id
     assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
     assert (client.stats.restarts, client.stats.standby_takeovers) == (1, 1)
-    second = client._standby
+    second = client._spawned.standby
     assert second is not None and second.process.pid not in (old_pid, first.process.pid)
 
     second.process.kill()  # the standby dies, then the service
@@ -176,7 +176,7 @@ def test_a_restart_takes_over_the_warm_standby_and_starts_the_next(
     assert client.pid not in (old_pid, first.process.pid, second.process.pid)
     assert [w[0] for w in lockstep(client, range(2))] == [1.0, 2.0]
     assert (client.stats.restarts, client.stats.standby_takeovers) == (2, 1)
-    third = client._standby
+    third = client._spawned.standby
     assert third is not None and third.process.poll() is None
     service = client.process
     client.close()
