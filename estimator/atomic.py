@@ -1,18 +1,13 @@
-"""Whole-or-nothing writes and signals held back while they run.
-
-`atomic_write` writes a file through a temporary one renamed into place, so a reader (or a
-process killed midway, SIGKILL included) never sees it half-written; `signals_deferred` holds
-SIGINT and SIGTERM until a block ends. Light on purpose (no torch): the checkpoint writer,
-the run reports and plots, and the estimator client use them.
+"""Whole-or-nothing writes: `atomic_write` writes a file through a temporary one renamed into
+place, so a reader (or a process killed midway, SIGKILL included) never sees it half-written.
+Light on purpose (no torch): the checkpoint writer and the run reports and plots use it; a pair
+of files is written inside `stop_signals.signals_deferred`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -32,35 +27,3 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
-
-
-#: Signals held back while a pair is written, so Ctrl-C or a polite kill lands after it.
-_DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
-
-
-@contextlib.contextmanager
-def signals_deferred() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM until the block ends (main thread; a no-op elsewhere): a
-    KeyboardInterrupt then comes after both files of a pair are written, not between them.
-
-    The signals are not masked but caught by a handler that remembers them, and raised again
-    once the block is over: a process-directed signal may be delivered to any thread that
-    does not block it (torch's worker threads), and Python runs its handler in the main
-    thread whichever thread received it, so a mask on the main thread alone does not hold it.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-
-    def remember(signum: int, _frame: object) -> None:
-        caught.append(signum)
-
-    before = {s: signal.signal(s, remember) for s in _DEFERRED_SIGNALS}
-    try:
-        yield
-    finally:
-        for s, handler in before.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
-        for signum in dict.fromkeys(caught):  # each once, in the order they came
-            signal.raise_signal(signum)

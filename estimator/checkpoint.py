@@ -26,7 +26,7 @@ import safetensors.torch
 import torch
 from torch import Tensor, nn
 
-from estimator.atomic import atomic_write, signals_deferred
+from estimator.atomic import atomic_write
 from estimator.exceptions import ModelFileError
 from estimator.json_file import read_json_object
 from estimator.model_info import MODEL_FORMAT, CheckpointFiles, checkpoint_files
@@ -34,6 +34,7 @@ from estimator.models.compact import CompactCNN
 from estimator.models.rcnn import RCNN
 from estimator.models.recurrent import RecurrentRegressor
 from estimator.models.vgg16 import VGG16Regressor
+from estimator.stop_signals import signals_deferred
 
 TRAINING_FORMAT = "haptic-rcnn-teleop/training-state"
 FORMAT_VERSION = 1

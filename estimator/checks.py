@@ -11,7 +11,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from estimator.atomic import signals_deferred
+from estimator.stop_signals import signals_deferred
 
 
 def path_arg(text: str) -> Path:

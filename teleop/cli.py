@@ -6,13 +6,12 @@ import argparse
 import json
 import signal
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from estimator.checks import path_arg
+from estimator.stop_signals import Stopped, exit_code, sigterm_raises_stopped
 
 EXIT_USAGE = 2  # bad arguments, scenario or model file
 EXIT_ESTIMATOR_LOST = 3  # the run finished, but the estimator was lost for good (report written)
@@ -21,22 +20,6 @@ EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT)
 
 class UsageError(Exception):
     """A user error: printed without a traceback, exit code 2."""
-
-
-class Stopped(BaseException):
-    """SIGTERM (`kill`), raised in the main thread to unwind a command as Ctrl-C's
-    KeyboardInterrupt does: a BaseException, so no `except Exception` swallows it."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _raise_stopped(signum: int, frame: FrameType | None) -> None:
-    # Once only: a second `kill` must not cut short the unwinding (closing the estimator
-    # child, removing partial outputs) that the first one started; SIGKILL is for that.
-    signal.signal(signum, signal.SIG_IGN)
-    raise Stopped(signum)
 
 
 def _add_common_run_args(p: argparse.ArgumentParser) -> None:
@@ -304,24 +287,19 @@ def main(argv: list[str] | None = None) -> int:
     from estimator.exceptions import EstimatorError
     from robots.config import ConfigError
 
-    # SIGTERM's default action kills at once: no `finally`, no exit hook, so the estimator
-    # child and half-written outputs stayed behind. `teleop record` installs its own handler.
-    ours = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _raise_stopped) if ours else None
-    try:
-        return COMMANDS[args.command][1](args)
-    except (ConfigError, UsageError, FileNotFoundError, EstimatorError) as e:
-        print(f"teleop {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Stopped as e:
-        print(f"stopped by {signal.Signals(e.signum).name}", file=sys.stderr)
-        return 128 + e.signum
-    finally:
-        if ours:
-            signal.signal(signal.SIGTERM, previous)
+    # SIGTERM unwinds like Ctrl-C; `teleop record` installs its own handler over this one.
+    with sigterm_raises_stopped():
+        try:
+            return COMMANDS[args.command][1](args)
+        except (ConfigError, UsageError, FileNotFoundError, EstimatorError) as e:
+            print(f"teleop {args.command}: error: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Stopped as e:
+            print(f"stopped by {signal.Signals(e.signum).name}", file=sys.stderr)
+            return exit_code(e.signum)
 
 
 def _dump(obj: Any) -> str:

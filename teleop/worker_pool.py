@@ -12,7 +12,6 @@ import os
 import pickle
 import signal
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Generator, Iterator
@@ -23,6 +22,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, NoReturn, TypeVar
 
+from estimator.stop_signals import STOP_SIGNALS, exit_code, handled
 from teleop.record_errors import RecordError, RecordWorkerError
 
 T = TypeVar("T")
@@ -48,7 +48,7 @@ class _WorkerTraceback(Exception):
 def _raise_stop(signum: int) -> NoReturn:
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
-    raise SystemExit(128 + signum)
+    raise SystemExit(exit_code(signum))
 
 
 def _on_stop_signal(signum: int, frame: FrameType | None) -> None:
@@ -83,35 +83,20 @@ def exit_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, _on_stop_signal)
 
 
-@contextlib.contextmanager
-def stop_signals() -> Iterator[None]:
-    """Ctrl-C raises KeyboardInterrupt as usual and is remembered for `check_stop`."""
+def stop_signals() -> contextlib.AbstractContextManager[None]:
+    """Ctrl-C raises KeyboardInterrupt as usual and is remembered for `check_stop` (unless
+    the caller handles SIGINT its own way)."""
     global _stop_signum
     _stop_signum = None  # a stop seen by an earlier recording in this process is not ours
-    ours = threading.current_thread() is threading.main_thread() and (
-        signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    )
-    previous = signal.signal(signal.SIGINT, _on_stop_signal) if ours else None
-    try:
-        yield
-    finally:
-        if ours:
-            signal.signal(signal.SIGINT, previous)
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return contextlib.nullcontext()
+    return handled(_on_stop_signal, (signal.SIGINT,))
 
 
-@contextlib.contextmanager
-def _signals_only_remembered() -> Iterator[None]:
+def _signals_only_remembered() -> contextlib.AbstractContextManager[None]:
     """SIGINT and SIGTERM only remembered, not raised: a second Ctrl-C must not cut short the
     stopping of the workers (which is bounded by STOP_WAIT_S)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {s: signal.signal(s, _remember_stop_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    return handled(_remember_stop_signal, STOP_SIGNALS)
 
 
 def _lock_holders(fd: int) -> str:

@@ -22,11 +22,11 @@ from estimator.checkpoint import (
     read_model_header,
     save_model,
     save_training_state,
-    signals_deferred,
 )
 from estimator.data.sequence_dataset import SequenceDataset, window_starts
 from estimator.exceptions import ModelFileError
 from estimator.model_info import CheckpointFiles, checkpoint_files
+from estimator.stop_signals import signals_deferred
 from estimator.training.distributed import DistContext, mean_across
 from estimator.training.presets import (
     CNNStageConfig,

@@ -15,11 +15,11 @@ import contextlib
 import json
 import os
 import secrets
-import signal
 import sys
 from typing import Any
 
 from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int
+from estimator.stop_signals import handled
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -167,30 +167,30 @@ def run(args: argparse.Namespace) -> int:
     # From here the session is open: whatever ends this function closes it, or zenoh's
     # callback threads keep the interpreter from exiting (a parent killed while this started
     # left a service that never exited, writing the ready line into a broken pipe).
-    try:
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(signum, lambda *_: service.stop())
-        ready = {
-            "prefix": keys.prefix,
-            "run_id": keys.run_id,
-            "estimator": args.estimator,
-            "listen": listen,
-            "connect": connect,
-            "pid": os.getpid(),
-        }
+    # SIGTERM and SIGINT stop the service (exit 0), also while it closes.
+    with handled(lambda *_: service.stop()):
         try:
-            print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
-        except OSError:  # whoever started it is gone: nobody will ever connect
-            return 141  # 128 + SIGPIPE, as a shell reports it
-        service.serve()
-        s = service.stats
-        with contextlib.suppress(OSError):
-            print(
-                f"estimator serve: stopped; received {s.received}, published {s.published}, "
-                f"rejected {s.rejected}, estimator errors {s.estimator_errors}, "
-                f"resets {s.resets}",
-                file=sys.stderr,
-            )
-        return EXIT_OK
-    finally:
-        service.close()
+            ready = {
+                "prefix": keys.prefix,
+                "run_id": keys.run_id,
+                "estimator": args.estimator,
+                "listen": listen,
+                "connect": connect,
+                "pid": os.getpid(),
+            }
+            try:
+                print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)
+            except OSError:  # whoever started it is gone: nobody will ever connect
+                return 141  # 128 + SIGPIPE, as a shell reports it
+            service.serve()
+            s = service.stats
+            with contextlib.suppress(OSError):
+                print(
+                    f"estimator serve: stopped; received {s.received}, published {s.published}, "
+                    f"rejected {s.rejected}, estimator errors {s.estimator_errors}, "
+                    f"resets {s.resets}",
+                    file=sys.stderr,
+                )
+            return EXIT_OK
+        finally:
+            service.close()

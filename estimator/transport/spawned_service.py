@@ -13,8 +13,8 @@ import subprocess
 import time
 from collections.abc import Mapping, Sequence
 
-from estimator.atomic import signals_deferred
 from estimator.exceptions import ServiceUnavailableError
+from estimator.stop_signals import signals_deferred
 from estimator.transport.child_process import ChildOutput, ServiceChild, start_child, stop_process
 from estimator.transport.protocol import EXIT_OPEN_FAILED, Keys
 

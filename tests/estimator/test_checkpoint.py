@@ -21,11 +21,11 @@ from estimator.checkpoint import (
     read_model_header,
     save_model,
     save_training_state,
-    signals_deferred,
 )
 from estimator.exceptions import ModelFileError
 from estimator.model_info import checkpoint_files
 from estimator.models import RCNN, CompactCNN, RCNNConfig, RecurrentRegressor
+from estimator.stop_signals import signals_deferred
 
 SMALL = RCNNConfig(input_size_px=32, feature_dim=16, hidden=8)
 
