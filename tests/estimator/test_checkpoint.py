@@ -331,10 +331,12 @@ def test_a_model_with_nan_weights_is_refused_naming_the_tensors(
     stem = tmp_path / "nan_model"
     shutil.copy(shipped.with_suffix(".json"), stem.with_suffix(".json"))
     tensors = safetensors.torch.load_file(str(shipped.with_suffix(".safetensors")))
+    with safetensors.safe_open(str(shipped.with_suffix(".safetensors")), "pt") as f:
+        metadata = f.metadata()  # the save's id, which pairs the weights with their JSON
     name = sorted(n for n, t in tensors.items() if t.is_floating_point())[0]
     tensors[name] = tensors[name].clone()
     tensors[name].view(-1)[0] = float("nan")
-    safetensors.torch.save_file(tensors, str(stem.with_suffix(".safetensors")))
+    safetensors.torch.save_file(tensors, str(stem.with_suffix(".safetensors")), metadata=metadata)
     with pytest.raises(ModelFileError, match=f"not finite.*{re.escape(name)}"):
         load_model(stem.with_suffix(".json"))
     push = Path(__file__).resolve().parents[2] / "scenarios" / "push.toml"
