@@ -47,12 +47,6 @@ def effective_modulus_Pa(youngs_modulus_Pa: float, poisson_ratio: float) -> floa
     return youngs_modulus_Pa / (1.0 - poisson_ratio**2)
 
 
-def confined_modulus_Pa(youngs_modulus_Pa: float, poisson_ratio: float) -> float:
-    """P-wave (confined) modulus E (1 - nu) / ((1 + nu)(1 - 2 nu)) [Pa]: the thin-layer limit."""
-    nu = poisson_ratio
-    return youngs_modulus_Pa * (1.0 - nu) / ((1.0 + nu) * (1.0 - 2.0 * nu))
-
-
 def one_minus_kernel(u: npt.ArrayLike, poisson_ratio: float) -> FloatArray:
     """1 - Q(u) of the bonded layer (see the module docstring), in a form that does not overflow.
 

@@ -196,13 +196,6 @@ class IndenterContact:
         """Cell forces [N] (n,) for a face bonded to the surface: C f = delta, of either sign."""
         return self.stiffness_full @ np.asarray(displacement_m, dtype=float)
 
-    def deflection(self, eval_xy: FloatArray, forces_N: FloatArray) -> FloatArray:
-        """Surface deflection [m] (positive down) at eval points (m, 2) under the cell forces."""
-        return (
-            influence(np.asarray(eval_xy, dtype=float), self.cell_xy, self.cell_half, self.material)
-            @ forces_N
-        )
-
 
 def grid_cells(
     half_x_m: float, half_y_m: float, nx: int, ny: int, centre_xy: tuple[float, float] = (0, 0)

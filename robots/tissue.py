@@ -149,11 +149,6 @@ class TissueLayer:
             self._built_jaw = jaw.copy()
         return self._contact
 
-    def face_depth_m(self, data: mujoco.MjData) -> float:
-        """Mean penetration of the face cells below the undeformed surface [m]."""
-        pos = self.cells_world(data)
-        return float(np.mean(-((pos - self._origin) @ self._rot)[:, 2]))
-
     # --- grasp ------------------------------------------------------------------------------
     def try_grasp(self, data: mujoco.MjData) -> bool:
         """Bond the surface under the closed face to it if the face is in the tissue."""
