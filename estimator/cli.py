@@ -15,7 +15,8 @@ import importlib
 import os
 import pkgutil
 import sys
-from collections.abc import Callable, Sequence
+import typing
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple, TypeVar
 
 T = TypeVar("T")
@@ -113,6 +114,91 @@ def options_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T
     values = {n: getattr(args, n) for n in names if hasattr(args, n)}
     values.update(given)
     return cls(**values)
+
+
+def _checked(kind: type, meta: Mapping[str, Any]) -> Callable[[str], Any]:
+    """argparse type: `text` read as `kind` (int, float, str, Path) and held to the field's
+    bounds (`robots.config.check_bounds`), so the command line refuses what the option
+    dataclass would, in the same words."""
+    from robots.config import ConfigError, check_bounds
+
+    def parse(text: str) -> Any:
+        if kind is int:
+            value: Any = _integer(text)
+        elif kind is float:
+            try:
+                value = float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+            if value != value or value in (float("inf"), float("-inf")):
+                raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+        else:
+            value = kind(text)
+        try:
+            check_bounds("", "", value, {k: v for k, v in meta.items() if k != "choices"})
+        except ConfigError as e:
+            raise argparse.ArgumentTypeError(e.reason) from None
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its "invalid ... value" error
+    return parse
+
+
+def _plain_type(hint: Any) -> Any:
+    """`X` of `X | None`."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if hint is not None and len(args) == 1 else hint
+
+
+def add_options(parser: argparse.ArgumentParser, cls: type, skip: Sequence[str] = ()) -> None:
+    """Add one command-line option per field of options dataclass `cls` that carries a
+    ``help`` in its metadata (`robots.config.field`), so each option is declared once, on
+    the dataclass: its default, its bounds and its help.
+
+    The metadata keys read: ``help``; ``flag`` (default ``--name-with-dashes``); ``metavar``;
+    ``parse`` (an argparse type, instead of the one made from the annotation and the bounds);
+    ``choices``; ``group`` (the title of an argument group). A field without a default is a
+    required option. A bool field is ``--flag`` when its default is False, ``--no-flag`` when
+    True, and ``--flag/--no-flag`` when None (None: "not given"). The dest is the field's
+    name, so `options_from_args` carries the parsed values across.
+    """
+    hints = typing.get_type_hints(cls)
+    groups: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        if "help" not in meta or f.name in skip:
+            continue
+        target: Any = parser
+        if "group" in meta:
+            title = meta["group"]
+            target = groups.get(title) or groups.setdefault(title, parser.add_argument_group(title))
+        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
+        kwargs: dict[str, Any] = {"dest": f.name, "help": meta["help"]}
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if required:
+            kwargs["required"] = True
+        else:
+            kwargs["default"] = f.default
+        kind = _plain_type(hints[f.name])
+        if kind is bool:
+            if f.default is None:
+                kwargs["action"] = argparse.BooleanOptionalAction
+            elif f.default is True:
+                kwargs["action"] = "store_false"
+                flag = meta.get("flag") or "--no-" + f.name.replace("_", "-")
+            else:
+                kwargs["action"] = "store_true"
+            target.add_argument(flag, **kwargs)
+            continue
+        if "metavar" in meta:
+            kwargs["metavar"] = meta["metavar"]
+        if "choices" in meta:
+            kwargs["choices"] = meta["choices"]
+        if "parse" in meta:
+            kwargs["type"] = meta["parse"]
+        elif kind in (int, float, str) or isinstance(kind, type):
+            kwargs["type"] = _checked(kind, meta)
+        target.add_argument(flag, **kwargs)
 
 
 def torch_device(text: str) -> str:

@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, FloatArray
+from robots.config import check_fields, field
 
 WrenchOffset = Literal["midrange", "none"]
 
@@ -62,24 +63,13 @@ class Normalizer:
         wrench_half_range: Largest |w - offset| per component [N, N m], (6,).
     """
 
-    tool_mean_m: tuple[float, ...]  # (3,)
-    tool_half_range_m: tuple[float, ...]  # (3,)
-    wrench_offset: tuple[float, ...]  # (6,)
-    wrench_half_range: tuple[float, ...]  # (6,)
+    tool_mean_m: tuple[float, ...] = field(length=3)  # (3,)
+    tool_half_range_m: tuple[float, ...] = field(length=3, gt=0.0)  # (3,)
+    wrench_offset: tuple[float, ...] = field(length=6)  # (6,)
+    wrench_half_range: tuple[float, ...] = field(length=6, gt=0.0)  # (6,)
 
     def __post_init__(self) -> None:
-        for name, n in (
-            ("tool_mean_m", 3),
-            ("tool_half_range_m", 3),
-            ("wrench_offset", 6),
-            ("wrench_half_range", 6),
-        ):
-            v = getattr(self, name)
-            if len(v) != n or not all(math.isfinite(x) for x in v):
-                raise ValueError(f"Normalizer.{name} must be {n} finite numbers, got {v!r}")
-        for name in ("tool_half_range_m", "wrench_half_range"):
-            if any(x <= 0.0 for x in getattr(self, name)):
-                raise ValueError(f"Normalizer.{name} must be positive, got {getattr(self, name)}")
+        check_fields(self, "Normalizer")  # finite numbers, lengths, positive ranges
 
     @classmethod
     def fit(

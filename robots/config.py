@@ -9,6 +9,7 @@ Every config dataclass field may carry ``metadata={"min": x, "max": y, "choices"
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import types
 import typing
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
@@ -32,7 +33,7 @@ def check_bounds(source: str, key: str, value: Any, meta: typing.Mapping[str, An
     Raises:
         ConfigError: Naming `source`, `key` and the bound broken.
     """
-    if "choices" in meta and value not in meta["choices"]:
+    if "choices" in meta and value is not None and value not in meta["choices"]:
         raise ConfigError(
             source, key, f"must be one of {', '.join(map(repr, meta['choices']))}, got {value!r}"
         )
@@ -70,6 +71,8 @@ def _convert(source: str, key: str, tp: Any, value: Any) -> Any:
                 errors.append(e.reason)
         raise ConfigError(source, key, "; ".join(errors))
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if isinstance(value, tp):  # built already (and checked by its own __post_init__)
+            return value
         if not isinstance(value, dict):
             raise ConfigError(source, key, f"must be a table, got {type(value).__name__}")
         return from_dict(tp, value, source, prefix=key)
@@ -98,8 +101,8 @@ def _convert(source: str, key: str, tp: Any, value: Any) -> Any:
         if f != f or f in (float("inf"), float("-inf")):
             raise ConfigError(source, key, f"must be finite, got {value!r}")
         return f
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
+    if tp is int:  # numbers.Integral: numpy's integers too (configs built in code)
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise ConfigError(source, key, f"must be an integer, got {value!r}")
         return value
     if tp is bool:
@@ -159,22 +162,39 @@ def from_dict(cls: type[T], data: dict[str, Any], source: str = "<config>", pref
     return obj
 
 
-def check_fields(obj: Any) -> None:
+def check_fields(obj: Any, prefix: str = "") -> None:
     """Check every field of config dataclass instance `obj` against its type and its `field`
     bounds, as `from_dict` checks a TOML table: for configs built in code or read from JSON
     (call it from ``__post_init__``).
 
+    Args:
+        obj: The dataclass instance.
+        prefix: Dotted name of the table `obj` is (e.g. "lstm"), put before the field's name.
+
     Raises:
-        ValueError: ``"<field>: <reason>"`` for the first field that breaks its type or bounds.
+        ValueError: ``"<prefix>.<field>: <reason>"`` for the first field that breaks its type
+            or bounds.
     """
-    hints = get_type_hints(type(obj))
+    hints = _hints(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        key = f"{prefix}.{f.name}" if prefix else f.name
         try:
-            _convert("", f.name, hints[f.name], value)
-            check_bounds("", f.name, value, f.metadata)
+            _convert("", key, hints[f.name], value)
+            check_bounds("", key, value, f.metadata)
         except ConfigError as e:
             raise ValueError(f"{e.key}: {e.reason}") from None
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    """`get_type_hints` of `cls`, resolved once (configs are built in loops)."""
+    hints = _HINTS.get(cls)
+    if hints is None:
+        hints = _HINTS[cls] = get_type_hints(cls)
+    return hints
 
 
 def to_dict(obj: Any) -> Any:
@@ -195,7 +215,9 @@ def to_dict(obj: Any) -> Any:
 def field(
     default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING, **bounds: Any
 ) -> Any:
-    """A dataclass field with validation bounds (min, max, gt, lt, choices, length)."""
+    """A dataclass field with validation bounds (min, max, gt, lt, choices, length); other
+    keys (``help``, ``flag``, ``metavar``) describe it to a command line (`estimator.cli.
+    add_options`) and are not checked."""
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=bounds)
     return dataclasses.field(default=default, metadata=bounds)

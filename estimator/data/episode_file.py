@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import platform
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -34,6 +33,8 @@ import numpy.typing as npt
 
 from estimator.exceptions import DatasetError
 from estimator.observation import TOOL_DIM, WRENCH_COMPONENTS, FloatArray, Observation
+from robots.config import check_fields
+from robots.config import field as config_field
 
 ImageArray = npt.NDArray[np.uint8]
 PathLike = str | os.PathLike[str]
@@ -94,26 +95,21 @@ class EpisodeMeta:
         software_versions: Package -> version (see `software_versions`).
     """
 
-    task: str
-    episode_id: str
-    seed: int
-    fps: float
-    camera_names: tuple[str, ...]
+    task: str = config_field(choices=TASKS)
+    episode_id: str = config_field()  # (required: config_field() keeps it so at run time)
+    seed: int = config_field()
+    fps: float = config_field(gt=0.0)
+    camera_names: tuple[str, ...] = config_field()
     scenario_toml: str = ""
     software_versions: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
-        if not isinstance(self.episode_id, str) or not self.episode_id:
-            raise ValueError(f"episode_id must be a non-empty string, got {self.episode_id!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
-        if not (math.isfinite(self.fps) and self.fps > 0):
-            raise ValueError(f"fps must be > 0, got {self.fps!r}")
+        check_fields(self)  # types and the bounds declared on the fields
+        if not self.episode_id:
+            raise ValueError("episode_id: must be a non-empty string")
         names = tuple(self.camera_names)
         if not names or len(set(names)) != len(names) or not all(names):
-            raise ValueError(f"camera_names must be unique non-empty names, got {names!r}")
+            raise ValueError(f"camera_names: must be unique non-empty names, got {names!r}")
 
 
 class EpisodeInfo(NamedTuple):

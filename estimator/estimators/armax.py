@@ -45,6 +45,7 @@ from estimator.json_file import read_json_object
 from estimator.model_info import ARMAX_FORMAT, armax_file
 from estimator.observation import TOOL_DIM, FloatArray, Observation
 from estimator.registry import register
+from robots.config import check_fields, field
 
 ARMAX_FORMAT_VERSION = 1
 WRENCH_DIM = 6
@@ -63,27 +64,19 @@ class ArmaxOrders:
         max_root_radius: Largest root magnitude of A kept for a stable simulation.
     """
 
-    na: int = 2
-    nb: int = 2
-    nc: int = 2
-    nk: int = 0
-    long_ar: int = 20
-    max_root_radius: float = 0.995
+    na: int = field(2, min=0)
+    nb: int = field(2, min=1)
+    nc: int = field(2, min=0)
+    nk: int = field(0, min=0)
+    long_ar: int = field(20, min=1)
+    max_root_radius: float = field(0.995, gt=0.0, lt=1.0)
 
     def __post_init__(self) -> None:
-        for name in ("na", "nc", "nk"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"armax: {name} must be >= 0, got {getattr(self, name)}")
-        if self.nb < 1:
-            raise ValueError(f"armax: nb must be >= 1, got {self.nb}")
+        check_fields(self, "armax")  # types and the bounds declared on the fields
         if self.long_ar < max(self.na, self.nc, 1):
             raise ValueError(
                 f"armax: na and nc must be at most {self.long_ar}, the order of the long ARX "
                 f"model that estimates the innovations; got na={self.na}, nc={self.nc}"
-            )
-        if not 0.0 < self.max_root_radius < 1.0:
-            raise ValueError(
-                f"armax: max_root_radius must lie in (0, 1), got {self.max_root_radius}"
             )
 
     @property

@@ -7,9 +7,14 @@
 - `synthetic`: tiny synthetic episodes for `--quick`, CI and the tests.
 """
 
-from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget
-from estimator.experiments.runner import (
+from estimator.experiments.config import (
+    BUDGETS,
+    CASES,
+    CELLS,
+    ExperimentBudget,
     ExperimentOptions,
+)
+from estimator.experiments.runner import (
     ExperimentResult,
     Study,
     paper_tables,

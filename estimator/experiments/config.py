@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
+
+from estimator.checks import path_arg
+from estimator.cli import torch_device
+from robots.config import check_fields, field
 
 #: The six cases of the paper's table 4, in its order: (case, loss).
 CASES: tuple[tuple[str, str], ...] = (
@@ -49,26 +54,21 @@ class ExperimentBudget:
 
     name: str
     preset: str
-    cnn_epochs: float | None
-    lstm_epochs: float
-    vgg16_cnn_iterations: int
-    vgg16_lstm_epochs: float
-    vgg16_max_train_episodes: int
-    vgg16_max_heldout_episodes: int
-    vgg16_test_per_task: int
-    noise_sigmas: tuple[float, ...]
-    fps_frames: int
-    train_preprocessing: str = "realtime"
+    cnn_epochs: float | None = field(gt=0.0)
+    lstm_epochs: float = field(gt=0.0)
+    vgg16_cnn_iterations: int = field(min=1)
+    vgg16_lstm_epochs: float = field(gt=0.0)
+    vgg16_max_train_episodes: int = field(min=1)
+    vgg16_max_heldout_episodes: int = field(min=1)
+    vgg16_test_per_task: int = field(min=1)
+    noise_sigmas: tuple[float, ...] = field(min=0.0)
+    fps_frames: int = field(min=2)
+    train_preprocessing: str = field("realtime", choices=("offline", "realtime"))
 
     def __post_init__(self) -> None:
-        if self.lstm_epochs <= 0 or self.vgg16_lstm_epochs <= 0:
-            raise ValueError("lstm_epochs and vgg16_lstm_epochs must be > 0")
-        if self.vgg16_cnn_iterations < 1 or self.fps_frames < 2:
-            raise ValueError("vgg16_cnn_iterations must be >= 1 and fps_frames >= 2")
+        check_fields(self)  # types and the bounds declared on the fields
         if not self.noise_sigmas or self.noise_sigmas[0] != 0.0:
-            raise ValueError("noise_sigmas must start with 0 (the clean reference)")
-        if self.train_preprocessing not in ("offline", "realtime"):
-            raise ValueError(f"train_preprocessing: {self.train_preprocessing!r}")
+            raise ValueError("noise_sigmas: must start with 0 (the clean reference)")
 
     def with_overrides(
         self, lstm_epochs: float | None = None, vgg16_cnn_iterations: int | None = None
@@ -114,3 +114,70 @@ BUDGETS: dict[str, ExperimentBudget] = {
         fps_frames=4,
     ),
 }
+
+
+@dataclass(frozen=True)
+class ExperimentOptions:
+    """What `estimator experiments` asks for (each field with a help is one of its options,
+    `estimator.cli.add_options`).
+
+    Attributes:
+        out_dir: Where report.md, results.json and the PNGs go.
+        work_dir: Models, caches and (quick) synthetic data; kept between runs to resume.
+        data_dir: Training episodes (None with `quick`: synthetic ones are written).
+        test_dir: Held-out test episodes (None: the held-out split of `data_dir`).
+        quick: Tiny budgets (`BUDGETS["quick"]`) instead of the full ones.
+        reuse_cnn: A trained compact CNN to reuse (a case II/III model or a run's ``cnn``
+            checkpoint) instead of training stage 1 here.
+        paper_tables: The paper's tables (None: the shipped ones, `resources.paper_tables`).
+        seed: Seeds the split, training and the tool noise.
+        device: Torch device.
+        lstm_epochs: Override of the budget's stage-2 epochs.
+        vgg16_iterations: Override of the budget's VGG16 stage-1 steps.
+        fresh: Retrain models found in `work_dir`.
+        command: The command line, for the report.
+    """
+
+    out_dir: Path = field(flag="--out", parse=path_arg, metavar="DIR", help="report directory")
+    work_dir: Path = field(
+        Path("runs/experiments"),
+        flag="--work",
+        metavar="DIR",
+        help="models and caches; a rerun resumes from them (default %(default)s)",
+    )
+    data_dir: Path | None = field(
+        None,
+        flag="--data",
+        metavar="DIR",
+        help="training episodes (required unless --quick, which writes synthetic ones)",
+    )
+    test_dir: Path | None = field(
+        None,
+        flag="--test-data",
+        metavar="DIR",
+        help="held-out test episodes (default: the held-out split of --data)",
+    )
+    quick: bool = field(
+        False, help="tiny budgets; without --data, on synthetic episodes written to --work (CI)"
+    )
+    reuse_cnn: Path | None = field(
+        None,
+        metavar="MODEL",
+        help="reuse this trained compact CNN (a case II/III model: its stem or either file, "
+        "or MODEL.run/cnn) instead of training stage 1; a case III model is also scored as "
+        "'shipped'",
+    )
+    paper_tables: Path | None = field(
+        None,
+        metavar="PATH",
+        help="the paper's tables (default: the shipped docs/paper_tables.json)",
+    )
+    seed: int = field(0, min=0, help="seed, >= 0 (default %(default)s)")
+    device: str = field("cpu", parse=torch_device, help="torch device (default cpu)")
+    lstm_epochs: float | None = field(None, gt=0.0, metavar="E", help="override stage-2 epochs")
+    vgg16_iterations: int | None = field(None, min=1, metavar="N", help="override VGG16 steps")
+    fresh: bool = field(False, help="retrain models found in --work")
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        check_fields(self)  # types and the bounds declared on the fields

@@ -30,7 +30,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -47,7 +46,7 @@ from estimator.evaluation.evaluate import (
     read_paper_tables,
 )
 from estimator.exceptions import ModelFileError
-from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget
+from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget, ExperimentOptions
 from estimator.experiments.predictions import (
     ModelRunner,
     episode_prediction,
@@ -71,42 +70,6 @@ Log = Callable[[str], None]
 
 def _stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
-
-
-@dataclass(frozen=True)
-class ExperimentOptions:
-    """What `estimator experiments` asks for.
-
-    Attributes:
-        out_dir: Where report.md, results.json and the PNGs go.
-        work_dir: Models, caches and (quick) synthetic data; kept between runs to resume.
-        data_dir: Training episodes (None with `quick`: synthetic ones are written).
-        test_dir: Held-out test episodes (None: the held-out split of `data_dir`).
-        quick: Tiny budgets (`BUDGETS["quick"]`) instead of the full ones.
-        reuse_cnn: A trained compact CNN to reuse (a case II/III model or a run's ``cnn``
-            checkpoint) instead of training stage 1 here.
-        paper_tables: The paper's tables (None: the shipped ones, `resources.paper_tables`).
-        seed: Seeds the split, training and the tool noise.
-        device: Torch device.
-        lstm_epochs: Override of the budget's stage-2 epochs.
-        vgg16_iterations: Override of the budget's VGG16 stage-1 steps.
-        fresh: Retrain models found in `work_dir`.
-        command: The command line, for the report.
-    """
-
-    out_dir: Path
-    work_dir: Path
-    data_dir: Path | None = None
-    test_dir: Path | None = None
-    quick: bool = False
-    reuse_cnn: Path | None = None
-    paper_tables: Path | None = None
-    seed: int = 0
-    device: str = "cpu"
-    lstm_epochs: float | None = None
-    vgg16_iterations: int | None = None
-    fresh: bool = False
-    command: str = ""
 
 
 class TrainedModel(NamedTuple):

@@ -102,10 +102,20 @@ class RCNNConfig:
     dropout: float = config_field(0.25, min=0.0, lt=1.0)
     peephole: bool = False
     tool_dim: int = config_field(TOOL_DIM, min=1)
-    time_steps: int = config_field(64, min=1)
+    time_steps: int = config_field(
+        64,
+        min=2,
+        help="stage 2: window length T of the training sequences; the trained model runs "
+        "over whole episodes whatever T",
+    )
     tool_velocity_gain: float = config_field(0.0, min=0.0, lt=1e6)
     tool_input_scale: float = config_field(1.0, gt=0.0, lt=1e6)
-    tool_readout: bool = False
+    tool_readout: bool = config_field(
+        False,
+        help="case I/III: add a head term linear in the tool inputs, its gains set by the "
+        "LSTM state, so estimates can exceed the forces of training (not the paper's; see "
+        "docs/training.md)",
+    )
     normalization: dict[str, list[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -32,6 +32,7 @@ from estimator.preprocessing.spacetime import (
     SpaceTimeBuffer,
     spacetime_indices_offline,
 )
+from robots.config import check_fields, field
 
 Float32Array = npt.NDArray[np.float32]
 ImageArray = npt.NDArray[np.uint8]
@@ -42,29 +43,22 @@ class PreprocessConfig:
     """Settings of the video preprocessing (stored with every model that was trained on it)."""
 
     # Spacing between the channels of a space-time frame [frames] (paper: 15 at 50 fps).
-    k: int = dataclasses.field(default=PAPER_K, metadata={"min": 1})
+    k: int = field(PAPER_K, min=1)
     # Side of the square CNN input [px] (VGG16: 224; compact backbones: e.g. 112).
-    out_size: int = dataclasses.field(default=224, metadata={"min": 8})
+    out_size: int = field(224, min=8)
     # Mean-removed pixels are pixel_scale * (frame - mean); 1/255 gives [-1, 1].
-    pixel_scale: float = dataclasses.field(default=DEFAULT_PIXEL_SCALE, metadata={"gt": 0.0})
+    pixel_scale: float = field(DEFAULT_PIXEL_SCALE, gt=0.0)
     # Real-time mean: 0 averages all past frames (paper); n > 0 forgets with weight 1/n.
-    mean_horizon_frames: int = dataclasses.field(default=0, metadata={"min": 0})
+    mean_horizon_frames: int = field(0, min=0)
     # Region-of-interest window size (fraction_hw; (1, 1) = whole frame) and tracker tuning.
-    roi: RoiConfig = dataclasses.field(default_factory=RoiConfig)
+    roi: RoiConfig = field(default_factory=RoiConfig)
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
         """Raise ValueError on values the preprocessing cannot use."""
-        if self.k < 1:
-            raise ValueError(f"k must be >= 1, got {self.k}")
-        if self.out_size < 8:
-            raise ValueError(f"out_size must be >= 8, got {self.out_size}")
-        if not self.pixel_scale > 0.0:
-            raise ValueError(f"pixel_scale must be > 0, got {self.pixel_scale}")
-        if self.mean_horizon_frames < 0:
-            raise ValueError(f"mean_horizon_frames must be >= 0, got {self.mean_horizon_frames}")
+        check_fields(self)  # types and the bounds declared on the fields (and the roi's)
 
     @property
     def output_shape(self) -> tuple[int, int, int]:

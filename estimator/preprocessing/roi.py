@@ -45,7 +45,6 @@ frame (`bench/estimator.py`).
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -56,6 +55,7 @@ import numpy as np
 import numpy.typing as npt
 
 from estimator.preprocessing.mean_removal import DEFAULT_PIXEL_SCALE
+from robots.config import check_fields, field
 
 #: The paper's window, 200x300 (h x w) out of 480x640.
 PAPER_ROI_FRACTION_HW = (200.0 / 480.0, 300.0 / 640.0)
@@ -66,59 +66,47 @@ class RoiConfig:
     """Settings of the region-of-interest tracker (field metadata holds the valid bounds)."""
 
     # Window height and width as fractions of the frame's (paper: 200/480, 300/640).
-    fraction_hw: tuple[float, float] = dataclasses.field(
-        default=PAPER_ROI_FRACTION_HW, metadata={"gt": 0.0, "max": 1.0, "length": 2}
-    )
+    fraction_hw: tuple[float, float] = field(PAPER_ROI_FRACTION_HW, gt=0.0, max=1.0, length=2)
     # Width [px] of the downscaled copy the mask is computed on (reached by halving: approx.);
     # 320 keeps a 320-wide frame whole: a shaft a few pixels wide vanishes in a 4x smaller copy.
-    analysis_width_px: int = dataclasses.field(default=320, metadata={"min": 16})
+    analysis_width_px: int = field(320, min=16)
     # Gaussian blur before thresholding [px of the downscaled copy].
-    blur_sigma_px: float = dataclasses.field(default=1.0, metadata={"min": 0.0})
+    blur_sigma_px: float = field(1.0, min=0.0)
     # |frame - mean frame| above this is foreground [gray levels, 0..255]. A gray shaft over
     # gray and red tissue differs from the running mean by only ~5-15 levels (module doc).
-    mean_threshold: float = dataclasses.field(default=3.5, metadata={"gt": 0.0})
+    mean_threshold: float = field(3.5, gt=0.0)
     # |frame_t - frame_{t-L}| above this is motion [gray levels, 0..255].
-    diff_threshold: float = dataclasses.field(default=2.5, metadata={"gt": 0.0})
+    diff_threshold: float = field(2.5, gt=0.0)
     # Motion is the difference to the frame this many frames earlier (the oldest one early on).
-    motion_lag_frames: int = dataclasses.field(default=10, metadata={"min": 1})
+    motion_lag_frames: int = field(10, min=1)
     # Foreground blobs smaller than this share of the frame are ignored.
-    min_area_fraction: float = dataclasses.field(default=0.002, metadata={"min": 0.0, "max": 1.0})
+    min_area_fraction: float = field(0.002, min=0.0, max=1.0)
     # A foreground larger than this share of the frame (lighting change) is ignored.
-    max_area_fraction: float = dataclasses.field(default=0.5, metadata={"gt": 0.0, "max": 1.0})
+    max_area_fraction: float = field(0.5, gt=0.0, max=1.0)
     # The window starts moving when the target is this far off [window sizes].
-    enter_deadband: float = dataclasses.field(default=0.15, metadata={"min": 0.0})
+    enter_deadband: float = field(0.15, min=0.0)
     # ... and stops when it is this close [window sizes]; <= enter_deadband.
-    exit_deadband: float = dataclasses.field(default=0.05, metadata={"min": 0.0})
+    exit_deadband: float = field(0.05, min=0.0)
     # Share of the remaining distance covered per frame while moving (causal).
-    smoothing: float = dataclasses.field(default=0.3, metadata={"gt": 0.0, "max": 1.0})
+    smoothing: float = field(0.3, gt=0.0, max=1.0)
     # Largest move per frame [share of the frame size] (causal).
-    max_step_fraction: float = dataclasses.field(default=0.05, metadata={"gt": 0.0})
+    max_step_fraction: float = field(0.05, gt=0.0)
     # Span of the centred moving average of the offline variant [frames].
-    offline_span_frames: int = dataclasses.field(default=25, metadata={"min": 1})
+    offline_span_frames: int = field(25, min=1)
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
         """Raise ValueError on values no tracker can use."""
-        fh, fw = self.fraction_hw
-        if not (0.0 < fh <= 1.0 and 0.0 < fw <= 1.0):
-            raise ValueError(f"fraction_hw must lie in (0, 1], got {self.fraction_hw}")
-        if self.analysis_width_px < 16:
-            raise ValueError(f"analysis_width_px must be >= 16, got {self.analysis_width_px}")
+        check_fields(self)  # types and the bounds declared on the fields
         if self.exit_deadband > self.enter_deadband:
             raise ValueError(
                 f"exit_deadband ({self.exit_deadband}) must not exceed enter_deadband "
                 f"({self.enter_deadband})"
             )
-        if not 0.0 < self.smoothing <= 1.0:
-            raise ValueError(f"smoothing must lie in (0, 1], got {self.smoothing}")
         if self.min_area_fraction >= self.max_area_fraction:
             raise ValueError("min_area_fraction must be below max_area_fraction")
-        if self.motion_lag_frames < 1:
-            raise ValueError(f"motion_lag_frames must be >= 1, got {self.motion_lag_frames}")
-        if self.offline_span_frames < 1:
-            raise ValueError(f"offline_span_frames must be >= 1, got {self.offline_span_frames}")
 
 
 class Roi(NamedTuple):

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from robots.config import check_fields, field
+
 #: Floor under the mean squared error before its square root (rho(x) = x only): keeps the
 #: gradient finite for a perfect prediction, and shifts the loss by at most 1e-6.
 _MSE_FLOOR = 1e-12
@@ -40,15 +42,14 @@ class LossConfig:
         eps: epsilon of rho, keeps the log away from zero (log_rho only).
     """
 
-    alpha: float
+    alpha: float = field(min=0.0, max=1.0)
     log_rho: bool = False
-    gamma_rmse: float = 2.0
-    gamma_gdl: float = 1.0
-    eps: float = 0.01
+    gamma_rmse: float = field(2.0, gt=0.0)
+    gamma_gdl: float = field(1.0, gt=0.0)
+    eps: float = field(0.01, min=0.0)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.alpha <= 1.0:
-            raise ValueError(f"alpha: must be in [0, 1], got {self.alpha}")
+        check_fields(self)  # types and the bounds declared on the fields
         if self.log_rho and self.eps <= 0.0:
             raise ValueError(f"eps: must be > 0 with the log rho, got {self.eps}")
 

@@ -2,18 +2,44 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from estimator.checks import check_out_dir, out_dir_problem
+from estimator.checks import check_out_dir, out_dir_problem, path_arg
+from estimator.cli import torch_device
 from estimator.model_info import CheckpointFiles, checkpoint_files, run_dir_of
+from estimator.models.rcnn import RCNNConfig
+from estimator.models.recurrent import CELLS
 from estimator.torch_device import check_device
-from estimator.training.features import Mode
-from estimator.training.presets import (
-    TrainingPlan,
-)
+from estimator.training.features import MODES, Mode
+from estimator.training.presets import LOSSES, PRESETS, LSTMStageConfig, TrainingPlan
 from estimator.training.run_folder import run_started
+from robots.config import check_fields, field
+
+#: The argument group of the budget overrides in `estimator train --help`.
+BUDGET_GROUP = "budget overrides (otherwise the preset's)"
+
+
+def _episode_list(text: str) -> tuple[str, ...]:
+    """argparse type of --test-episodes: comma-separated ids or file names."""
+    return tuple(t for t in text.split(",") if t)
+
+
+def _preset_override(cls: type, name: str, metavar: str = "", flag: str = "") -> Any:
+    """A TrainOptions field that overrides field `name` of the plan's `cls` (a stage or the
+    model config): None keeps the preset's value; the bounds and help are `name`'s own,
+    declared once there."""
+    source = {f.name: f for f in dataclasses.fields(cls)}[name]
+    meta = dict(source.metadata)
+    meta["help"] = f"{meta.get('help', name)} (default: the preset's, {source.default})"
+    if metavar:
+        meta["metavar"] = metavar
+    if flag:
+        meta["flag"] = flag
+    return field(None, **meta)
 
 
 @dataclass(frozen=True)
@@ -64,39 +90,131 @@ class TrainOptions:
         stop_after: Stop after this many optimizer steps (simulates an interruption).
     """
 
-    data_dir: Path
-    out: Path
-    case: str = "III"
-    loss: str = "A"
-    backbone: str = "compact"
-    preset: str = "cpu"
-    seed: int = 0
-    camera: int = 0
-    init_weights: Path | None = None
-    reuse_cnn: Path | None = None
-    cell: str | None = None
-    video_dropout: float | None = None
-    stored_state: bool | None = None
-    stored_state_share: float | None = None
-    tool_position_jitter_m: float | None = None
-    time_steps: int | None = None
-    tool_readout: bool | None = None
-    max_train_episodes: int | None = None
-    max_heldout_episodes: int | None = None
-    resume: bool = False
-    overwrite: bool = False
-    test_fraction: float = 0.25
-    test_episodes: tuple[str, ...] | None = None
-    cnn_epochs: float | None = None
-    cnn_iterations: int | None = None
-    lstm_epochs: float | None = None
-    lstm_iterations: int | None = None
-    cache_dir: Path | None = None
-    device: str = "cpu"
-    preprocessing: Mode = "offline"
-    progress: bool = True
-    threads: int | None = None
-    stop_after: int | None = None
+    data_dir: Path = field(flag="--data", metavar="DIR", help="episode directory")
+    out: Path = field(
+        parse=path_arg,
+        metavar="MODEL",
+        help="model path stem: writes MODEL.safetensors + MODEL.json, run in MODEL.run/",
+    )
+    case: str = field(
+        "III",
+        choices=("I", "II", "III", "armax"),
+        help="I tool only, II video only, III video + tool, armax: the baseline "
+        "(default %(default)s)",
+    )
+    loss: str = field(
+        "A",
+        choices=tuple(sorted(LOSSES)),
+        help="LSTM loss: A = 0.75 RMSE + 0.25 GDL, B = RMSE (default %(default)s)",
+    )
+    backbone: str = field(
+        "compact",
+        choices=("compact", "vgg16"),
+        help="CNN (default %(default)s; vgg16 is the paper's)",
+    )
+    preset: str = field(
+        "cpu",
+        choices=tuple(sorted(PRESETS)),
+        help="hyper-parameters and budget (default %(default)s; see docs/training.md)",
+    )
+    seed: int = field(0, min=0, help="seed, >= 0 (default %(default)s)")
+    camera: int = field(0, min=0, metavar="K", help="camera index (default 0)")
+    init_weights: Path | None = field(
+        None,
+        metavar="PATH",
+        help="CNN start: torchvision vgg16 .pth (ImageNet) or a model checkpoint",
+    )
+    reuse_cnn: Path | None = field(
+        None,
+        metavar="MODEL",
+        help="skip stage 1: take the trained CNN of a case II/III model or a run's cnn checkpoint",
+    )
+    cell: str | None = field(
+        None,
+        choices=tuple(sorted(CELLS)),
+        help="recurrent cell instead of the paper's LSTM-CIFG (cifg)",
+    )
+    video_dropout: float | None = _preset_override(LSTMStageConfig, "video_dropout", "P")
+    stored_state: bool | None = _preset_override(LSTMStageConfig, "stored_state")
+    stored_state_share: float | None = _preset_override(LSTMStageConfig, "stored_state_share", "F")
+    tool_position_jitter_m: float | None = _preset_override(
+        LSTMStageConfig, "tool_position_jitter_m", "M", flag="--tool-position-jitter"
+    )
+    time_steps: int | None = _preset_override(RCNNConfig, "time_steps", "T")
+    tool_readout: bool | None = _preset_override(RCNNConfig, "tool_readout")
+    max_train_episodes: int | None = field(
+        None,
+        min=1,
+        metavar="N",
+        help="train on at most N of the training episodes: when the split holds more, N are "
+        "drawn by a shuffle seeded by --seed, the tasks in turn (pull, push, pull, ...) so "
+        "both stay in (default: all; --case armax always uses all)",
+    )
+    max_heldout_episodes: int | None = field(
+        None, min=1, metavar="N", help="score at most N held-out episodes, drawn the same way"
+    )
+    resume: bool = field(False, help="continue the run in MODEL.run/")
+    overwrite: bool = field(
+        False,
+        help="discard an earlier run's checkpoints in MODEL.run/ (caches are kept) and replace "
+        "the model at MODEL (refused without it); armax over an RCNN also removes its "
+        "MODEL.safetensors",
+    )
+    test_fraction: float = field(
+        0.25,
+        gt=0.0,
+        lt=1.0,
+        metavar="F",
+        help="share of episodes held out, per task (default %(default)s)",
+    )
+    test_episodes: tuple[str, ...] | None = field(
+        None,
+        parse=_episode_list,
+        metavar="ID,ID,...",
+        help="hold out exactly these episodes (ids or file names)",
+    )
+    cnn_epochs: float | None = field(
+        None, gt=0.0, metavar="E", group=BUDGET_GROUP, help="epochs of stage 1 (CNN)"
+    )
+    cnn_iterations: int | None = field(
+        None, min=1, metavar="N", group=BUDGET_GROUP, help="optimizer steps of stage 1"
+    )
+    lstm_epochs: float | None = field(
+        None, gt=0.0, metavar="E", group=BUDGET_GROUP, help="epochs of stage 2 (LSTM)"
+    )
+    lstm_iterations: int | None = field(
+        None, min=1, metavar="N", group=BUDGET_GROUP, help="optimizer steps of stage 2"
+    )
+    cache_dir: Path | None = field(
+        None,
+        flag="--cache",
+        metavar="DIR",
+        help="frame and feature cache (default MODEL.run/cache)",
+    )
+    device: str = field(
+        "cpu", parse=torch_device, help="torch device: cpu, cuda, cuda:N (default cpu)"
+    )
+    preprocessing: Mode = field(
+        "offline",
+        flag="--train-preprocessing",
+        choices=MODES,
+        help="space-time frames both stages learn from: offline (the paper, whole-sequence "
+        "mean) or realtime (causal, as the running estimator sees them); default "
+        "%(default)s, but the shipped models use realtime (as `make model` does) and "
+        "`estimator evaluate` streams realtime frames by default, so an offline-trained "
+        "model gets a mismatch note there",
+    )
+    progress: bool = field(True, help="no progress bars")
+    threads: int | None = field(
+        None,
+        min=1,
+        metavar="N",
+        help="torch CPU threads (default: torch's; 1 is faster on busy shared cores)",
+    )
+    stop_after: int | None = field(None, min=1, help=argparse.SUPPRESS)  # tests: interrupt
+
+    def __post_init__(self) -> None:
+        check_fields(self)  # types and the bounds declared on the fields
 
 
 class TrainResult(NamedTuple):
@@ -118,19 +236,16 @@ class TrainResult(NamedTuple):
 
 
 def check_train_options(opts: TrainOptions) -> None:
-    """Refuse what can be refused before any episode is read or anything is written: a
-    negative seed, fewer than one thread, a device torch cannot run on, output paths that
-    cannot be made, and (without `overwrite`) an earlier run or a model at `opts.out`.
+    """Refuse what can be refused before any episode is read or anything is written (the
+    fields' own bounds, a negative seed or fewer than one thread, are refused when `opts` is
+    built): a device torch cannot run on, output paths that cannot be made, and (without
+    `overwrite`) an earlier run or a model at `opts.out`.
 
     Raises:
         ValueError: Naming the option and what is wrong with it.
     """
-    if opts.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {opts.seed}")
     if opts.resume and opts.overwrite:
         raise ValueError("--resume and --overwrite exclude each other: go on, or start again")
-    if opts.threads is not None and opts.threads < 1:
-        raise ValueError(f"--threads must be >= 1, got {opts.threads}")
     check_device(opts.device, "--device")
     files = checkpoint_files(opts.out)
     why = out_dir_problem(files.config.parent)

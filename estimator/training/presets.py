@@ -28,6 +28,7 @@ from typing import Any
 from estimator.models.rcnn import BACKBONES, CASES, RCNNConfig
 from estimator.models.recurrent import PAPER_TABLE3
 from estimator.training.losses import CNN_STAGE, LOSS_A, LOSS_B
+from robots.config import check_fields, field
 
 #: LSTM-stage loss weights alpha by name (the paper's losses A and B).
 LOSSES: dict[str, float] = {"A": LOSS_A.alpha, "B": LOSS_B.alpha}
@@ -46,39 +47,42 @@ CELL_NAMES: dict[str, str] = {"cifg": "LSTM-CIFG", "lstm": "vanilla LSTM", "gru"
 class CNNStageConfig:
     """Stage 1: the CNN regresses the normalized wrench from single space-time frames."""
 
-    learning_rate: float  # RMSProp step size lambda (paper: 1e-5)
-    batch_frames: int  # frames per optimizer step and process, M (paper: 50)
-    clip_frames: int  # consecutive frames per clip; the GDL term differences within clips
-    iterations: int | None = None  # optimizer steps; exactly one of iterations and epochs
-    epochs: float | None = None  # passes over the training frames
-    loss_alpha: float = CNN_STAGE.alpha  # weight of L_RMSE (paper: 0.8)
-    loss_eps: float = CNN_STAGE.eps  # epsilon of rho(x) = ln(x^gamma + eps) (paper: 0.01)
+    learning_rate: float = field(gt=0.0)  # RMSProp step size lambda (paper: 1e-5)
+    batch_frames: int = field(min=1)  # frames per optimizer step and process, M (paper: 50)
+    # consecutive frames per clip; the GDL term differences within clips (so >= 2)
+    clip_frames: int = field(min=2)
+    # optimizer steps; exactly one of iterations and epochs
+    iterations: int | None = field(None, min=1)
+    epochs: float | None = field(None, gt=0.0)  # passes over the training frames
+    loss_alpha: float = field(CNN_STAGE.alpha, min=0.0, max=1.0)  # weight of L_RMSE (paper: 0.8)
+    # epsilon of rho(x) = ln(x^gamma + eps) (paper: 0.01)
+    loss_eps: float = field(CNN_STAGE.eps, gt=0.0)
     # rho(x) = ln(x^gamma + eps) as the paper (True), or rho(x) = x as in its LSTM stage (False)
     loss_log_rho: bool = True
     # Training-time augmentation, one draw per clip (0 turns it off; the paper has none):
-    augment_shift_px: int = 0  # shift the frames by up to this many px in x and y (zero fill)
-    augment_gain: float = 0.0  # multiply the frames by a gain in [1 - g, 1 + g]
-    rmsprop_decay: float = 0.9  # RMSProp moving-average decay (TensorFlow's default)
-    rmsprop_eps: float = 1e-8  # RMSProp denominator epsilon
-    grad_clip_norm: float | None = None  # clip the gradient's global norm; None: no clipping
-    eval_max_frames: int = 5000  # held-out frames scored after each epoch (evenly spread clips)
-    checkpoint_every: int = 1000  # optimizer steps between checkpoints (also every epoch end)
+    # shift the frames by up to this many px in x and y (zero fill)
+    augment_shift_px: int = field(0, min=0)
+    augment_gain: float = field(0.0, min=0.0, lt=1.0)  # multiply the frames by [1 - g, 1 + g]
+    rmsprop_decay: float = field(0.9, min=0.0, lt=1.0)  # RMSProp moving-average decay (TF's)
+    rmsprop_eps: float = field(1e-8, gt=0.0)  # RMSProp denominator epsilon
+    # clip the gradient's global norm; None: no clipping
+    grad_clip_norm: float | None = field(None, gt=0.0)
+    # held-out frames scored after each epoch (evenly spread clips)
+    eval_max_frames: int = field(5000, min=1)
+    # optimizer steps between checkpoints (also every epoch end)
+    checkpoint_every: int = field(1000, min=1)
 
     def learning_rate_at(self, step: int, total: int) -> float:
         """Step size of optimizer step `step` of `total`: constant in stage 1."""
         return self.learning_rate
 
     def __post_init__(self) -> None:
+        check_fields(self, "cnn")  # types and the bounds declared on the fields
         _check_budget(self, "cnn")
-        if self.augment_shift_px < 0 or not 0.0 <= self.augment_gain < 1.0:
-            raise ValueError(
-                f"cnn: augment_shift_px ({self.augment_shift_px}) must be >= 0 and augment_gain "
-                f"({self.augment_gain}) in [0, 1)"
-            )
-        if self.batch_frames < 1 or self.clip_frames < 2 or self.batch_frames % self.clip_frames:
+        if self.batch_frames % self.clip_frames:
             raise ValueError(
                 f"cnn: batch_frames ({self.batch_frames}) must be a multiple of clip_frames "
-                f"({self.clip_frames}), clip_frames >= 2 (the GDL needs consecutive frames)"
+                f"({self.clip_frames})"
             )
 
     @property
@@ -91,56 +95,64 @@ class CNNStageConfig:
 class LSTMStageConfig:
     """Stage 2: the recurrent net regresses the wrench from sequences of T feature vectors."""
 
-    learning_rate: float  # RMSProp step size lambda (paper: 0.0025)
-    batch_windows: int  # windows of T steps per optimizer step and process (paper: 512)
-    loss_alpha: float  # 0.75: loss A, 1.0: loss B
-    window_stride: int = 1  # steps between the starts of training windows
-    iterations: int | None = None  # optimizer steps; exactly one of iterations and epochs
-    epochs: float | None = None  # passes over the training windows
-    rmsprop_decay: float = 0.9
-    rmsprop_eps: float = 1e-8
-    grad_clip_norm: float | None = None
-    checkpoint_every: int = 1000
+    learning_rate: float = field(gt=0.0)  # RMSProp step size lambda (paper: 0.0025)
+    # windows of T steps per optimizer step and process (paper: 512)
+    batch_windows: int = field(min=1)
+    loss_alpha: float = field(min=0.0, max=1.0)  # 0.75: loss A, 1.0: loss B
+    window_stride: int = field(1, min=1)  # steps between the starts of training windows
+    # optimizer steps; exactly one of iterations and epochs
+    iterations: int | None = field(None, min=1)
+    epochs: float | None = field(None, gt=0.0)  # passes over the training windows
+    rmsprop_decay: float = field(0.9, min=0.0, lt=1.0)
+    rmsprop_eps: float = field(1e-8, gt=0.0)
+    grad_clip_norm: float | None = field(None, gt=0.0)
+    checkpoint_every: int = field(1000, min=1)
     # Cosine annealing of the step size from learning_rate down to learning_rate * this over
     # the stage's steps; None keeps it constant (the paper gives no schedule).
-    lr_final_fraction: float | None = None
+    lr_final_fraction: float | None = field(None, min=0.0, max=1.0)
     # Dropout on phi_video at the recurrent net's input, in training only (inverted: kept
     # features are scaled by 1 / (1 - p)); 0 (the paper) feeds the features unchanged.
-    video_dropout: float = 0.0
+    video_dropout: float = field(
+        0.0,
+        min=0.0,
+        lt=1.0,
+        help="stage 2: dropout on the video features at the LSTM input, training only",
+    )
     # Stored state: each training window starts from the state the net (as of the start of the
     # epoch, in eval mode) reaches at that step when run over the whole episode, instead of
     # from zeros, so the net learns to use a state carried over many windows, as it runs.
-    stored_state: bool = False
+    stored_state: bool = field(
+        False,
+        help="stage 2: start each training window from the state the net reaches there over "
+        "the whole episode (refreshed every epoch) instead of from zeros",
+    )
     # With stored_state: the share of windows that start from their stored state (the others
     # from zeros, as without it), chosen by window index, the same in every run.
-    stored_state_share: float = 1.0
+    stored_state_share: float = field(
+        1.0,
+        min=0.0,
+        max=1.0,
+        help="with --stored-state: the share of windows that start from their stored state, "
+        "the others from zeros",
+    )
     # Translation augmentation: in every epoch each training episode's tool position (the
     # three position columns of phi_tool; the velocity columns are differences and do not
     # move) gets one constant offset, uniform in +/- this per axis [m], as if tool and tissue
     # had moved together (the wrench does not change): where the tool is then does not say
     # where the tissue is. Its windows and stored states see the same moved episode. 0 (the
     # paper) leaves the positions as recorded.
-    tool_position_jitter_m: float = 0.0
+    tool_position_jitter_m: float = field(
+        0.0,
+        min=0.0,
+        lt=1.0,
+        help="stage 2: in every epoch move each training episode's tool position by one "
+        "offset, uniform in +/- M metres per axis, as if tool and tissue had moved together "
+        "(`make model` uses 0.004 for the RCNN)",
+    )
 
     def __post_init__(self) -> None:
+        check_fields(self, "lstm")  # types and the bounds declared on the fields
         _check_budget(self, "lstm")
-        if self.batch_windows < 1 or self.window_stride < 1:
-            raise ValueError("lstm: batch_windows and window_stride must be >= 1")
-        if not 0.0 <= self.stored_state_share <= 1.0:
-            raise ValueError(
-                f"lstm: stored_state_share must lie in [0, 1], got {self.stored_state_share}"
-            )
-        if not 0.0 <= self.video_dropout < 1.0:
-            raise ValueError(f"lstm: video_dropout must lie in [0, 1), got {self.video_dropout}")
-        if not (0.0 <= self.tool_position_jitter_m < 1.0):  # also rejects NaN
-            raise ValueError(
-                "lstm: tool_position_jitter_m must lie in [0, 1) m, "
-                f"got {self.tool_position_jitter_m}"
-            )
-        if self.lr_final_fraction is not None and not 0.0 <= self.lr_final_fraction <= 1.0:
-            raise ValueError(
-                f"lstm: lr_final_fraction must lie in [0, 1], got {self.lr_final_fraction}"
-            )
 
     def learning_rate_at(self, step: int, total: int) -> float:
         """Step size of optimizer step `step` (0-based) of `total`."""
@@ -154,14 +166,6 @@ class LSTMStageConfig:
 def _check_budget(cfg: CNNStageConfig | LSTMStageConfig, stage: str) -> None:
     if (cfg.iterations is None) == (cfg.epochs is None):
         raise ValueError(f"{stage}: set exactly one of iterations and epochs")
-    if cfg.iterations is not None and cfg.iterations < 1:
-        raise ValueError(f"{stage}: iterations must be >= 1, got {cfg.iterations}")
-    if cfg.epochs is not None and not cfg.epochs > 0:
-        raise ValueError(f"{stage}: epochs must be > 0, got {cfg.epochs}")
-    if not cfg.learning_rate > 0:
-        raise ValueError(f"{stage}: learning_rate must be > 0, got {cfg.learning_rate}")
-    if cfg.checkpoint_every < 1:
-        raise ValueError(f"{stage}: checkpoint_every must be >= 1")
 
 
 def total_iterations(cfg: CNNStageConfig | LSTMStageConfig, iterations_per_epoch: int) -> int:

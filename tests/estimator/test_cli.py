@@ -150,27 +150,64 @@ def test_thread_counts_below_one_are_refused_at_parsing(capsys: pytest.CaptureFi
 
 
 def test_train_options_are_built_from_the_parsed_arguments_by_name() -> None:
-    """`estimator train`'s arguments reach TrainOptions by field name (no hand copy): every
-    field is an option's dest or one of the few derived ones, and a parsed command line
-    gives the options it says."""
+    """`estimator train`'s options are generated from TrainOptions (`add_options`): every
+    field is an option's dest, and a parsed command line gives the options it says."""
     import dataclasses
     from pathlib import Path
 
-    from estimator.training.options import TrainOptions
-
-    derived = {"data_dir", "test_episodes", "cnn_epochs", "lstm_epochs", "cache_dir"}
-    derived |= {"preprocessing", "progress"}
     from estimator.commands import train as train_command
+    from estimator.training.options import TrainOptions
 
     parser = argparse.ArgumentParser()
     train_command._add_args(parser)
-    argv = ["--data", "d", "--out", "m", "--case", "I", "--seed", "3"]
+    argv = ["--data", "d", "--out", "m", "--case", "I", "--seed", "3", "--no-progress"]
     argv += ["--stored-state-share", "0.5", "--test-episodes", "a,b", "--epochs", "2"]
+    argv += ["--train-preprocessing", "realtime", "--cache", "c"]
     args = parser.parse_args(argv)
     fields = {f.name for f in dataclasses.fields(TrainOptions)}
-    assert fields - derived <= set(vars(args)), fields - derived - set(vars(args))
-    opts = cli.options_from_args(TrainOptions, args, data_dir=args.data, test_episodes=("a", "b"))
+    assert fields <= set(vars(args)), fields - set(vars(args))
+    opts = cli.options_from_args(TrainOptions, args)
     assert opts.data_dir == Path("d") and opts.case == "I" and opts.seed == 3
     assert opts.stored_state_share == 0.5 and opts.test_episodes == ("a", "b")
+    assert opts.preprocessing == "realtime" and opts.cache_dir == Path("c")
+    assert opts.progress is False and opts.stored_state is None  # not given: the preset's
     with pytest.raises(TypeError, match="no field bogus"):
         cli.options_from_args(TrainOptions, args, bogus=1)
+
+
+def test_generated_options_keep_the_bounds_declared_once_on_the_config(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """An override option of `estimator train` takes its bounds and help from the plan's
+    field it overrides (`LSTMStageConfig.stored_state_share`, [0, 1]): the command line
+    refuses 1.5 in the words the config itself uses, and so does TrainOptions in code."""
+    from pathlib import Path
+
+    from estimator.commands import train as train_command
+    from estimator.training.options import TrainOptions
+    from estimator.training.presets import LSTMStageConfig
+
+    parser = argparse.ArgumentParser()
+    train_command._add_args(parser)
+    base = ["--data", "d", "--out", "m"]
+    for argv, said in (
+        (["--stored-state-share", "1.5"], "argument --stored-state-share: must be <= 1.0, got 1.5"),
+        (["--video-dropout", "1"], "argument --video-dropout: must be < 1.0, got 1.0"),
+        (["--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+        (["--test-fraction", "x"], "argument --test-fraction: must be a number, got 'x'"),
+        (["--lstm-iterations", "0"], "argument --lstm-iterations: must be >= 1, got 0"),
+        (["--case", "IV"], "argument --case: invalid choice: 'IV'"),
+    ):
+        with pytest.raises(SystemExit):
+            parser.parse_args(base + argv)
+        assert said in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--out", "m"])  # --data has no default: required
+    assert "the following arguments are required: --data" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"^stored_state_share: must be <= 1.0, got 1.5"):
+        TrainOptions(Path("d"), Path("m"), stored_state_share=1.5)
+    with pytest.raises(ValueError, match=r"^lstm.stored_state_share: must be <= 1.0, got 1.5"):
+        LSTMStageConfig(0.1, 8, 0.75, epochs=1, stored_state_share=1.5)
+    help_text = " ".join(parser.format_help().split())  # unwrapped
+    assert "the share of windows that start from their stored state" in help_text
+    assert "(default: the preset's, 1.0)" in help_text

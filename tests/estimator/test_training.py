@@ -41,11 +41,15 @@ CPU = torch.device("cpu")
 
 
 def cli(words: str, **options: object) -> int:
-    """`estimator WORDS --key value ...` in process; option names take - for _."""
+    """`estimator WORDS --key value ...` in process; option names take - for _. Returns the
+    exit code, also where argparse refuses an option (its bounds: exit 2)."""
     args = words.split()
     for key, value in options.items():
         args += [f"--{key.replace('_', '-')}", str(value)]
-    return main(args)
+    try:
+        return main(args)
+    except SystemExit as e:
+        return int(e.code or 0)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -277,7 +281,10 @@ def test_time_steps_set_the_training_window_and_are_checked(
     with torch.no_grad():  # a sequence far longer than T
         assert model(None, torch.zeros(1, 200, model.config.tool_dim)).shape == (1, 200, 6)
     assert resolve_plan("cpu", "III").with_time_steps(128).model.time_steps == 128
-    for bad, says in (("1", "time steps"), ("100000", "training windows of 100000 steps")):
+    for bad, says in (
+        ("1", "argument --time-steps: must be >= 2, got 1"),  # RCNNConfig.time_steps' bound
+        ("100000", "training windows of 100000 steps"),
+    ):
         out = tmp_path / f"bad{bad}" / "m"
         words = f"train --case I --preset quick --no-progress --time-steps {bad}"
         rc = cli(words, data=dataset, out=out)
@@ -672,7 +679,8 @@ def test_tool_position_jitter_trains_differently_and_is_recorded(
         data=dataset,
         out=out,
     )
-    assert rc == 2 and "tool_position_jitter_m" in capsys.readouterr().err
+    # LSTMStageConfig.tool_position_jitter_m's bound, refused by the generated option
+    assert rc == 2 and "--tool-position-jitter: must be >= 0.0" in capsys.readouterr().err
     assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
@@ -745,8 +753,8 @@ def test_library_refuses_bad_values_before_reading_data(
     monkeypatch.setattr(trainer, "prepare_data", not_reached)
     out = tmp_path / "m"
     for bad, match in (
-        ({"seed": -1}, "--seed must be >= 0"),
-        ({"threads": 0}, "--threads must be >= 1"),
+        ({"seed": -1}, "^seed: must be >= 0, got -1"),  # TrainOptions' own field bounds
+        ({"threads": 0}, "^threads: must be >= 1, got 0"),
         ({"device": "cuda"}, "--device 'cuda': CUDA is not available in this torch build"),
         ({"device": "bogus"}, "--device 'bogus': not a torch device"),
         ({"resume": True, "overwrite": True}, "--resume and --overwrite exclude each other"),
