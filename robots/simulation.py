@@ -18,7 +18,7 @@ from robots.scene_builder import (
 )
 from robots.scene_config import FLEX_RADIUS_M, SceneConfig
 from robots.slave_model import SlaveModel
-from robots.tissue import TissueLayer
+from robots.tissue import TissueContactState, TissueLayer
 from robots.tool_data import tool_vector
 from robots.wrench_sensor import WorldWrench, external_wrench_on_bodies, to_sensor_frame
 
@@ -46,6 +46,79 @@ class SlaveState:
     x_tool: np.ndarray  # (8,)
     jaw_opening: float  # 1 open, 0 closed
     grasping: bool
+
+
+@dataclass(frozen=True)
+class RenderSnapshot:
+    """What a camera frame needs of the simulation at its capture instant: a copy, so the
+    frame can be rendered later, on another thread, while the physics goes on.
+
+    Attributes:
+        time_s: Simulated capture time [s].
+        qpos: The physics model's joint positions then (a copy).
+        tissue: The tissue's contact state then (replaced, never changed, by later steps).
+    """
+
+    time_s: float
+    qpos: np.ndarray
+    tissue: TissueContactState
+
+
+class SceneRenderer:
+    """Renders a scene's cameras from `RenderSnapshot`s: the render model posed as the
+    snapshot says, the tissue surface deflected by its contact state.
+
+    It owns its GL contexts and render data, so build it on the thread that renders (an
+    OpenGL context is current on one thread) and close it there.
+
+    Args:
+        scene: The built scene (its render model and tissue mesh).
+        config: The scene configuration (the cameras, the tissue pose).
+        tissue: The simulation's tissue layer (its constant material and cell sizes).
+    """
+
+    def __init__(self, scene: SceneModel, config: SceneConfig, tissue: TissueLayer) -> None:
+        self.scene = scene
+        self.config = config
+        self._tissue = tissue
+        self.data = mujoco.MjData(scene.render_model)
+        self.cameras = CameraRig(scene.render_model, config.cameras)
+
+    def pose(self, snap: RenderSnapshot) -> mujoco.MjData:
+        """The render data posed as `snap` says (kinematics, cameras, deflected surface)."""
+        rm, rd = self.scene.render_model, self.data
+        rd.qpos[:] = snap.qpos
+        rd.time = snap.time_s
+        mujoco.mj_kinematics(rm, rd)
+        mujoco.mj_camlight(rm, rd)
+        surface_vertices(self.scene, self.config, self._tissue, snap.tissue, rd.flexvert_xpos)
+        return rd
+
+    def render(self, snap: RenderSnapshot, camera: str | None = None) -> list[np.ndarray]:
+        """uint8 RGB frames (H, W, 3) of every camera (or one) at `snap`."""
+        return self.cameras.render(self.pose(snap), camera)
+
+    def close(self) -> None:
+        """Release the GL contexts (on the thread that made them)."""
+        self.cameras.close()
+
+
+def surface_vertices(
+    scene: SceneModel,
+    config: SceneConfig,
+    tissue: TissueLayer,
+    state: TissueContactState,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """World positions (m, 3) of the tissue surface mesh's vertices under contact `state` [m]."""
+    xy = scene.mesh_xy
+    rest = np.column_stack([xy, np.zeros(len(xy))])
+    pos = tissue_to_world(config.tissue, rest + tissue.surface_displacement(xy, state))
+    pos[:, 2] -= FLEX_RADIUS_M
+    if out is None:
+        return pos
+    out[:] = pos
+    return out
 
 
 class SlaveSimulation:
@@ -79,9 +152,13 @@ class SlaveSimulation:
         self._tip_site = self.model.site(TIP_SITE).id
         self._jaw_target = 0.0
         self._tau = np.zeros(len(self.scene.arm_dof_ids))
-        self._render_data = mujoco.MjData(self.scene.render_model) if render else None
-        self.cameras = CameraRig(self.scene.render_model, config.cameras) if render else None
+        self._renderer = SceneRenderer(self.scene, config, self.tissue) if render else None
         self.reset()
+
+    @property
+    def cameras(self) -> CameraRig | None:
+        """The cameras of this simulation's own renderer (None with render=False)."""
+        return None if self._renderer is None else self._renderer.cameras
 
     @property
     def n_arm(self) -> int:
@@ -229,41 +306,36 @@ class SlaveSimulation:
             grasping=self.tissue.grasped,
         )
 
+    def snapshot(self) -> RenderSnapshot:
+        """What a frame of now needs, copied (cheap: the joint positions and a reference to
+        the tissue's contact state), for a `SceneRenderer` to render later."""
+        return RenderSnapshot(self.time_s, self.data.qpos.copy(), self.tissue.state)
+
+    def make_renderer(self) -> SceneRenderer:
+        """A renderer of this scene for another thread (build and close it there)."""
+        return SceneRenderer(self.scene, self.config, self.tissue)
+
     def render(self, camera: str | None = None) -> list[np.ndarray]:
-        """uint8 RGB frames (H, W, 3) of every camera (or one)."""
-        if self.cameras is None or self._render_data is None:
+        """uint8 RGB frames (H, W, 3) of every camera (or one), now."""
+        if self._renderer is None:
             raise RuntimeError("this simulation was created with render=False")
-        return self.cameras.render(self.render_data(), camera)
+        return self._renderer.render(self.snapshot(), camera)
 
     def render_data(self) -> mujoco.MjData:
         """The render model posed as the physics is now, the tissue surface deflected."""
-        if self._render_data is None:
+        if self._renderer is None:
             raise RuntimeError("this simulation was created with render=False")
-        rm, rd = self.scene.render_model, self._render_data
-        rd.qpos[:] = self.data.qpos
-        rd.time = self.data.time
-        mujoco.mj_kinematics(rm, rd)
-        mujoco.mj_camlight(rm, rd)
-        self.surface_vertices_m(out=rd.flexvert_xpos)
-        return rd
+        return self._renderer.pose(self.snapshot())
 
     def surface_vertices_m(self, out: np.ndarray | None = None) -> np.ndarray:
         """World positions (m, 3) of the tissue surface mesh's vertices, deflected now [m]."""
-        tc = self.config.tissue
-        xy = self.scene.mesh_xy
-        rest = np.column_stack([xy, np.zeros(len(xy))])
-        pos = tissue_to_world(tc, rest + self.tissue.surface_displacement(xy))
-        pos[:, 2] -= FLEX_RADIUS_M
-        if out is None:
-            return pos
-        out[:] = pos
-        return out
+        return surface_vertices(self.scene, self.config, self.tissue, self.tissue.state, out)
 
     def close(self) -> None:
         """Release the renderers."""
-        if self.cameras is not None:
-            self.cameras.close()
-            self.cameras = None
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
     def __enter__(self) -> SlaveSimulation:
         return self

@@ -269,14 +269,21 @@ class TissueLayer:
         )
 
     # --- what the camera sees ---------------------------------------------------------------
-    def surface_displacement(self, vertex_xy: FloatArray) -> FloatArray:
+    def surface_displacement(
+        self, vertex_xy: FloatArray, state: TissueContactState | None = None
+    ) -> FloatArray:
         """Displacement (m, 3) [m] of surface points at tissue-frame (m, 2) rest positions.
 
         Normal: the layer's deflection under the cell forces (near the load the full boundary
         element sum, far from it one point load). Tangential: the bristle's stretch, carried by
         the surface around the contact in proportion to its deflection (for the picture only).
+
+        Args:
+            vertex_xy: The points' rest positions in the tissue frame (m, 2) [m].
+            state: The contact state to deflect by (default: now's, `state`); a frame
+                rendered later passes the one of its capture instant.
         """
-        st = self.state
+        st = self.state if state is None else state
         out = np.zeros((len(vertex_xy), 3))
         if not st.in_contact or st.cell_forces_N.size == 0:
             return out

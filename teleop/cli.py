@@ -90,6 +90,19 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also write video.mp4: the estimator camera with the forces drawn over",
     )
+    p.add_argument(
+        "--master",
+        choices=("scripted", "zenoh"),
+        help="who holds the master handle: the scenario's scripted operator (default) or an "
+        "outside program over zenoh (a haptic device's driver, a ROS 2 node; needs --clock "
+        "realtime; keys in docs/protocol.md, an example driver: python -m "
+        "teleop.scripted_master)",
+    )
+    p.add_argument(
+        "--master-endpoint",
+        metavar="ENDPOINT",
+        help="where the loop listens for the outside master (default tcp/127.0.0.1:7450)",
+    )
 
 
 def _run_run(args: argparse.Namespace) -> int:
@@ -107,6 +120,8 @@ def _run_run(args: argparse.Namespace) -> int:
         in_process=args.in_process,
         video=args.video,
         progress=not args.quiet,
+        master=args.master,
+        master_endpoint=args.master_endpoint,
     )
     report = run_scenario(req)
     print(summary_text(report))
@@ -208,11 +223,24 @@ def warnings(report: dict[str, Any]) -> list[str]:
         )
     tm = report.get("timing", {})
     misses, ticks = tm.get("deadline_misses") or 0, tm.get("ticks") or 0
-    if report.get("clock") == "realtime" and misses:
-        share = f" of {ticks} ticks" if ticks else ""
+    held = tm.get("realtime_held")
+    if held is None and ticks:  # a report from before the key: the same rule
+        from teleop.report import REALTIME_MISS_FRACTION
+
+        held = misses <= REALTIME_MISS_FRACTION * ticks and not tm.get("resyncs")
+    if report.get("clock") == "realtime" and held is False:
+        share = f" of {ticks} ticks ({100 * misses / ticks:.1f} %)" if ticks else ""
         out.append(
-            f"  WARNING: this machine did not keep real time: {misses} deadline misses{share}, "
-            f"real-time factor {tm.get('realtime_factor') or 0:.2f}"
+            f"  WARNING: real time was NOT held: {misses} deadline misses{share}, the latest "
+            f"tick {tm.get('max_lag_ms') or 0:.1f} ms past its deadline, "
+            f"{tm.get('resyncs') or 0} resyncs, real-time factor "
+            f"{tm.get('realtime_factor') or 0:.2f} (timing.realtime_held)"
+        )
+    dropped = (tm.get("camera") or {}).get("dropped") or 0
+    if dropped:
+        out.append(
+            f"  WARNING: the camera thread fell behind and dropped {dropped} frames "
+            "(timing.camera.dropped): the estimator saw fewer frames than the camera's rate"
         )
     return out
 

@@ -21,6 +21,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
+import numpy as np
+
 from robots.config import field
 from teleop.metrics import TimingStats
 
@@ -32,10 +34,23 @@ class ClockConfig:
     """Which clock paces the loop."""
 
     kind: str = field("lockstep", choices=("lockstep", "realtime"))
-    latency_ms: float = field(0.0, min=0.0)  # [ms] lockstep: apply each estimate this much later
+    # [ms] lockstep: each estimate is applied this long after its frame's capture instant,
+    # rounded up to ticks (None: one camera frame, the time an estimator that keeps pace with
+    # the camera has; 0: at the capture tick itself, the loop waiting for it). realtime: added
+    # to the measured delay (None: nothing added). See `lockstep_latency_s`.
+    latency_ms: float | None = field(None, min=0.0)
     estimate_timeout_s: float = field(5.0, gt=0.0)  # [s] lockstep: longest wait for an estimate
     max_lag_s: float = field(0.1, gt=0.0)  # [s] realtime: lag beyond which the schedule restarts
     spin_s: float = field(0.0, min=0.0)  # [s] realtime: busy-wait this last part of each wait
+
+
+def lockstep_latency_s(config: ClockConfig, frame_period_s: float) -> tuple[float, str]:
+    """The lockstep latency model: (how long after its capture an estimate is applied [s],
+    its kind: "stated" for the scenario's `latency_ms`, "camera_frame" for the default of
+    one camera frame period)."""
+    if config.latency_ms is None:
+        return frame_period_s, "camera_frame"
+    return config.latency_ms * 1e-3, "stated"
 
 
 @dataclass(frozen=True)
@@ -51,6 +66,8 @@ class ClockStats:
     deadline_misses: int
     resyncs: int
     sections: dict[str, TimingStats]
+    slack_p1_ms: float = float("nan")  # 1st percentile of the slack (realtime) [ms]
+    max_lag_ms: float = 0.0  # latest a tick's work ended past its deadline (realtime) [ms]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""
@@ -64,8 +81,35 @@ class ClockStats:
             "slack": self.slack.to_dict(),
             "deadline_misses": self.deadline_misses,
             "resyncs": self.resyncs,
+            "slack_p1_ms": None if self.slack_p1_ms != self.slack_p1_ms else self.slack_p1_ms,
+            "max_lag_ms": self.max_lag_ms,
             "sections": {k: v.to_dict() for k, v in self.sections.items()},
         }
+
+
+class Samples:
+    """A growing series of floats in a preallocated array (doubled when full): appending
+    allocates nothing, where a list boxes every sample (a 10-minute run at 1 kHz has 600 000
+    ticks, each with several timed sections)."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._a = np.full(max(1, capacity), 0.0)  # written now: no page faults later
+        self._n = 0
+
+    def append(self, value: float) -> None:
+        if self._n == len(self._a):
+            grown = np.full(2 * len(self._a), 0.0)
+            grown[: self._n] = self._a
+            self._a = grown
+        self._a[self._n] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values(self) -> np.ndarray:
+        """The samples so far (a view)."""
+        return self._a[: self._n]
 
 
 class Clock(ABC):
@@ -84,9 +128,10 @@ class Clock(ABC):
         self.dt_s = dt_s
         self._time = time_fn
         self.tick_index = 0
-        self._sections: dict[str, list[float]] = {}
+        self._capacity = 1024
+        self._sections: dict[str, Samples] = {}
         self._this_tick: dict[str, float] = {}  # section times of the tick in progress [s]
-        self._tick_work: list[float] = []
+        self._tick_work = Samples()
         self._started_at = time_fn()
         self._tick_started_at = self._started_at
         self._last_tick_at = self._started_at
@@ -96,12 +141,13 @@ class Clock(ABC):
         """Simulated time of the current tick [s] (tick_index · dt)."""
         return self.tick_index * self.dt_s
 
-    def start(self) -> None:
-        """Begin tick 0 now, clearing all measurements."""
+    def start(self, expected_ticks: int = 0) -> None:
+        """Begin tick 0 now, clearing all measurements (room made for `expected_ticks`)."""
         self.tick_index = 0
+        self._capacity = max(1024, expected_ticks)
         self._sections = {}
         self._this_tick = {}
-        self._tick_work = []
+        self._tick_work = Samples(self._capacity)
         self._started_at = self._tick_started_at = self._last_tick_at = self._time()
         self._on_start()
 
@@ -125,7 +171,10 @@ class Clock(ABC):
         now = self._time()
         self._tick_work.append(now - self._tick_started_at)
         for name, spent in self._this_tick.items():
-            self._sections.setdefault(name, []).append(spent)
+            samples = self._sections.get(name)
+            if samples is None:
+                samples = self._sections[name] = Samples(self._capacity)
+            samples.append(spent)
         self._this_tick.clear()
         self._wait(now)
         self.tick_index += 1
@@ -135,8 +184,8 @@ class Clock(ABC):
     def _wait(self, now: float) -> None:
         """Wait (or not) after the work of tick `tick_index` ended at wall time `now`."""
 
-    def _slack(self) -> list[float]:
-        return []
+    def _slack(self) -> np.ndarray:
+        return np.zeros(0)
 
     def _counters(self) -> tuple[int, int]:
         return 0, 0
@@ -146,16 +195,19 @@ class Clock(ABC):
         wall = self._last_tick_at - self._started_at
         sim = self.sim_time_s
         misses, resyncs = self._counters()
+        slack = self._slack()
         return ClockStats(
             ticks=self.tick_index,
             sim_time_s=sim,
             wall_time_s=wall,
             realtime_factor=sim / wall if wall > 0.0 else float("nan"),
-            tick=TimingStats.of(self._tick_work),
+            tick=TimingStats.of(self._tick_work.values()),
             slack=TimingStats.of(self._slack()),
             deadline_misses=misses,
             resyncs=resyncs,
-            sections={k: TimingStats.of(v) for k, v in self._sections.items()},
+            sections={k: TimingStats.of(v.values()) for k, v in self._sections.items()},
+            slack_p1_ms=float(np.percentile(slack, 1.0) * 1e3) if slack.size else float("nan"),
+            max_lag_ms=float(max(0.0, -slack.min()) * 1e3) if slack.size else 0.0,
         )
 
 
@@ -196,7 +248,7 @@ class RealtimeClock(Clock):
         self._k0 = 0
         self.deadline_misses = 0
         self.resyncs = 0
-        self._slacks: list[float] = []
+        self._slacks = Samples(self._capacity)
 
     def deadline(self, tick_index: int | None = None) -> float:
         """Wall time by which tick `tick_index` (default: the current one) should end [s]."""
@@ -219,8 +271,8 @@ class RealtimeClock(Clock):
             while self._time() < deadline:
                 pass
 
-    def _slack(self) -> list[float]:
-        return self._slacks
+    def _slack(self) -> np.ndarray:
+        return self._slacks.values()
 
     def _counters(self) -> tuple[int, int]:
         return self.deadline_misses, self.resyncs

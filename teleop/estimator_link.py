@@ -198,6 +198,8 @@ class Supervisor:
         self.restart_enabled = restart
         self.reset_after_refused = reset_after_refused
         self.stats = SupervisorStats()
+        # publish (camera thread) and collect (loop thread) take turns on the link and state
+        self._lock = threading.RLock()
         self._realtime = False
         self._down_since: float | None = None
         self._thread: threading.Thread | None = None
@@ -224,8 +226,9 @@ class Supervisor:
 
     def reset(self) -> None:
         """Reset the estimator at the start of an episode (forgets the replay history)."""
-        self.link.reset()
-        self._forget_history()
+        with self._lock:
+            self.link.reset()
+            self._forget_history()
 
     def _forget_history(self) -> None:
         self._history = [] if self.replay_budget_bytes > 0 else None
@@ -251,7 +254,12 @@ class Supervisor:
 
     def publish(self, obs: Observation, t_s: float) -> bool:
         """Send an observation unless the service is down; True if it was sent. Every
-        observation, sent or not, is kept for a replay after a restart."""
+        observation, sent or not, is kept for a replay after a restart. Thread-safe (the
+        camera thread publishes while the loop collects)."""
+        with self._lock:
+            return self._publish(obs, t_s)
+
+    def _publish(self, obs: Observation, t_s: float) -> bool:
         self._maybe_resume(t_s)
         self._keep(obs)
         if not self.up:
@@ -268,7 +276,12 @@ class Supervisor:
         return True
 
     def collect_lockstep(self, seq: int, t_s: float) -> WrenchEstimate | None:
-        """Wait for the estimate of `seq`; None (counted, classified) if none is usable."""
+        """Wait for the estimate of `seq`; None (counted, classified) if none is usable.
+        Observation `seq` must have been published (or refused) first."""
+        with self._lock:
+            return self._collect_lockstep(seq, t_s)
+
+    def _collect_lockstep(self, seq: int, t_s: float) -> WrenchEstimate | None:
         self._realtime = False
         if not self.up:
             return None
@@ -290,7 +303,16 @@ class Supervisor:
         return None
 
     def collect_realtime(self, t_s: float) -> list[WrenchEstimate]:
-        """Estimates that arrived (never blocks); detects death, silence and refusals."""
+        """Estimates that arrived (never blocks); detects death, silence and refusals. While
+        the camera thread is publishing, nothing is collected this tick (the next one does)."""
+        if not self._lock.acquire(blocking=False):
+            return []
+        try:
+            return self._collect_realtime(t_s)
+        finally:
+            self._lock.release()
+
+    def _collect_realtime(self, t_s: float) -> list[WrenchEstimate]:
         self._realtime = True
         self._maybe_resume(t_s)
         if not self.up:
@@ -464,8 +486,9 @@ class Supervisor:
 
     def settle(self, timeout_s: float = 30.0) -> None:
         """Wait for a restart still running at the end of a run and book it (no resumption)."""
-        if self._thread is not None:
-            self._finish_restart(timeout_s)
+        with self._lock:
+            if self._thread is not None:
+                self._finish_restart(timeout_s)
 
     def close(self) -> None:
         self.settle()

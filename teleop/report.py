@@ -67,6 +67,11 @@ def slave_depth_limit_m(scn: Scenario) -> float | None:
     return scn.tissue.pos_m[2] - lower_z if math.isfinite(lower_z) else None
 
 
+#: A realtime run held real time if at most this share of its ticks missed their deadline
+#: (and none fell so far behind that the schedule restarted).
+REALTIME_MISS_FRACTION = 0.01
+
+
 def build_report(
     scn: Scenario, log: RunLog, *, estimator_info: dict[str, Any], clock: str, seed: int
 ) -> dict[str, Any]:
@@ -82,7 +87,10 @@ def build_report(
     else:
         est_d = {"rmse": [None] * 6, "pcc": [None] * 6}
     est_d["components"] = list(WRENCH_COMPONENTS)
-    est_d["answered_fraction"] = float(ok.mean()) if len(ok) else 0.0
+    # of the observations whose estimate was due within the run (lockstep's latency leaves
+    # the last frames' answers after its end)
+    due = log.obs_due if len(log.obs_due) == len(ok) else np.ones(len(ok), bool)
+    est_d["answered_fraction"] = float(ok[due].mean()) if due.any() else 0.0
     tr = transparency_metrics(log.f_display_N, log.f_ideal_N, dt, log.x_target_m, log.x_tool_m)
     tr_d = tr.to_dict()
     palp = [p for p in scn.parsed_task().primitives if isinstance(p, Palpate)]
@@ -116,7 +124,24 @@ def build_report(
     lat = log.obs_latency_wall_s[np.isfinite(log.obs_latency_wall_s)]
     delay = log.obs_delay_sim_s[np.isfinite(log.obs_delay_sim_s)]
     sup = log.supervisor
+    ticks = len(log.t_s)
+    realtime = scn.clock.kind == "realtime"
+    misses, resyncs = int(cs.get("deadline_misses", 0)), int(cs.get("resyncs", 0))
+    slack = cs.get("slack", {})
+    miss_fraction = misses / ticks if ticks else 0.0
     timing = {
+        # real time: a realtime run's misses and lag (None under lockstep, which has no
+        # deadlines); held = misses <= 1 % of the ticks and no resync
+        "realtime_held": (miss_fraction <= REALTIME_MISS_FRACTION and resyncs == 0)
+        if realtime
+        else None,
+        "deadline_miss_fraction": miss_fraction if realtime else None,
+        "slack_p1_ms": cs.get("slack_p1_ms") if realtime else None,
+        "slack_p50_ms": slack.get("p50_ms") if realtime else None,
+        "max_lag_ms": cs.get("max_lag_ms", 0.0) if realtime else None,
+        "resyncs": resyncs,
+        "latency_model": log.latency_model,
+        "camera": log.camera_stats,
         "tick_p50_ms": percentile_ms(log.tick_wall_s, 50),
         "tick_p99_ms": percentile_ms(log.tick_wall_s, 99),
         "realtime_factor": cs.get("realtime_factor"),
@@ -126,8 +151,8 @@ def build_report(
         "injected_latency_ms": scn.clock.latency_ms,
         "estimator_compute_p50_ms": log.link_stats.get("compute_p50_ms"),
         "estimator_compute_p99_ms": log.link_stats.get("compute_p99_ms"),
-        "deadline_misses": cs.get("deadline_misses", 0),
-        "ticks": len(log.t_s),
+        "deadline_misses": misses,
+        "ticks": ticks,
         "sections": cs.get("sections", {}),
         "wall_s": log.wall_s,
     }
@@ -175,6 +200,7 @@ def build_report(
             "peak_wrench_sensor": np.max(np.abs(log.wrench_true), axis=0),
         },
         "faults": faults,
+        "master_link": log.master_link,
         "feedback": log.feedback_stats,
         "link": {k: v for k, v in log.link_stats.items()},
     }

@@ -7,6 +7,8 @@ a `RunLog` of everything the report needs. The estimator sits behind a `Supervis
 
 from __future__ import annotations
 
+import collections
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -19,18 +21,23 @@ from tqdm import tqdm
 from estimator.observation import Observation, WrenchEstimate
 from robots.config import ConfigError
 from robots.impedance_controller import CartesianImpedanceController, PoseReference
-from robots.simulation import SlaveSimulation
-from teleop.clocks import Clock, DelayLine, make_clock
+from robots.simulation import SlaveSimulation, SlaveState
+from teleop.camera_pipeline import CameraPipeline, FrameJob
+from teleop.clocks import Clock, DelayLine, lockstep_latency_s, make_clock
 from teleop.estimator_link import REPLAY_BUDGET_BYTES, EstimatorLink, Supervisor
 from teleop.feedback import ForceFeedback
 from teleop.master_device import MasterDevice, clip_norm
+from teleop.metrics import percentile_ms
 from teleop.motion_scaling import MotionScaling
 from teleop.operator import ScriptedOperator
+from teleop.outside_master import OutsideMaster
 from teleop.passivity import PassivityObserver
 from teleop.scenario import Scenario
 from teleop.smoothing import RuckigSmoother
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # instrument pointing down, sensor x along world x
+#: Realtime: frames that may wait for the camera thread; one more is dropped (counted).
+REALTIME_FRAME_QUEUE = 2
 
 
 @dataclass
@@ -79,6 +86,15 @@ class RunLog:
     # times the grasped tissue slipped out of the jaws (the pull beat the grip, robots.tissue)
     grasp_slips: int = 0
     wall_s: float = 0.0
+    # the camera thread: frames made, published, dropped (realtime), render and publish times
+    camera_stats: dict[str, Any] = field(default_factory=dict)
+    # (M,) bool: the observation's estimate was due within the run (lockstep: not the last
+    # frames, whose latency ends after it); empty: all
+    obs_due: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # where the handle came from: {"kind": "scripted"} or the outside master's figures
+    master_link: dict[str, Any] = field(default_factory=dict)
+    # how lockstep timed the estimates (`TeleopLoop.latency_model`)
+    latency_model: dict[str, Any] = field(default_factory=dict)
     # the estimator service at the end of the run (another one after a restart)
     estimator_pid: int | None = None
     estimator_endpoint: str | None = None
@@ -114,6 +130,8 @@ class TeleopLoop:
             only the estimator camera's; for recording several views.
         replay_budget_bytes: Memory the supervisor may keep observations in for a replay
             after a restart (0: none; for a link that cannot die, such as the recorder's).
+        master: An outside master (`teleop.outside_master`) holding the handle instead of
+            the scenario's scripted operator and virtual device.
     """
 
     def __init__(
@@ -127,15 +145,20 @@ class TeleopLoop:
         on_observation: Callable[[Observation], None] | None = None,
         all_cameras: bool = False,
         replay_budget_bytes: int = REPLAY_BUDGET_BYTES,
+        master: OutsideMaster | None = None,
     ) -> None:
         self.scn = scenario
         self.seed = seed
         self.record_video = record_video
         self.progress = progress
         self.dt = scenario.timestep_s
-        self.sim = SlaveSimulation(scenario.scene(), seed=seed, render=True)
+        # physics only: the camera thread renders from snapshots (teleop.camera_pipeline)
+        self.sim = SlaveSimulation(scenario.scene(), seed=seed, render=False)
         self.controller = CartesianImpedanceController(self.sim.slave_model, scenario.controller)
-        self.master = MasterDevice(scenario.master)
+        # an outside program's handle (`--master zenoh`), or the virtual device the
+        # scripted operator holds
+        self.outside = master is not None
+        self.master: MasterDevice | OutsideMaster = master or MasterDevice(scenario.master)
         self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
         self.scaling = MotionScaling(scenario.scaling)
         self.slave_limits = scenario.slave_target_limits()
@@ -163,18 +186,44 @@ class TeleopLoop:
             replay_budget_bytes=replay_budget_bytes,
             notify=_notify_stderr,
         )
-        self.delay: DelayLine[tuple[WrenchEstimate, float, float]] = DelayLine(
-            scenario.clock.latency_ms * 1e-3
-        )
         cam = scenario.cameras[scenario.estimator.camera]
         self.camera = cam.name
         self.obs_every = max(1, int(round(1.0 / (cam.fps * self.dt))))
+        # realtime: estimates apply on arrival, plus the stated latency if any
+        self.delay: DelayLine[tuple[WrenchEstimate, float, float]] = DelayLine(
+            (scenario.clock.latency_ms or 0.0) * 1e-3
+        )
+        # lockstep: estimate j applies `latency_ticks` after frame j's capture tick
+        latency_s, kind = lockstep_latency_s(scenario.clock, self.obs_every * self.dt)
+        self.latency_ticks = math.ceil(latency_s / self.dt - 1e-9)
+        self.latency_model: dict[str, Any] = (
+            {"kind": "measured", "added_ms": (scenario.clock.latency_ms or 0.0)}
+            if scenario.clock.kind == "realtime"
+            else {
+                "kind": kind,
+                "latency_ms": latency_s * 1e3,
+                "ticks": self.latency_ticks,
+                "applied_after_ms": self.latency_ticks * self.dt * 1e3,
+            }
+        )
         self.on_observation = on_observation
         self.all_cameras = all_cameras
 
     def close(self) -> None:
         self.sim.close()
         self.supervisor.close()
+
+    def _camera(self, realtime: bool) -> CameraPipeline:
+        """The camera thread of one run (rendering, the recorder's hook, publishing)."""
+        return CameraPipeline(
+            self.sim.make_renderer,
+            None if self.all_cameras else self.camera,
+            publish=lambda obs: self.supervisor.publish(obs, obs.sim_time_s),
+            on_observation=self.on_observation,
+            keep_frames=self.record_video,
+            # realtime drops a frame rather than fall behind; lockstep keeps every one
+            max_queue=REALTIME_FRAME_QUEUE if realtime else 0,
+        )
 
     def _check_start_inside(self, tip_m: np.ndarray) -> None:
         """Refuse slave limits that exclude where the tool tip starts: the first target would
@@ -195,7 +244,9 @@ class TeleopLoop:
         scn, sim, dt = self.scn, self.sim, self.dt
         n = int(round(scn.run_duration_s() / dt))
         m_obs = (n + self.obs_every - 1) // self.obs_every
-        z3 = lambda: np.zeros((n, 3))  # noqa: E731
+        # np.full writes every page now: np.zeros' lazily mapped pages would fault in one by one
+        # inside the ticks (and read as memory growth in a soak)
+        z3 = lambda: np.full((n, 3), 0.0)  # noqa: E731
         log = RunLog(
             dt_s=dt,
             t_s=np.arange(n) * dt,
@@ -209,33 +260,33 @@ class TeleopLoop:
             x_ref_m=z3(),
             x_tool_m=z3(),
             v_tool_m_s=z3(),
-            wrench_true=np.zeros((n, 6)),
+            wrench_true=np.full((n, 6), 0.0),
             wrench_held=np.full((n, 6), np.nan),
-            R_world_sensor=np.zeros((n, 3, 3)),
+            R_world_sensor=np.full((n, 3, 3), 0.0),
             estimate_age_s=np.full(n, np.nan),
-            energy_J=np.zeros(n),
-            pc_active=np.zeros(n, bool),
-            slave_limited=np.zeros(n, bool),
-            pc_damping=np.zeros(n),
+            energy_J=np.full(n, 0.0),
+            pc_active=np.full(n, False),
+            slave_limited=np.full(n, False),
+            pc_damping=np.full(n, 0.0),
             phase=[""] * n,
-            tick_wall_s=np.zeros(n),
+            tick_wall_s=np.full(n, 0.0),
             obs_t_s=np.zeros(m_obs),
             obs_wrench_true=np.zeros((m_obs, 6)),
             obs_wrench_est=np.full((m_obs, 6), np.nan),
             obs_latency_wall_s=np.full(m_obs, np.nan),
             obs_delay_sim_s=np.full(m_obs, np.nan),
         )
-        R_ms = self.scaling.R_master_slave
         realtime = scn.clock.kind == "realtime"
-        obs_seq_time: dict[int, tuple[float, float]] = {}  # seq -> (sim t, wall published)
+        obs_seq_time: dict[int, tuple[float, float]] = {}  # seq -> (sim t, wall captured)
+        # lockstep: frames whose estimates are still to apply, (seq, due tick, capture t)
+        pending: collections.deque[tuple[int, int, float]] = collections.deque()
+        due: list[tuple[WrenchEstimate, float, float]] = []
         # seq -> (R_world_sensor, tool motion over the frame) for the two-port energy ledger
         obs_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        held = np.full(6, np.nan)
-        jaw_open = False
         sim.set_jaw(open_=False)
         st = sim.state()
-        last_obs_tip = st.tip_pos_m.copy()
         self.supervisor.reset()
+        camera = self._camera(realtime)
         clock = self.clock
         bar = tqdm(
             total=n,
@@ -247,21 +298,82 @@ class TeleopLoop:
             leave=False,
         )
         wall0 = time.perf_counter()
-        clock.start()
+        clock.start(expected_ticks=n)
+        try:
+            self._ticks(n, log, camera, pending, due, obs_seq_time, obs_pose, st, bar)
+            camera.drain()  # every frame out (the recorder has them all)
+            log.obs_due = np.ones(len(log.obs_t_s), bool)
+            log.obs_due[[j for j, _, _ in pending]] = False  # due after the run's end
+        finally:
+            camera.close()
+            bar.close()
+        log.video_frames, log.video_t_s = camera.frames, camera.frame_times_s
+        log.camera_stats = {
+            "frames": camera.stats.frames,
+            "published": camera.stats.published,
+            "dropped": camera.stats.dropped,
+            "render_p50_ms": percentile_ms(camera.stats.render_s or [], 50),
+            "render_p99_ms": percentile_ms(camera.stats.render_s or [], 99),
+            "publish_p50_ms": percentile_ms(camera.stats.publish_s or [], 50),
+        }
+        log.latency_model = dict(self.latency_model)
+        log.wall_s = time.perf_counter() - wall0
+        log.clock_stats = clock.stats().to_dict()
+        log.feedback_stats = self.feedback.stats.to_dict()
+        log.supervisor = self.supervisor.describe()
+        link = self.supervisor.link
+        log.link_stats = link.stats.summary()
+        log.estimator_pid = link.pid
+        endpoints = getattr(link, "endpoints", None)
+        log.estimator_endpoint = endpoints[0] if endpoints else None
+        log.master_limited_steps = int(getattr(self.master, "force_limited_steps", 0))
+        log.master_link = (
+            self.master.describe()
+            if isinstance(self.master, OutsideMaster)
+            else {"kind": "scripted"}
+        )
+        log.grasp_slips = int(sim.tissue.grasp_slips)
+        return log
+
+    def _ticks(
+        self,
+        n: int,
+        log: RunLog,
+        camera: CameraPipeline,
+        pending: collections.deque[tuple[int, int, float]],
+        due: list[tuple[WrenchEstimate, float, float]],
+        obs_seq_time: dict[int, tuple[float, float]],
+        obs_pose: dict[int, tuple[np.ndarray, np.ndarray]],
+        st: SlaveState,
+        bar: tqdm[Any],
+    ) -> None:
+        """The n ticks of a run; each does only the tick (the camera thread renders)."""
+        scn, sim, dt, clock = self.scn, self.sim, self.dt, self.clock
+        R_ms = self.scaling.R_master_slave
+        realtime = scn.clock.kind == "realtime"
+        m_obs = len(log.obs_t_s)
+        held = np.full(6, np.nan)
+        jaw_open = False
+        last_obs_tip = st.tip_pos_m.copy()
+        no_hand = np.zeros(3)
         for k in range(n):
             t = k * dt
             tick0 = time.perf_counter()
             with clock.section("master"):
                 R_master_sensor = R_ms @ st.rotation_world_sensor
-                f_hand = self.operator.step(
-                    self.master.position_m,
-                    self.master.velocity_m_per_s,
-                    self.master.applied_force_N,
-                    t,
-                    dt,
-                )
+                if self.outside:  # the outside hand's force is not known here
+                    f_hand = no_hand
+                else:
+                    f_hand = self.operator.step(
+                        self.master.position_m,
+                        self.master.velocity_m_per_s,
+                        self.master.applied_force_N,
+                        t,
+                        dt,
+                    )
                 fb = self.feedback.step(t, R_master_sensor, self.master.velocity_m_per_s, f_hand)
-                self.master.set_grasp(self.operator.grasp_closed)
+                if not self.outside:
+                    self.master.set_grasp(self.operator.grasp_closed)
                 self.master.step(f_hand, fb.force_N, dt)
                 self.feedback.record_applied(
                     self.master.applied_force_N,
@@ -293,42 +405,44 @@ class TeleopLoop:
             )
             if k % self.obs_every == 0:
                 j = k // self.obs_every
-                with clock.section("render"):
-                    frames = sim.render(None if self.all_cameras else self.camera)
-                if self.record_video:
-                    log.video_frames.append(frames[0])
-                    log.video_t_s.append(t)
-                obs = Observation(
-                    seq=j,
-                    sim_time_s=t,
-                    wall_time_s=time.time(),
-                    frames=frames,
-                    x_tool=st.x_tool,
-                    q=st.q,
-                    dq=st.dq,
-                    tau=st.tau,
-                    true_wrench=st.wrench_measured,
-                    task=scn.name,
-                )
-                if self.on_observation is not None:
-                    self.on_observation(obs)
+                with clock.section("camera"):  # a snapshot; the camera thread renders it
+                    camera.submit(
+                        FrameJob(
+                            j,
+                            t,
+                            sim.snapshot(),
+                            time.time(),
+                            st.x_tool,
+                            st.q,
+                            st.dq,
+                            st.tau,
+                            st.wrench_measured,
+                            scn.name,
+                        )
+                    )
+                obs_seq_time[j] = (t, time.perf_counter())
                 log.obs_t_s[j] = t
                 obs_pose[j] = (st.rotation_world_sensor, st.tip_pos_m - last_obs_tip)
                 last_obs_tip = st.tip_pos_m.copy()
                 log.obs_wrench_true[j] = st.wrench_sensor
-                with clock.section("estimator"):
-                    sent = self.supervisor.publish(obs, t)
-                    obs_seq_time[j] = (t, time.perf_counter())
-                    if sent and not realtime:
-                        est = self.supervisor.collect_lockstep(j, t)
-                        if est is not None:
-                            self.delay.push((est, t, time.perf_counter()), t)
+                if not realtime:
+                    pending.append((j, k + self.latency_ticks, t))
             with clock.section("estimator"):
                 if realtime:
                     for est in self.supervisor.collect_realtime(t):
                         if est.seq in obs_seq_time:
                             self.delay.push((est, obs_seq_time[est.seq][0], time.perf_counter()), t)
-                for est, t_obs, _ in self.delay.pop_due(t):
+                    arrived = self.delay.pop_due(t)
+                else:  # the estimates due now; the loop waits only for one not there yet
+                    due.clear()
+                    while pending and pending[0][1] <= k:
+                        j, _, t_obs = pending.popleft()
+                        if camera.wait(j):
+                            answer = self.supervisor.collect_lockstep(j, t)
+                            if answer is not None:
+                                due.append((answer, t_obs, time.perf_counter()))
+                    arrived = due
+                for est, t_obs, _ in arrived:
                     if 0 <= est.seq < m_obs:
                         log.obs_wrench_est[est.seq] = est.wrench
                         sent_wall = obs_seq_time.get(est.seq, (t_obs, np.nan))[1]
@@ -359,21 +473,8 @@ class TeleopLoop:
             log.energy_J[k] = energy
             log.pc_active[k] = fb.passivity.active
             log.pc_damping[k] = fb.passivity.damping_N_s_per_m
-            log.phase[k] = self.operator.phase
+            log.phase[k] = "outside" if self.outside else self.operator.phase
             log.tick_wall_s[k] = time.perf_counter() - tick0
             clock.tick()
             if k % 100 == 99:
                 bar.update(100)
-        bar.close()
-        log.wall_s = time.perf_counter() - wall0
-        log.clock_stats = clock.stats().to_dict()
-        log.feedback_stats = self.feedback.stats.to_dict()
-        log.supervisor = self.supervisor.describe()
-        link = self.supervisor.link
-        log.link_stats = link.stats.summary()
-        log.estimator_pid = link.pid
-        endpoints = getattr(link, "endpoints", None)
-        log.estimator_endpoint = endpoints[0] if endpoints else None
-        log.master_limited_steps = int(getattr(self.master, "force_limited_steps", 0))
-        log.grasp_slips = int(sim.tissue.grasp_slips)
-        return log

@@ -32,6 +32,7 @@ from teleop.feedback import FeedbackConfig
 from teleop.master_device import MasterDeviceConfig
 from teleop.motion_scaling import MotionScalingConfig, SlaveLimits, SlaveLimitsConfig
 from teleop.operator import OperatorConfig, Task
+from teleop.outside_master import MasterLinkConfig
 from teleop.smoothing import SmoothingConfig
 
 
@@ -145,6 +146,7 @@ class Scenario:
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
     estimator: EstimatorSelection = field(default_factory=EstimatorSelection)
     clock: ClockConfig = field(default_factory=ClockConfig)
+    master_link: MasterLinkConfig = field(default_factory=MasterLinkConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
 
     source: str = field("<scenario>")  # file it came from (not a TOML key)
@@ -160,6 +162,13 @@ class Scenario:
             )
         self.parsed_task()
         self.slave_target_limits()
+        if self.master_link.kind == "zenoh" and self.clock.kind != "realtime":
+            raise ConfigError(
+                self.source,
+                "master_link.kind",
+                "an outside master (zenoh) holds a real hand: it needs the realtime clock "
+                "(--clock realtime)",
+            )
         if 0.0 < self.duration_s < self.timestep_s:
             raise ConfigError(
                 self.source,

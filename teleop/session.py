@@ -13,6 +13,7 @@ import numpy as np
 
 from robots.config import ConfigError
 from teleop.estimator_link import EstimatorLink, InProcessLink
+from teleop.outside_master import OutsideMaster, ZenohMasterLink
 from teleop.report import build_report, write_plots, write_report
 from teleop.runner import RunLog, TeleopLoop, estimator_options
 from teleop.scenario import Override, Scenario, load_scenario
@@ -33,6 +34,8 @@ class RunRequest:
     in_process: bool = False
     video: bool = False
     progress: bool = True
+    master: str | None = None  # --master: scripted or zenoh
+    master_endpoint: str | None = None
 
 
 def resolve(req: RunRequest, say: bool = True) -> Scenario:
@@ -50,6 +53,12 @@ def resolve(req: RunRequest, say: bool = True) -> Scenario:
         extra.append(Override(["seed"], req.seed, "--seed"))
     if req.endpoint:
         extra.append(Override(["estimator", "endpoint"], req.endpoint, "--estimator-endpoint"))
+    if req.master:
+        extra.append(Override(["master_link", "kind"], req.master, "--master"))
+    if req.master_endpoint:
+        extra.append(
+            Override(["master_link", "endpoint"], req.master_endpoint, "--master-endpoint")
+        )
     scn = load_scenario(req.scenario, extra)
     shipped = default_model(scn)
     if shipped is not None:
@@ -256,16 +265,41 @@ def simulate(
     """Start the estimator, run the loop on a resolved scenario; returns the log and the
     estimator's description. Writes nothing (tests and `run_scenario` build on it)."""
     link, info = open_link(scn, in_process)
+    master = None
     try:
-        loop = TeleopLoop(scn, link, seed=scn.seed, record_video=video, progress=progress)
+        master = open_master(scn)
+        loop = TeleopLoop(
+            scn, link, seed=scn.seed, record_video=video, progress=progress, master=master
+        )
     except BaseException:
         link.close()
+        if master is not None:
+            master.link.close()
         raise
     try:
         log = loop.run()
     finally:
         loop.close()
+        if master is not None:
+            master.link.close()
     return log, info
+
+
+def open_master(scn: Scenario) -> OutsideMaster | None:
+    """The outside master the scenario asks for (`master_link.kind = "zenoh"`), listening on
+    its endpoint, or None for the scripted operator."""
+    ml = scn.master_link
+    if ml.kind != "zenoh":
+        return None
+    from estimator.transport.session import error_text
+
+    try:
+        link = ZenohMasterLink(ml)
+    except Exception as e:  # zenoh raises its own error type
+        raise ConfigError(
+            scn.source, "master_link.endpoint", f"cannot listen on {ml.endpoint}: {error_text(e)}"
+        ) from None
+    return OutsideMaster(scn.master, link, watchdog_s=ml.watchdog_s, fade_s=ml.fade_s)
 
 
 def run_scenario(req: RunRequest) -> dict[str, Any]:

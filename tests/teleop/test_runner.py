@@ -151,7 +151,7 @@ def test_report_numbers_make_sense_for_oracle(report):
     t = report["timing"]
     assert t["tick_p50_ms"] > 0 and t["tick_p99_ms"] >= t["tick_p50_ms"]
     assert t["realtime_factor"] > 0 and t["deadline_misses"] == 0  # lockstep never misses
-    for section in ("physics", "control", "ruckig", "master", "render", "estimator"):
+    for section in ("physics", "control", "ruckig", "master", "camera", "estimator"):
         assert t["sections"][section]["count"] > 0
 
 
