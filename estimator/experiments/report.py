@@ -15,6 +15,7 @@ from typing import Any
 from estimator.evaluation.plots import WRENCH_UNITS
 from estimator.experiments.config import CASES, CELLS
 from estimator.observation import WRENCH_COMPONENTS
+from estimator.training.departures import departures
 from estimator.training.presets import CELL_NAMES, PAPER_CNN_ITERATIONS, PAPER_LSTM_ITERATIONS_K
 
 #: Figure files of the report, by role.
@@ -164,7 +165,53 @@ def _setup(results: Mapping[str, Any], paper_path: str) -> list[str]:
         wall = "trained before (`--reuse-cnn`)" if key == "shipped" else f"{model['wall_s']:.0f}"
         rows.append([name, s1, s2, _paper_budget(key), wall])
     lines += _table(["model", "stage 1 (CNN)", "stage 2", "paper", "wall s (this run)"], rows)
-    return lines
+    return lines + ["", *_departures(results)]
+
+
+#: ARMAX's departures: it has no training plan to compare.
+ARMAX_DEPARTURE = (
+    "orders fixed at the CLI's `--armax-orders` (default 2,2,2,0), not chosen by a search; "
+    "Hannan-Rissanen least squares with a ridge of 1e-4 (the paper: MATLAB's system "
+    "identification)"
+)
+
+
+def _departures(results: Mapping[str, Any]) -> list[str]:
+    """Per model, its preset and each way its plan departs from the paper's (the fields),
+    then every field once with its reason (`estimator.training.departures`)."""
+    lines = [
+        "### Departures from the paper",
+        "",
+        "Each model's training plan against the paper's for its case and loss (tables 2-3, "
+        "VGG16 for the video cases), field by field; the values are ours (paper's). Cells "
+        "computed with the `paper` preset are marked **paper preset**; the others depart as "
+        "listed, and their numbers reflect these departures, not the paper's method alone.",
+        "",
+    ]
+    rows: list[list[str]] = []
+    why: dict[str, str] = {}
+    for key, model in results["models"].items():
+        plan = model.get("plan")
+        if not plan:
+            rows.append([_name(key), "-", ARMAX_DEPARTURE])
+            continue
+        found = departures(plan)
+        for d in found:
+            why.setdefault(d.field, d.reason)
+        preset = plan.get("preset", "?")
+        mark = f"**{preset} preset**" if preset == "paper" else preset
+        text = "; ".join(f"`{d.field}` {_dv(d.ours)} ({_dv(d.paper)})" for d in found)
+        rows.append([_name(key), mark, text or "none"])
+    lines += _table(["model", "preset", "departures: field ours (paper)"], rows)
+    lines += ["", "Why:", ""]
+    lines += [f"- `{f}`: {r or 'an option of this run'}" for f, r in why.items()]
+    return lines + [""]
+
+
+def _dv(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    return "none" if v is None else str(v)
 
 
 def _cases(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:

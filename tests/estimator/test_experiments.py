@@ -58,6 +58,10 @@ def test_report_has_every_section(quick: QuickRun) -> None:
     assert all(p >= 0 for p in positions.values()), positions
     assert list(positions.values()) == sorted(positions.values())
     assert "QUICK RUN" in quick.report and "REDUCED" in quick.report
+    # every model's departures from the paper sit in the setup, beside its budget
+    setup = quick.report[quick.report.find("### Departures from the paper") :]
+    assert setup and "| armax | - | orders fixed" in setup
+    assert "| I-A | quick | `model.hidden` 16 (64);" in setup
 
 
 def test_table4_cells_hold_ours_beside_the_papers(quick: QuickRun) -> None:
