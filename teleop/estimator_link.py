@@ -180,6 +180,8 @@ class Supervisor:
             replay, restarts resume cold).
         notify: Called with a one-line message at every outage, restart and give-up (the
             loop prints them on stderr).
+        time_fn: The wall clock the silence and the ages of waiting observations are
+            measured on [s] (tests inject one; a lockstep wait itself is the link's).
     """
 
     def __init__(
@@ -191,8 +193,10 @@ class Supervisor:
         reset_after_refused: int = RESET_AFTER_REFUSED,
         replay_budget_bytes: int = REPLAY_BUDGET_BYTES,
         notify: Callable[[str], None] | None = None,
+        time_fn: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.link = link
+        self._time = time_fn
         self.timeout_s = timeout_s
         self.restart_after_s = restart_after_s
         self.restart_enabled = restart
@@ -210,7 +214,7 @@ class Supervisor:
         self._takeovers_at_outage = 0  # link.stats.standby_takeovers when the outage began
         self._seen_answers = _answers(link.stats)  # at the last check (realtime)
         self._seen_refusals = _refusals(link.stats)
-        self._last_answer_at = time.perf_counter()
+        self._last_answer_at = self._time()
         self.replay_budget_bytes = replay_budget_bytes
         self._notify = notify
         # observations since the estimator's last reset, for a replay (None: over budget)
@@ -269,7 +273,7 @@ class Supervisor:
         except (ServiceUnavailableError, zenoh.ZError) as e:
             self._outage(t_s, f"publish failed: {e}")
             return False
-        now = time.perf_counter()
+        now = self._time()
         if not self._outstanding:
             self._last_answer_at = now  # the silence clock starts with the first waiting obs
         self._outstanding[obs.seq] = now
@@ -286,9 +290,9 @@ class Supervisor:
         if not self.up:
             return None
         timeouts = self.link.stats.timeouts
-        t0 = time.perf_counter()
+        t0 = self._time()
         est = self.link.wait_for(seq, self.timeout_s)
-        waited = time.perf_counter() - t0
+        waited = self._time() - t0
         self._outstanding.pop(seq, None)
         if est is not None:
             self._refused_in_row = 0
@@ -318,7 +322,7 @@ class Supervisor:
         if not self.up:
             return []
         out = self.link.poll()
-        now = time.perf_counter()
+        now = self._time()
         for e in out:
             self._outstanding.pop(e.seq, None)
         st = self.link.stats
@@ -377,7 +381,7 @@ class Supervisor:
 
     def _start_restart(self) -> None:
         self._restart_error = None
-        self._restart_started = time.perf_counter()
+        self._restart_started = self._time()
         self._thread = threading.Thread(target=self._restart, name="estimator-restart", daemon=True)
         self._thread.start()
 
@@ -458,7 +462,7 @@ class Supervisor:
         self._down_since = None
         st = self.link.stats
         self._seen_answers, self._seen_refusals = _answers(st), _refusals(st)
-        self._last_answer_at = time.perf_counter()
+        self._last_answer_at = self._time()
 
     def _catch_up(self) -> bool:
         """Replay on the loop's thread what the history gained after the restart thread's
@@ -476,7 +480,7 @@ class Supervisor:
         if self._thread.is_alive():
             return False
         self._thread = None
-        self.stats.restart_wall_s.append(time.perf_counter() - self._restart_started)
+        self.stats.restart_wall_s.append(self._time() - self._restart_started)
         if self._restart_error is not None:
             self.stats.failed_restarts += 1
             self.stats.last_error = f"restart failed: {self._restart_error}"

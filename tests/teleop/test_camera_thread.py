@@ -144,14 +144,18 @@ def test_a_frame_rendered_later_from_its_snapshot_is_the_frame_of_its_instant() 
 
 
 class _FakeRenderer:
-    def __init__(self, delay_s: float = 0.0, fail_at: int = -1) -> None:
-        self.delay_s, self.fail_at, self.n, self.closed = delay_s, fail_at, 0, False
+    """Renders black frames; each render waits for `gate` (open by default)."""
+
+    def __init__(self, fail_at: int = -1) -> None:
+        self.fail_at, self.n, self.closed = fail_at, 0, False
+        self.gate = threading.Event()
+        self.gate.set()
 
     def render(self, snap: object, camera: str | None = None) -> list[np.ndarray]:
         if self.n == self.fail_at:
             raise RuntimeError("GL went away")
         self.n += 1
-        time.sleep(self.delay_s)
+        self.gate.wait()
         return [np.zeros((2, 2, 3), np.uint8)]
 
     def close(self) -> None:
@@ -168,7 +172,7 @@ def test_pipeline_keeps_order_drops_when_behind_and_reports_failures() -> None:
     full is dropped and counted; a renderer that cannot be made fails the constructor, one
     that fails mid-run fails the next wait, on the loop's thread."""
     seen: list[int] = []
-    fake = _FakeRenderer(delay_s=0.01)
+    fake = _FakeRenderer()
     pipe = CameraPipeline(lambda: fake, None, publish=lambda o: seen.append(o.seq) or True)  # type: ignore[arg-type, return-value, func-returns-value]
     for j in range(5):
         pipe.submit(_job(j))
@@ -177,9 +181,11 @@ def test_pipeline_keeps_order_drops_when_behind_and_reports_failures() -> None:
     pipe.close()
     assert seen == [0, 1, 2, 3, 4] and fake.closed
 
-    slow = _FakeRenderer(delay_s=0.05)
+    slow = _FakeRenderer()
+    slow.gate.clear()  # the camera thread is stuck rendering while four frames come
     pipe = CameraPipeline(lambda: slow, None, publish=lambda o: True, max_queue=1)  # type: ignore[arg-type, return-value]
-    accepted = [pipe.submit(_job(j)) for j in range(4)]  # submitted at once
+    accepted = [pipe.submit(_job(j)) for j in range(4)]
+    slow.gate.set()
     pipe.drain()
     pipe.close()
     assert accepted[0] and not all(accepted) and pipe.stats.dropped == accepted.count(False)

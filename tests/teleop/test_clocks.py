@@ -167,3 +167,27 @@ def test_zero_latency_delay_line_releases_at_once():
     assert line.pop_due(0.007) == ["a"]
     with pytest.raises(ValueError):
         DelayLine(-0.001)
+
+
+def test_slack_percentile_and_the_longest_lag_on_fake_time():
+    """98 ticks of 0.4 ms work and two of 2.5 ms: the 1st percentile of the slack is the late
+    ticks' (negative), the longest lag is how far the worst tick ended past its deadline, and
+    the samples are kept past the preallocated room (start(expected_ticks) smaller)."""
+    fake = FakeTime()
+    clock = realtime(fake)
+    clock.start(expected_ticks=10)  # grows past 10 (and past its 1024 minimum) without loss
+    for k in range(2000):
+        fake.work(0.0025 if k in (500, 1500) else 0.0004)
+        clock.tick()
+    stats = clock.stats()
+    assert stats.ticks == 2000 and stats.tick.count == 2000 and stats.slack.count == 2000
+    # each long tick ends 1.5 ms past its deadline, and the two after it (0.9, 0.3 ms late)
+    # catch up without sleeping
+    assert stats.deadline_misses == 6
+    assert stats.max_lag_ms == pytest.approx(1.5, abs=1e-6)
+    assert stats.slack.p50_ms == pytest.approx(0.6, abs=1e-6)
+    assert stats.slack_p1_ms == pytest.approx(0.6, abs=1e-6)  # 2 of 2000 is below 1 %
+    lockstep = LockstepClock(DT, time_fn=fake.time)
+    lockstep.start()
+    lockstep.tick()
+    assert lockstep.stats().max_lag_ms == 0.0 and lockstep.stats().slack.count == 0

@@ -442,8 +442,8 @@ def test_teleop_run_listens_on_loopback_only_and_reports_measurements(tmp_path: 
         t["estimator_compute_p50_ms"],
     )
     assert p50 is not None and p99 is not None and compute is not None
-    assert 0.0 < compute <= p50 <= p99 < 1000.0  # compute is part of the round trip
-    assert p50 < 50.0  # loopback, 50 fps camera: well inside a frame
+    assert 0.0 < compute <= p50 <= p99  # compute is part of the round trip
+    # (how fast loopback is: bench/transport.py and bench/loop.py, not a test)
     assert report["link"]["compute_p50_ms"] == compute
     assert report["faults"]["estimator_outages"] == 0, report["faults"]
 
@@ -473,10 +473,14 @@ def test_realtime_run_through_zenoh_applies_estimates_as_they_arrive(tmp_path: P
     r = json.loads((tmp_path / "report.json").read_text())
     assert r["clock"] == "realtime" and r["estimator"]["process"] == "zenoh"
     t = r["timing"]
-    assert t["estimate_latency_p50_ms"] is not None and 0 < t["estimate_latency_p50_ms"] < 100
+    assert t["estimate_latency_p50_ms"] is not None and t["estimate_latency_p50_ms"] > 0
     assert t["estimate_latency_p99_ms"] >= t["estimate_latency_p50_ms"]
-    assert 0 <= t["estimate_delay_sim_p50_ms"] < 100  # applied when it came, in sim time
-    assert isinstance(t["deadline_misses"], int)
+    assert t["latency_model"] == {"kind": "measured", "added_ms": 0.0}
+    # applied when it came: whole ticks after its frame (a median of two: a half), never before
+    delay = t["estimate_delay_sim_p50_ms"]
+    assert delay >= 0 and abs(2 * delay - round(2 * delay)) < 1e-6
+    assert 0 <= t["deadline_misses"] <= t["ticks"] == 600
+    assert t["deadline_miss_fraction"] == pytest.approx(t["deadline_misses"] / 600)
     assert r["estimation"]["answered_fraction"] > 0.9
     assert r["faults"]["estimator_outages"] == 0, r["faults"]
 
@@ -661,10 +665,19 @@ def test_realtime_never_blocks_on_a_restart() -> None:
     link.alive = False
     assert sup.collect_realtime(0.001) == [] and not sup.up
     link.alive = True
-    t0 = time.perf_counter()
-    for k in range(2, 400):  # 0.4 s of ticks, the restart hangs throughout
-        assert sup.collect_realtime(k * 0.001) == []
-    assert time.perf_counter() - t0 < 1.0 and not sup.up
+    ticks: list[int] = []
+
+    def run_ticks() -> None:  # 0.4 s of ticks while the restart hangs behind a closed gate
+        for k in range(2, 400):
+            assert sup.collect_realtime(k * 0.001) == []
+            ticks.append(k)
+
+    ticker = threading.Thread(target=run_ticks, daemon=True)
+    ticker.start()
+    ticker.join(30)  # only so a blocking collect fails the test instead of hanging it
+    # every tick returned while the gate was still closed: none waited for the restart
+    assert not ticker.is_alive() and len(ticks) == 398
+    assert not link.restart_gate.is_set() and not sup.up
     link.restart_gate.set()
     assert sup._thread is not None
     sup._thread.join(5)
@@ -678,7 +691,8 @@ def test_realtime_forgets_observations_lost_in_transit() -> None:
     timeout_s, so a long lossy run neither restarts nor accumulates them."""
     link = FakeLink()
     link.answer = "ok"
-    sup = Supervisor(link, timeout_s=0.3)
+    now = [0.0]  # the supervisor's wall clock, moved by hand: no test sleeps
+    sup = Supervisor(link, timeout_s=0.3, time_fn=lambda: now[0])
     lost = []
     for seq in range(40):  # ticks 50 ms apart: an answer every tick but every third
         assert sup.publish(_obs(seq), seq * 0.05)
@@ -687,7 +701,7 @@ def test_realtime_forgets_observations_lost_in_transit() -> None:
             lost.append(seq)
         answered = [e.seq for e in sup.collect_realtime(seq * 0.05)]
         assert answered == ([] if seq % 3 == 0 else [seq])
-        time.sleep(0.05)
+        now[0] += 0.05
     assert sup.up and sup.stats.outages == 0 and sup.stats.timeouts == 0
     assert len(lost) == 14
     # still waiting: only the lost ones younger than timeout_s (the last 6 ticks)
