@@ -9,7 +9,9 @@ read its features. The frame cache is float16, so the result differs from stream
 
 ``mode="offline"`` gives the paper's offline preprocessing instead (whole-sequence mean,
 frames t - k, t, t + k). Tool noise, for the robustness experiment, is added to the
-normalized tool vector the LSTM (or ARMAX) reads.
+normalized tool vector the LSTM (or ARMAX) reads, on the paper's tool data [P, s]; the
+velocity inputs are then derived from the noisy positions (or, `velocity_smoothing`, from
+smoothed ones).
 """
 
 from __future__ import annotations
@@ -87,13 +89,20 @@ class ModelRunner:
         episode: Episode,
         mode: Mode = "realtime",
         tool_noise: npt.NDArray[np.float64] | None = None,
+        velocity_smoothing: float | None = None,
     ) -> FloatArray:
         """Estimated wrench [N, N m], (N, 6), over the whole episode from a zero state.
 
         Args:
             episode: The episode.
             mode: Frame preprocessing ("realtime": causal; "offline": the paper's).
-            tool_noise: Added to the normalized tool vector, (N, 8); None: none.
+            tool_noise: Added to the normalized tool vector, (N, 8); None: none. The velocity
+                inputs (`RCNNConfig.tool_velocity_gain`) are derived from the noisy
+                positions, as the running estimator would derive them.
+            velocity_smoothing: None: the velocity inputs are the model's own (differences
+                of the positions). alpha in (0, 1]: differences of the positions smoothed by
+                a causal exponential average with that weight (`smoothed_velocity`), a
+                derivative that noise disturbs less.
         """
         tool = self.scaling.normalize_tool(episode.x_tool)
         if tool_noise is not None:
@@ -106,7 +115,12 @@ class ModelRunner:
         if model.config.uses_video:
             parts.append(np.asarray(self.features(episode, mode), np.float32))
         if model.config.uses_tool:
-            parts.append(tool_inputs(tool, model.config))
+            phi_t = tool_inputs(tool, model.config)
+            cfg = model.config
+            if velocity_smoothing is not None and cfg.tool_velocity_gain > 0:
+                v = smoothed_velocity(tool[:, :3], cfg.tool_velocity_gain, velocity_smoothing)
+                phi_t[:, cfg.tool_dim : cfg.tool_dim + 3] = v * cfg.tool_input_scale
+            parts.append(phi_t)
         phi = torch.from_numpy(np.concatenate(parts, axis=1)).to(self.device)[None]  # (1, N, D)
         y = model.recurrent(phi)[0].cpu().numpy().astype(np.float64)  # (N, 6) normalized
         return self.scaling.denormalize_wrench(y)
@@ -127,13 +141,49 @@ def episode_prediction(
     )
 
 
+#: The components of the normalized tool vector that carry the paper's tool data, [P, s]
+#: (its experiments held the orientation fixed: X_tool = [x, y, z, s]); the noise experiment
+#: disturbs these and leaves the shaft axis and roll alone.
+PAPER_TOOL_COLUMNS = (0, 1, 2, 7)
+
+
 def tool_noise(
-    n_samples: int, sigma: float, seed: int, episode_index: int, dim: int = 8
+    n_samples: int,
+    sigma: float,
+    seed: int,
+    episode_index: int,
+    dim: int = 8,
+    columns: tuple[int, ...] = PAPER_TOOL_COLUMNS,
 ) -> npt.NDArray[np.float64]:
-    """Gaussian noise N(0, sigma^2) for the normalized tool data of one episode, (N, dim);
-    the same for a (seed, sigma, episode) whichever model reads it."""
+    """Gaussian noise N(0, sigma^2) on `columns` of the normalized tool data of one episode,
+    (N, dim), zero elsewhere; the same for a (seed, sigma, episode) whichever model reads it."""
     rng = np.random.default_rng([seed, episode_index, round(sigma * 1e6)])
-    return rng.normal(0.0, sigma, size=(n_samples, dim))
+    out = np.zeros((n_samples, dim))
+    out[:, list(columns)] = rng.normal(0.0, sigma, size=(n_samples, len(columns)))
+    return out
+
+
+def smoothed_velocity(
+    positions: npt.ArrayLike, gain: float, alpha: float
+) -> npt.NDArray[np.float32]:
+    """gain x the causal first difference of `positions` (N, 3) after a causal exponential
+    average p~_t = p~_{t-1} + alpha (p_t - p~_{t-1}) (p~_0 = p_0; the first difference 0).
+
+    On white noise of std sigma the difference's std is alpha sigma sqrt(2 / (2 - alpha))
+    against sqrt(2) sigma for the raw difference (0.27 sigma at alpha = 0.25, 5x less), at the
+    price of a lag of about (1 - alpha) / alpha samples (3 at 0.25).
+    """
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"alpha must lie in (0, 1], got {alpha}")
+    p = np.asarray(positions, np.float64)
+    smooth = np.empty_like(p)
+    acc = p[0].copy() if len(p) else np.zeros(p.shape[1:])
+    for t in range(len(p)):
+        acc += alpha * (p[t] - acc)
+        smooth[t] = acc
+    v = np.zeros_like(p)
+    v[1:] = gain * np.diff(smooth, axis=0)
+    return v.astype(np.float32)
 
 
 def streaming_difference(runner: ModelRunner, episode: Episode) -> float:

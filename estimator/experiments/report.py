@@ -301,22 +301,47 @@ def _physical(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]
 def _noise(results: Mapping[str, Any]) -> list[str]:
     noise = results["noise"]
     lines = ["## 3. Robustness to noise on the tool data (figure 12)", ""]
+    cols = noise.get("columns")
+    alpha = noise.get("velocity_smoothing")
+    if cols is None:  # results from before the noise went on the paper's tool data only
+        what = (
+            "Gaussian noise N(0, sigma^2) added to every component of the normalized tool "
+            "vector (position scaled to +/-1, shaft axis, roll / pi, grasp)"
+        )
+    else:
+        what = (
+            "Gaussian noise N(0, sigma^2) added to the paper's tool data, the normalized "
+            "position (scaled to +/-1) and the grasp status, of every test sample; the shaft "
+            "axis and roll, which the paper's experiments did not have, are left alone"
+        )
     lines += [
-        "Gaussian noise N(0, sigma^2) added to every component of the normalized tool vector "
-        "(position scaled to +/-1, shaft axis, roll / pi, grasp) of every test sample; the "
-        "video is untouched. Means over the six components, PCC / RMSE (+/-5):",
+        f"{what}; the video is untouched. The velocity inputs of our models (20 x dP, a "
+        "departure from the paper's phi_tool, see the setup) are derived from the noisy "
+        "positions, as the running estimator would derive them: at sigma their noise is "
+        "about 20 sqrt(2) sigma (0.57 at sigma = 0.02), and 4x that in case III's scaled "
+        "input, where the paper's model saw only sigma on each input. That is why our III-A "
+        "loses more than the paper's 'small margin'. The **smoothed** columns derive the "
+        "velocities from positions smoothed first (a causal exponential average of weight "
+        f"{alpha if alpha is not None else 'n/a'}: about 5x less velocity noise, 3 frames of "
+        "lag), a derivative a deployment would use. Means over the six components, PCC / "
+        "RMSE (+/-5):",
         "",
     ]
-    models = [k for k in ("III-A", "I-A", "armax") if k in noise["models"]]
+    smoothed = noise.get("smoothed") or {}
+    columns: list[tuple[str, str, str]] = []
+    for key in ("III-A", "I-A", "armax"):
+        if key in noise["models"]:
+            columns += [(key, "models", t) for t in ("push", "pull")]
+        if key in smoothed:
+            columns += [(key, "smoothed", t) for t in ("push", "pull")]
     rows = []
     for i, sigma in enumerate(noise["sigmas"]):
         row = [f"{sigma:g}"]
-        for key in models:
-            for task in ("push", "pull"):
-                m = noise["models"][key][i][task]
-                row.append(f"{_f(m.get('pcc_mean'))} / {_f(m.get('rmse_normalized_mean'))}")
+        for key, variant, task in columns:
+            m = noise[variant][key][i][task]
+            row.append(f"{_f(m.get('pcc_mean'))} / {_f(m.get('rmse_normalized_mean'))}")
         rows.append(row)
-    head = ["sigma"] + [f"{k} {t}" for k in models for t in ("push", "pull")]
+    head = ["sigma"] + [f"{k}{' smoothed' if v == 'smoothed' else ''} {t}" for k, v, t in columns]
     lines += _table(head, rows)
     lines += [
         "The paper gives this experiment as a figure only (no numbers): PCC and RMSE "

@@ -48,6 +48,7 @@ from estimator.evaluation.evaluate import (
 from estimator.exceptions import ModelFileError
 from estimator.experiments.config import BUDGETS, CASES, CELLS, ExperimentBudget, ExperimentOptions
 from estimator.experiments.predictions import (
+    PAPER_TOOL_COLUMNS,
     ModelRunner,
     episode_prediction,
     feature_variation,
@@ -66,6 +67,9 @@ from estimator.training.options import TrainOptions
 from estimator.training.trainer import train
 
 Log = Callable[[str], None]
+#: The noise experiment's smoothed-derivative variant: the weight of the causal exponential
+#: average the positions get before their difference (`predictions.smoothed_velocity`).
+NOISE_VELOCITY_SMOOTHING = 0.25
 
 
 def _stderr(line: str) -> None:
@@ -320,17 +324,30 @@ class Study:
     def _noise(
         self, runners: dict[str, ModelRunner], test: list[Episode], scaling: Any
     ) -> dict[str, Any]:
-        out: dict[str, Any] = {"sigmas": list(self.budget.noise_sigmas), "models": {}}
+        out: dict[str, Any] = {
+            "sigmas": list(self.budget.noise_sigmas),
+            "columns": list(PAPER_TOOL_COLUMNS),
+            "velocity_smoothing": NOISE_VELOCITY_SMOOTHING,
+            "models": {},  # velocity inputs from the noisy positions, as in use
+            "smoothed": {},  # the same noise, velocities from smoothed positions
+        }
         for key in ("III-A", "I-A", "armax"):
-            per_sigma = []
-            for sigma in self.budget.noise_sigmas:
-                preds = []
-                for i, e in enumerate(test):
-                    noise = tool_noise(e.n_samples, sigma, self.opts.seed, i)
-                    estimate = runners[key].predict(e, tool_noise=noise)
-                    preds.append(episode_prediction(e, estimate, scaling))
-                per_sigma.append({g: _group(preds, g) for g in ("push", "pull")})
-            out["models"][key] = per_sigma
+            variants: list[tuple[str, float | None]] = [("models", None)]
+            loaded = runners[key].rcnn
+            if loaded is not None and loaded.model.config.tool_velocity_gain > 0:
+                variants.append(("smoothed", NOISE_VELOCITY_SMOOTHING))
+            for name, alpha in variants:
+                per_sigma = []
+                for sigma in self.budget.noise_sigmas:
+                    preds = []
+                    for i, e in enumerate(test):
+                        noise = tool_noise(e.n_samples, sigma, self.opts.seed, i)
+                        estimate = runners[key].predict(
+                            e, tool_noise=noise, velocity_smoothing=alpha
+                        )
+                        preds.append(episode_prediction(e, estimate, scaling))
+                    per_sigma.append({g: _group(preds, g) for g in ("push", "pull")})
+                out[name][key] = per_sigma
         return out
 
     def _offline_vs_realtime(

@@ -15,7 +15,7 @@ from safetensors.numpy import load_file
 from estimator.cli import main
 from estimator.data.episode_file import read_episode
 from estimator.experiments import CASES, CELLS, runner
-from estimator.experiments.predictions import tool_noise
+from estimator.experiments.predictions import smoothed_velocity, tool_noise
 from estimator.experiments.report import FIGURES, SECTIONS
 from estimator.experiments.runner import ExperimentOptions, Study, relative_error_pct
 from estimator.resources import paper_tables as shipped_paper_tables
@@ -136,8 +136,42 @@ def test_tool_noise_is_seeded_per_episode_and_sigma() -> None:
     a = tool_noise(50, 0.2, seed=0, episode_index=3)
     assert np.array_equal(a, tool_noise(50, 0.2, seed=0, episode_index=3))
     assert not np.array_equal(a, tool_noise(50, 0.2, seed=0, episode_index=4))
-    assert a.shape == (50, 8) and 0.15 < a.std() < 0.25
+    assert a.shape == (50, 8) and 0.15 < a[:, [0, 1, 2, 7]].std() < 0.25
+    # the paper's tool data [P, s] only: the shaft axis and roll stay clean
+    assert not a[:, 3:7].any() and a[:, [0, 1, 2, 7]].all()
     assert not tool_noise(10, 0.0, 0, 0).any()
+
+
+def test_smoothed_velocity_follows_a_ramp_and_damps_noise_as_its_formula_says() -> None:
+    """A ramp's smoothed derivative settles on gain x slope (0 at the first step); on white
+    noise its std is alpha sigma sqrt(2 / (2 - alpha)), against sqrt(2) sigma unsmoothed."""
+    t = np.arange(200, dtype=float)
+    ramp = np.column_stack([0.01 * t, -0.02 * t, np.zeros(200)])
+    v = smoothed_velocity(ramp, 20.0, 0.25)
+    assert np.all(v[0] == 0.0)
+    assert v[-1] == pytest.approx([0.2, -0.4, 0.0], abs=1e-5)
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0.0, 0.1, size=(40_000, 3))
+    std = smoothed_velocity(noise, 1.0, 0.25).std()
+    assert std == pytest.approx(0.25 * 0.1 * np.sqrt(2.0 / 1.75), rel=0.03)
+    assert smoothed_velocity(noise, 1.0, 1.0).std() == pytest.approx(0.1 * np.sqrt(2.0), rel=0.03)
+    with pytest.raises(ValueError, match="alpha"):
+        smoothed_velocity(noise, 1.0, 0.0)
+
+
+def test_noise_sweep_has_the_smoothed_variant_for_models_with_velocity_inputs(
+    quick: QuickRun,
+) -> None:
+    noise = quick.results["noise"]
+    assert noise["columns"] == [0, 1, 2, 7] and noise["velocity_smoothing"] == 0.25
+    has_velocity = {
+        k
+        for k in ("III-A", "I-A")
+        if quick.results["models"][k]["plan"]["model"].get("tool_velocity_gain")
+    }
+    assert set(noise["smoothed"]) == has_velocity and "armax" not in noise["smoothed"]
+    for key in has_velocity:
+        assert len(noise["smoothed"][key]) == len(noise["sigmas"])
 
 
 def test_relative_error_is_positive_when_real_time_is_worse() -> None:
