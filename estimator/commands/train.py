@@ -31,9 +31,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     budget.add_argument("--epochs", type=float, metavar="E", help="epochs of both stages")
     p.add_argument(
         "--armax-orders",
-        default="2,2,2,0",
+        default="auto",
         metavar="NA,NB,NC[,NK]",
-        help="ARMAX orders for --case armax (default %(default)s)",
+        help="ARMAX orders for --case armax, or auto (the default): chosen by AIC of the "
+        "simulation error on the training episodes over na 1-3, nb 1-3, nc 0-2, nk 0",
     )
 
 
@@ -54,7 +55,8 @@ def _run(args: argparse.Namespace) -> int:
             lstm_epochs=lstm_epochs if args.lstm_iterations is None else None,
         )
         if args.case == "armax":
-            path = train_armax(opts, ArmaxOrders.parse(args.armax_orders))
+            auto = args.armax_orders.strip().lower() == "auto"
+            path = train_armax(opts, None if auto else ArmaxOrders.parse(args.armax_orders))
             print(f"estimator train: ARMAX model written to {path}")
             return EXIT_OK
         result = train(opts)

@@ -13,7 +13,8 @@ least-squares method, which needs no iterative search and is fast on long record
 1. a long ARX model (order `long_ar`) is fitted by least squares, and its one-step residuals
    estimate the innovations e(t);
 2. y(t) is regressed on its own lags, the input lags, the estimated innovation lags and a
-   constant (least squares, minimum-norm where inputs are collinear, e.g. a fixed orientation).
+   constant (least squares with a small ridge, `RIDGE` of the mean diagonal of the normal
+   equations, so inputs that are collinear, e.g. a fixed orientation, do no harm).
 
 Lags never cross episodes. Running: the measured force is not available online, so the model
 is *simulated*: lagged outputs are its own past estimates and future innovations are zero (what
@@ -240,10 +241,24 @@ class ArmaxModel:
         return cls(o, a, b, c, d, scaling, tuple(stabilized))
 
     def simulate(self, u: npt.ArrayLike) -> FloatArray:
-        """Normalized wrench (N, 6) from normalized tool vectors (N, 8), zero initial state."""
+        """Normalized wrench (N, 6) from normalized tool vectors (N, 8), zero initial state:
+        what `ArmaxSimulator` gives step by step, as one linear filter per component."""
+        from scipy.signal import lfilter
+
         u = np.asarray(u, np.float64)
-        sim = ArmaxSimulator(self)
-        return np.stack([sim.step(ut) for ut in u]) if len(u) else np.zeros((0, WRENCH_DIM))
+        n, o = len(u), self.orders
+        if n == 0:
+            return np.zeros((0, WRENCH_DIM))
+        lagged = np.zeros((n, o.nb, TOOL_DIM))  # u(t - nk - i), zero before the start
+        for i in range(o.nb):
+            shift = o.nk + i
+            if shift < n:
+                lagged[shift:, i] = u[: n - shift]
+        x = self.d[None, :] + np.einsum("jmi,tim->tj", self.b, lagged)  # (N, 6)
+        out = np.empty((n, WRENCH_DIM))
+        for j in range(WRENCH_DIM):
+            out[:, j] = lfilter([1.0], np.concatenate([[1.0], self.a[j]]), x[:, j])
+        return out
 
     # -- storage ----------------------------------------------------------------------------
 

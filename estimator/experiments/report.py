@@ -170,9 +170,8 @@ def _setup(results: Mapping[str, Any], paper_path: str) -> list[str]:
 
 #: ARMAX's departures: it has no training plan to compare.
 ARMAX_DEPARTURE = (
-    "orders fixed at the CLI's `--armax-orders` (default 2,2,2,0), not chosen by a search; "
-    "Hannan-Rissanen least squares with a ridge of 1e-4 (the paper: MATLAB's system "
-    "identification)"
+    "Hannan-Rissanen least squares with a ridge of 1e-4 on the 8-D tool data, orders by AIC "
+    "(section 5; the paper: MATLAB's system identification, its orders not given)"
 )
 
 
@@ -424,6 +423,20 @@ def _armax(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
         "time), so a large static gain on an almost constant input shows up as a large bias.",
         "",
     ]
+    search = (results["models"].get("armax") or {}).get("order_search")
+    if search:
+        best = search.get("best") or []
+        lines += [
+            f"ARMAX orders (na, nb, nc, nk) = ({', '.join(map(str, search['chosen']))}), "
+            f"chosen by {search['criterion']} over {len(search.get('grid') or [])} models "
+            "(na 1-3, nb 1-3, nc 0-2, nk 0); the best five, AIC / mean squared error (+/-5): "
+            + "; ".join(
+                f"({', '.join(map(str, r['orders']))}) {r['aic']:.4g} / {r['mse']:.4f}"
+                for r in best
+            )
+            + ".",
+            "",
+        ]
     return lines
 
 

@@ -409,6 +409,7 @@ class Study:
                     "plan": m.meta.get("plan"),
                     "history": m.meta.get("history"),
                     "cnn_reused_from": m.meta.get("cnn_reused_from"),
+                    "order_search": m.meta.get("order_search"),  # ARMAX only
                     "wall_s": round(m.wall_s, 1),
                 }
                 for k, m in self.models.items()

@@ -186,3 +186,26 @@ def test_a_model_file_with_bad_normalization_or_fields_is_refused(
     path.write_text(json.dumps(doc))
     with pytest.raises(ModelFileError, match=message):
         ArmaxModel.load(path)
+
+
+def test_order_search_finds_the_systems_orders(
+    known: tuple[ArmaxModel, np.ndarray, object],
+) -> None:
+    """AIC of the simulation error over a grid picks na = nb = 2 for data of an ARMAX(2, 2, 2)
+    system: smaller orders fit worse, larger ones no better for more parameters; the rows come
+    best first."""
+    from estimator.training.armax_fit import aic, select_orders
+
+    _, b, _ = known
+    rng = np.random.default_rng(5)
+    eps = [_armax_data(rng, b, 600) for _ in range(3)]
+    grid = tuple(ArmaxOrders(na, nb, 2, 0) for na in (1, 2, 3) for nb in (1, 2, 3))
+    chosen, rows = select_orders(
+        [u for u, _ in eps], [y for _, y in eps], SignalScaling.from_mapping({}), grid
+    )
+    assert (chosen.na, chosen.nb) == (2, 2)
+    assert rows[0]["orders"] == [2, 2, 2, 0] and len(rows) == 9
+    assert [r["aic"] for r in rows] == sorted(r["aic"] for r in rows)
+    # the criterion by hand: 100 samples of unit error on six components, k = 1 + 8 + 0 + 1
+    e = np.ones((100, 6))
+    assert aic(e, ArmaxOrders(1, 1, 0, 0)) == pytest.approx(6 * (100 * np.log(1.0) + 2 * 10))
