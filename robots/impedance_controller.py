@@ -75,14 +75,14 @@ class CartesianImpedanceController:
     def torque(self, q: np.ndarray, dq: np.ndarray, ref: PoseReference) -> np.ndarray:
         """Joint torques (nv,) [N m] for state (q, dq) and reference `ref`."""
         m = self.model
-        e = self.pose_error(q, ref)
-        J = m.tip_jacobian(q)  # (6, nv)
+        pose, J, nle, M = m.control_terms(q, dq)  # one Pinocchio pass: pose, J (6, nv), C dq + g, M
+        e_rot = pin.log3(ref.rotation @ pose.rotation.T)
+        e = np.concatenate([ref.position_m - pose.position_m, e_rot])
         twist = J @ dq
         v_ref = np.concatenate([ref.velocity_m_s, ref.angular_velocity_rad_s])
         wrench = self.K @ e + self.D @ (v_ref - twist)
-        tau = m.nonlinear_effects(q, dq) + J.T @ wrench
+        tau = nle + J.T @ wrench
         if m.nv > 6:
-            M = m.mass_matrix(q)
             Minv_JT = np.linalg.solve(M, J.T)  # (nv, 6)
             lam = np.linalg.inv(J @ Minv_JT + 1e-6 * np.eye(6))  # task-space inertia
             J_bar = Minv_JT @ lam  # dynamically consistent pseudo-inverse (nv, 6)

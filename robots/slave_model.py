@@ -90,6 +90,22 @@ class SlaveModel:
     def tip_jacobian(self, q: np.ndarray) -> np.ndarray:
         return self.frame_jacobian(q, self.tip_frame_id)
 
+    def control_terms(
+        self, q: np.ndarray, dq: np.ndarray
+    ) -> tuple[FramePose, np.ndarray, np.ndarray, np.ndarray]:
+        """(tip pose, tip Jacobian (6, nv), C(q, dq) dq + g(q) (nv,), M(q) (nv, nv)) from one
+        pass of Pinocchio's `computeAllTerms`: what the impedance controller needs each tick,
+        the same numbers `tip_pose`, `tip_jacobian`, `nonlinear_effects` and `mass_matrix`
+        give with four passes."""
+        m, d = self.model, self.data
+        pin.computeAllTerms(m, d, q, dq)
+        pin.updateFramePlacements(m, d)
+        o = d.oMf[self.tip_frame_id]
+        pose = FramePose(o.translation.copy(), o.rotation.copy())
+        jac = pin.getFrameJacobian(m, d, self.tip_frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        mass = np.triu(d.M) + np.triu(d.M, 1).T
+        return pose, jac.copy(), d.nle.copy(), mass
+
     # --- dynamics ---------------------------------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """(nv, nv) joint-space inertia matrix."""

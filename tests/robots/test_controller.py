@@ -7,8 +7,9 @@ import pinocchio as pin
 import pytest
 
 from robots.impedance_controller import CartesianImpedanceController, PoseReference
-from robots.scene_config import ArmConfig, SceneConfig
+from robots.scene_config import ArmConfig, InstrumentConfig, SceneConfig
 from robots.simulation import SlaveSimulation
+from robots.slave_model import SlaveModel
 
 from .conftest import DOWN
 
@@ -46,3 +47,20 @@ def test_zero_error_at_reference_gives_gravity_torque() -> None:
     tau = ctl.torque(q, np.zeros_like(q), PoseReference.still(pose.position_m, pose.rotation))
     assert np.allclose(tau, sim.slave_model.gravity(q), atol=1e-9)
     sim.close()
+
+
+@pytest.mark.parametrize("arm", ["panda", "ur5"])
+def test_one_pinocchio_pass_gives_the_four_terms_of_four_passes(arm: str) -> None:
+    """`control_terms` (computeAllTerms, once per tick) equals the tip pose, Jacobian,
+    nonlinear effects and mass matrix computed one by one."""
+    m = SlaveModel(ArmConfig(name=arm), InstrumentConfig())
+    rng = np.random.default_rng(3)
+    q = m.q_home + rng.normal(0.0, 0.2, m.nq)
+    dq = rng.normal(0.0, 0.5, m.nv)
+    pose, jac, nle, mass = m.control_terms(q, dq)
+    ref = m.tip_pose(q)
+    assert np.allclose(pose.position_m, ref.position_m, atol=1e-12)
+    assert np.allclose(pose.rotation, ref.rotation, atol=1e-12)
+    assert np.allclose(jac, m.tip_jacobian(q), atol=1e-12)
+    assert np.allclose(nle, m.nonlinear_effects(q, dq), atol=1e-12)
+    assert np.allclose(mass, m.mass_matrix(q), atol=1e-12) and np.allclose(mass, mass.T)
