@@ -19,7 +19,7 @@ import collections
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,8 +50,8 @@ class PipelineStats:
     frames: int = 0  # rendered and handed on
     published: int = 0  # of them, sent to the estimator
     dropped: int = 0  # realtime: refused because the queue was full
-    render_s: list[float] | None = None  # render time per frame [s]
-    publish_s: list[float] | None = None  # encode + send time per frame [s]
+    render_s: list[float] = field(default_factory=list)  # render time per frame [s]
+    publish_s: list[float] = field(default_factory=list)  # encode + send time per frame [s]
 
 
 class CameraPipeline:
@@ -67,6 +67,8 @@ class CameraPipeline:
             the video (`frames`).
         max_queue: Realtime: frames that may wait; one more is dropped (0: never drop,
             the lockstep setting).
+        track_done: Remember which frames are out, for `wait` (lockstep). Off (realtime,
+            which never waits), nothing is kept per frame.
 
     Raises:
         robots.cameras.RenderingError: No headless renderer could be made (raised here, on
@@ -81,6 +83,7 @@ class CameraPipeline:
         on_observation: Callable[[Observation], None] | None = None,
         keep_frames: bool = False,
         max_queue: int = 0,
+        track_done: bool = True,
     ) -> None:
         self._make_renderer = make_renderer
         self.camera = camera
@@ -88,7 +91,8 @@ class CameraPipeline:
         self._on_observation = on_observation
         self.keep_frames = keep_frames
         self.max_queue = max_queue
-        self.stats = PipelineStats(render_s=[], publish_s=[])
+        self.track_done = track_done
+        self.stats = PipelineStats()
         self.frames: list[np.ndarray] = []
         self.frame_times_s: list[float] = []
         self._jobs: collections.deque[FrameJob] = collections.deque()
@@ -112,7 +116,8 @@ class CameraPipeline:
             self._raise_error()
             if self.max_queue > 0 and len(self._jobs) >= self.max_queue:
                 self.stats.dropped += 1
-                self._done[job.seq] = False
+                if self.track_done:
+                    self._done[job.seq] = False
                 return False
             self._jobs.append(job)
             self._cv.notify_all()
@@ -120,7 +125,9 @@ class CameraPipeline:
 
     def wait(self, seq: int, timeout_s: float | None = None) -> bool:
         """Block until frame `seq` is out; whether it was published (False: dropped, not
-        sent, or not out within `timeout_s`)."""
+        sent, or not out within `timeout_s`). Needs `track_done`."""
+        if not self.track_done:
+            raise RuntimeError("this pipeline keeps no record of its frames (track_done off)")
         deadline = None if timeout_s is None else time.perf_counter() + timeout_s
         with self._cv:
             while seq not in self._done:
@@ -130,11 +137,6 @@ class CameraPipeline:
                     return False
                 self._cv.wait(left)
             return self._done.pop(seq)
-
-    def done(self, seq: int) -> bool:
-        """Whether frame `seq` is out (never blocks)."""
-        with self._cv:
-            return seq in self._done
 
     def drain(self) -> None:
         """Block until every submitted frame is out."""
@@ -182,7 +184,8 @@ class CameraPipeline:
                         self._cv.notify_all()
                     return
                 with self._cv:
-                    self._done[job.seq] = sent
+                    if self.track_done:
+                        self._done[job.seq] = sent
                     self._busy = False
                     self._cv.notify_all()
         finally:
@@ -211,7 +214,6 @@ class CameraPipeline:
             self._on_observation(obs)
         sent = self._publish(obs)
         t2 = time.perf_counter()
-        assert self.stats.render_s is not None and self.stats.publish_s is not None
         self.stats.render_s.append(t1 - t0)
         self.stats.publish_s.append(t2 - t1)
         self.stats.frames += 1

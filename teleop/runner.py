@@ -223,6 +223,7 @@ class TeleopLoop:
             keep_frames=self.record_video,
             # realtime drops a frame rather than fall behind; lockstep keeps every one
             max_queue=REALTIME_FRAME_QUEUE if realtime else 0,
+            track_done=not realtime,  # only lockstep waits for a frame
         )
 
     def _check_start_inside(self, tip_m: np.ndarray) -> None:
@@ -312,9 +313,9 @@ class TeleopLoop:
             "frames": camera.stats.frames,
             "published": camera.stats.published,
             "dropped": camera.stats.dropped,
-            "render_p50_ms": percentile_ms(camera.stats.render_s or [], 50),
-            "render_p99_ms": percentile_ms(camera.stats.render_s or [], 99),
-            "publish_p50_ms": percentile_ms(camera.stats.publish_s or [], 50),
+            "render_p50_ms": percentile_ms(camera.stats.render_s, 50),
+            "render_p99_ms": percentile_ms(camera.stats.render_s, 99),
+            "publish_p50_ms": percentile_ms(camera.stats.publish_s, 50),
         }
         log.latency_model = dict(self.latency_model)
         log.wall_s = time.perf_counter() - wall0
