@@ -26,6 +26,9 @@ import numpy as np
 from estimator.observation import Observation
 from robots.simulation import RenderSnapshot, SceneRenderer
 
+#: Longest wait [s] for the camera thread when a run is abandoned (`CameraPipeline.close`).
+ABANDON_WAIT_S = 2.0
+
 
 @dataclass(frozen=True)
 class FrameJob:
@@ -145,17 +148,25 @@ class CameraPipeline:
                 self._cv.wait()
             self._raise_error()
 
-    def close(self) -> None:
-        """Finish the frames queued, stop the thread and release the renderer."""
+    def close(self, discard: bool = False) -> None:
+        """Finish the frames queued, stop the thread and release the renderer. With `discard`
+        (the run is being abandoned: an error or a stop signal) the queue is dropped and the
+        thread waited for at most `ABANDON_WAIT_S`: a frame stuck in the recorder's hook must
+        not keep a stopping process alive (the thread is a daemon)."""
         with self._cv:
+            if discard:
+                self._jobs.clear()
             self._stop = True
             self._cv.notify_all()
-        self._thread.join()
+        self._thread.join(ABANDON_WAIT_S if discard else None)
 
     def _raise_error(self) -> None:
+        """Re-raise, on the caller's thread, what stopped the camera thread: the exception
+        itself, so a stop (SystemExit, KeyboardInterrupt) from the recorder's hook unwinds
+        the loop as it would have on the loop's thread."""
         if self._error is not None:
             error, self._error = self._error, None
-            raise RuntimeError(f"the camera thread failed: {error}") from error
+            raise error
 
     # --- the camera thread -----------------------------------------------------------------
     def _main(self) -> None:

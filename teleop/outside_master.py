@@ -191,6 +191,18 @@ class ZenohMasterLink:
             self.session.close()
 
 
+#: report.json's master_link keys of an outside master (null for the scripted one).
+OUTSIDE_MASTER_KEYS = (
+    "endpoint",
+    "prefix",
+    "states_received",
+    "states_refused",
+    "last_error",
+    "watchdog_silent_s",
+    "connected",
+)
+
+
 class OutsideMaster:
     """A master device whose handle an outside program moves (the `MasterDevice` interface
     the loop uses): the pose is the latest state received, the motors' force is sent back.

@@ -87,10 +87,7 @@ def build_report(
     else:
         est_d = {"rmse": [None] * 6, "pcc": [None] * 6}
     est_d["components"] = list(WRENCH_COMPONENTS)
-    # of the observations whose estimate was due within the run (lockstep's latency leaves
-    # the last frames' answers after its end)
-    due = log.obs_due if len(log.obs_due) == len(ok) else np.ones(len(ok), bool)
-    est_d["answered_fraction"] = float(ok[due].mean()) if due.any() else 0.0
+    est_d["answered_fraction"] = float(ok.mean()) if len(ok) else 0.0
     tr = transparency_metrics(log.f_display_N, log.f_ideal_N, dt, log.x_target_m, log.x_tool_m)
     tr_d = tr.to_dict()
     palp = [p for p in scn.parsed_task().primitives if isinstance(p, Palpate)]

@@ -30,7 +30,7 @@ from teleop.master_device import MasterDevice, clip_norm
 from teleop.metrics import percentile_ms
 from teleop.motion_scaling import MotionScaling
 from teleop.operator import ScriptedOperator
-from teleop.outside_master import OutsideMaster
+from teleop.outside_master import OUTSIDE_MASTER_KEYS, OutsideMaster
 from teleop.passivity import PassivityObserver
 from teleop.scenario import Scenario
 from teleop.smoothing import RuckigSmoother
@@ -88,9 +88,6 @@ class RunLog:
     wall_s: float = 0.0
     # the camera thread: frames made, published, dropped (realtime), render and publish times
     camera_stats: dict[str, Any] = field(default_factory=dict)
-    # (M,) bool: the observation's estimate was due within the run (lockstep: not the last
-    # frames, whose latency ends after it); empty: all
-    obs_due: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     # where the handle came from: {"kind": "scripted"} or the outside master's figures
     master_link: dict[str, Any] = field(default_factory=dict)
     # how lockstep timed the estimates (`TeleopLoop.latency_model`)
@@ -300,13 +297,20 @@ class TeleopLoop:
         )
         wall0 = time.perf_counter()
         clock.start(expected_ticks=n)
+        abandoned = True
         try:
             self._ticks(n, log, camera, pending, due, obs_seq_time, obs_pose, st, bar)
             camera.drain()  # every frame out (the recorder has them all)
-            log.obs_due = np.ones(len(log.obs_t_s), bool)
-            log.obs_due[[j for j, _, _ in pending]] = False  # due after the run's end
+            # lockstep: the last frames' estimates fall due after the run's end; collect
+            # them, so every answer is counted and scored, though none reaches the master
+            for j, _, t_obs in pending:
+                if camera.wait(j):
+                    late = self.supervisor.collect_lockstep(j, t_obs)
+                    if late is not None and 0 <= late.seq < len(log.obs_t_s):
+                        log.obs_wrench_est[late.seq] = late.wrench  # scored, never applied
+            abandoned = False
         finally:
-            camera.close()
+            camera.close(discard=abandoned)  # an error or a stop: render no more frames
             bar.close()
         log.video_frames, log.video_t_s = camera.frames, camera.frame_times_s
         log.camera_stats = {
@@ -331,7 +335,7 @@ class TeleopLoop:
         log.master_link = (
             self.master.describe()
             if isinstance(self.master, OutsideMaster)
-            else {"kind": "scripted"}
+            else {**dict.fromkeys(OUTSIDE_MASTER_KEYS), "kind": "scripted"}
         )
         log.grasp_slips = int(sim.tissue.grasp_slips)
         return log
@@ -439,7 +443,8 @@ class TeleopLoop:
                     while pending and pending[0][1] <= k:
                         j, _, t_obs = pending.popleft()
                         if camera.wait(j):
-                            answer = self.supervisor.collect_lockstep(j, t)
+                            # outages are booked at the frame's time, as the frame that failed
+                            answer = self.supervisor.collect_lockstep(j, t_obs)
                             if answer is not None:
                                 due.append((answer, t_obs, time.perf_counter()))
                     arrived = due

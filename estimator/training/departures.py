@@ -91,6 +91,17 @@ BOOKKEEPING = {
 }
 
 
+#: Fields of the CNN, which a tool-only model (case I) does not have.
+VIDEO_ONLY = {
+    "model.backbone",
+    "model.input_size_px",
+    "model.in_channels",
+    "model.feature_dim",
+    "model.cnn_dropout",
+    "model.cnn_pool_size",
+}
+
+
 def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
@@ -121,9 +132,10 @@ def departures(plan: Mapping[str, Any]) -> list[Departure]:
         if ours.get(f"{stage}.epochs") is not None and ref.get(f"{stage}.iterations"):
             ours.pop(f"{stage}.iterations", None)
             ref[f"{stage}.epochs"] = f"{ref.pop(f'{stage}.iterations')} it"
+    video_only = set() if plan["case"] != "I" else VIDEO_ONLY  # case I has no CNN
     out: list[Departure] = []
     for key in sorted(set(ours) | set(ref), key=_order):
-        if key in BOOKKEEPING or key.endswith(".case"):
+        if key in BOOKKEEPING or key in video_only or key.endswith(".case"):
             continue
         if key not in ours and not key.startswith("max_"):
             continue  # a stored plan leaves out the options that were off (the paper's)

@@ -60,7 +60,7 @@ def test_report_has_every_section(quick: QuickRun) -> None:
     assert "QUICK RUN" in quick.report and "REDUCED" in quick.report
     # every model's departures from the paper sit in the setup, beside its budget
     setup = quick.report[quick.report.find("### Departures from the paper") :]
-    assert setup and "| armax | - | orders fixed" in setup
+    assert setup and "| armax | - | Hannan-Rissanen least squares" in setup
     assert "| I-A | quick | `model.hidden` 16 (64);" in setup
 
 

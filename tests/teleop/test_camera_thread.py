@@ -92,7 +92,9 @@ def test_lockstep_is_tick_for_tick_whatever_the_estimator_takes() -> None:
         "ticks": 20,
         "applied_after_ms": pytest.approx(20.0),
     }
-    assert rep_a["estimation"]["answered_fraction"] == 1.0  # the last frame is not due
+    # the last frame's estimate falls due after the run: collected and scored all the same
+    assert rep_a["estimation"]["answered_fraction"] == 1.0
+    assert np.isnan(delay[-1]) and np.isfinite(log_a.obs_wrench_est[-1]).all()  # type: ignore[attr-defined]
     assert rep_a["timing"]["realtime_held"] is None  # lockstep has no deadlines
     # the tick never rendered: it took a snapshot per frame, the camera thread rendered it
     assert RENDERED_ON == {"camera"}
@@ -202,7 +204,7 @@ def test_pipeline_keeps_order_drops_when_behind_and_reports_failures() -> None:
     pipe.submit(_job(0))
     pipe.submit(_job(1))
     assert pipe.wait(0) is True
-    with pytest.raises(RuntimeError, match="camera thread failed: GL went away"):
+    with pytest.raises(RuntimeError, match="^GL went away$"):  # the thread's own exception
         pipe.wait(1)
     pipe.close()
     assert broken.closed

@@ -138,7 +138,10 @@ def check_fade_and_resume(
     f = np.linalg.norm(log.f_display_N, axis=1)
     assert np.all(np.isfinite(log.f_display_N))
     answered = np.all(np.isfinite(log.obs_wrench_est), axis=1)
-    t_last = float(log.obs_t_s[answered & (log.obs_t_s < t_fault)].max())
+    # the last estimate applied before the fault: its frame's time plus the lockstep latency
+    # (timing.latency_model: one camera frame by default)
+    latency_s = log.latency_model.get("applied_after_ms", 0.0) * 1e-3
+    t_last = float(log.obs_t_s[answered & (log.obs_t_s < t_fault)].max()) + latency_s
     k_fault, k_resume = round(t_fault / dt), round(t_resume / dt)
     k_zero = k_fault + int(np.argmax(f[k_fault:] <= 1e-12))
     assert f[k_zero] <= 1e-12 and k_zero < k_resume, "the display never reached zero"
@@ -162,7 +165,7 @@ def check_fade_and_resume(
     assert step.max() <= f[k_fault] * math.pi / 2 * dt / fb.fade_time_s * 1.01 + 1e-6
     # nothing is displayed until the service is back, then feedback returns
     assert np.all(f[k_zero : k_resume + 1] <= 1e-12)
-    k_back = round((t_resume + fb.fade_time_s) / dt) + 1
+    k_back = round((t_resume + latency_s + fb.fade_time_s) / dt) + 1
     assert f[k_back] > 0.5, (timeline, log.supervisor, log.link_stats)
     assert np.all(answered[log.obs_t_s >= t_resume][:5]), (log.supervisor, log.link_stats)
     return timeline

@@ -122,7 +122,7 @@ def test_an_outside_process_drives_the_loop_and_feels_the_tissue(tmp_path: Path)
             "--end-after-s",
             "5",
             "--depth",
-            "0.04",
+            "0.05",  # master: 25 mm at the slave (k_p 0.5), 5 mm into the tissue below
             "--start-s",
             "0.3",
             "--press-s",

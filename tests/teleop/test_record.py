@@ -562,11 +562,14 @@ def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
 ) -> None:
     """SIGTERM landing in a weakref callback, where Python drops the handler's SystemExit
     ("Exception ignored"), still ends the recording with 143 at the next observation and
-    leaves no file of that episode (the audit's hang: the episode ran on and was renamed)."""
-    from estimator.data.episode_file import EpisodeWriter
+    leaves no file of that episode (the audit's hang: the episode ran on and was renamed).
+    The callback runs on the loop's (main) thread, where signal handlers run: as the tick
+    hands frame 5 of the second episode to the camera thread."""
+    from teleop.camera_pipeline import CameraPipeline
 
     scns, out = tiny(tmp_path), tmp_path / "d"
-    real_append = EpisodeWriter.append_observation
+    real_submit = CameraPipeline.submit
+    seen_frame_5 = []
 
     class Referent:
         pass
@@ -576,14 +579,16 @@ def test_sigterm_dropped_inside_a_weakref_callback_still_stops_the_episode(
         for _ in range(1000):  # the handler runs here, inside the callback
             pass
 
-    def append(self: EpisodeWriter, obs: object) -> None:
-        if self.meta.episode_id.endswith("e0001") and self.n_samples == 5:
-            ref = weakref.ref(Referent(), in_callback)  # noqa: F841  (the referent dies now)
-        real_append(self, obs)  # type: ignore[arg-type]
+    def submit(self: CameraPipeline, job: object) -> bool:
+        if getattr(job, "seq", None) == 5:
+            seen_frame_5.append(True)
+            if len(seen_frame_5) == 2:  # the second episode
+                ref = weakref.ref(Referent(), in_callback)  # noqa: F841  (it dies now)
+        return real_submit(self, job)  # type: ignore[arg-type]
 
     dropped: list[object] = []
     monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_value))
-    monkeypatch.setattr(EpisodeWriter, "append_observation", append)
+    monkeypatch.setattr(CameraPipeline, "submit", submit)
     code = _record_under_sigterm_handler(scns, out)
     assert [type(e) for e in dropped] == [SystemExit]  # the first one was swallowed
     assert code == 128 + signal.SIGTERM
