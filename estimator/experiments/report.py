@@ -170,8 +170,8 @@ def _setup(results: Mapping[str, Any], paper_path: str) -> list[str]:
 
 #: ARMAX's departures: it has no training plan to compare.
 ARMAX_DEPARTURE = (
-    "Hannan-Rissanen least squares with a ridge of 1e-4 on the 8-D tool data, orders by AIC "
-    "(section 5; the paper: MATLAB's system identification, its orders not given)"
+    "Hannan-Rissanen least squares with a ridge of 1e-4 on the 8-D tool data (the paper: "
+    "MATLAB's system identification, its orders not given); orders {orders}"
 )
 
 
@@ -192,7 +192,13 @@ def _departures(results: Mapping[str, Any]) -> list[str]:
     for key, model in results["models"].items():
         plan = model.get("plan")
         if not plan:
-            rows.append([_name(key), "-", ARMAX_DEPARTURE])
+            search = model.get("order_search")
+            orders = (
+                "by AIC (section 5)"
+                if search
+                else f"fixed, not searched: {model.get('label') or 'see the model'}"
+            )
+            rows.append([_name(key), "-", ARMAX_DEPARTURE.format(orders=orders)])
             continue
         found = departures(plan)
         for d in found:
