@@ -119,13 +119,7 @@ class MasterDevice:
         Returns:
             The motor force actually applied [N], (3,).
         """
-        f_disp = np.asarray(f_display_N, dtype=float)
-        if not np.all(np.isfinite(f_disp)):
-            self.rejected_force_steps += 1
-            f_disp = np.zeros(3)
-        elif float(np.linalg.norm(f_disp)) > self.config.force_limit_N:
-            self.force_limited_steps += 1
-            f_disp = clip_norm(f_disp, self.config.force_limit_N)
+        f_disp = self.limit_motor_force(f_display_N)
         f_hand = np.asarray(f_hand_N, dtype=float)
         m, b = self.config.mass_kg, self.config.damping_N_s_per_m
         v_old = self._v
@@ -140,6 +134,19 @@ class MasterDevice:
         self._x, self._v = x_new, v_new
         self._f_applied = f_disp
         return f_disp.copy()
+
+    def limit_motor_force(self, f_display_N: FloatArray) -> FloatArray:
+        """What the motors can apply of a request [N], (3,): clipped by norm to
+        `force_limit_N` (counted in `force_limited_steps`), zero if not finite (counted in
+        `rejected_force_steps`)."""
+        f = np.asarray(f_display_N, dtype=float)
+        if not np.all(np.isfinite(f)):
+            self.rejected_force_steps += 1
+            return np.zeros(3)
+        if float(np.linalg.norm(f)) > self.config.force_limit_N:
+            self.force_limited_steps += 1
+            return clip_norm(f, self.config.force_limit_N)
+        return f
 
     @property
     def at_workspace_limit(self) -> bool:

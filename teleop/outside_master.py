@@ -31,7 +31,7 @@ import numpy as np
 
 from estimator.observation import FloatArray
 from robots.config import field
-from teleop.master_device import MasterDeviceConfig, clip_norm
+from teleop.master_device import MasterDevice, MasterDeviceConfig
 
 #: Wire version of both messages.
 MASTER_VERSION = 1
@@ -203,9 +203,10 @@ OUTSIDE_MASTER_KEYS = (
 )
 
 
-class OutsideMaster:
-    """A master device whose handle an outside program moves (the `MasterDevice` interface
-    the loop uses): the pose is the latest state received, the motors' force is sent back.
+class OutsideMaster(MasterDevice):
+    """A master device whose handle an outside program moves: `MasterDevice`'s interface and
+    force limits, but the pose is the latest state received and the motors' force is sent
+    back instead of integrated.
 
     Args:
         config: The device's limits (force limit, workspace: a pose outside it is clamped).
@@ -221,46 +222,19 @@ class OutsideMaster:
         watchdog_s: float = 0.05,
         fade_s: float = 0.1,
     ) -> None:
-        self.config = config
         self.link = link
         self.watchdog_s = watchdog_s
         self.fade_s = fade_s
-        self._lo = np.asarray(config.workspace_min_m, dtype=float)
-        self._hi = np.asarray(config.workspace_max_m, dtype=float)
-        self.reset()
+        super().__init__(config)
 
     def reset(self, position_m: FloatArray | None = None) -> None:
-        x0 = self.config.initial_position_m if position_m is None else position_m
-        self._x = np.clip(np.asarray(x0, dtype=float), self._lo, self._hi)
-        self._x_prev = self._x.copy()
-        self._v = np.zeros(3)
-        self._v_port = np.zeros(3)
-        self._f_applied = np.zeros(3)
-        self.grasp_closed = False
+        super().reset(position_m)
         self.gain = 1.0  # the watchdog's fade, 1: full force
         self.fading_ticks = 0
-        self.force_limited_steps = 0
-        self.rejected_force_steps = 0
         self.tick = 0
         self.sim_s = 0.0
         self._dt = 0.0
         self.connected = False
-
-    @property
-    def position_m(self) -> FloatArray:
-        return self._x.copy()
-
-    @property
-    def velocity_m_per_s(self) -> FloatArray:
-        return self._v.copy()
-
-    @property
-    def port_velocity_m_per_s(self) -> FloatArray:
-        return self._v_port.copy()
-
-    @property
-    def applied_force_N(self) -> FloatArray:
-        return self._f_applied.copy()
 
     def set_grasp(self, closed: bool) -> None:
         """Ignored: the grasp button is the outside device's."""
@@ -280,14 +254,7 @@ class OutsideMaster:
         self.gain = max(0.0, self.gain - step) if silent else min(1.0, self.gain + step)
         if silent:
             self.fading_ticks += 1
-        f = np.asarray(f_display_N, dtype=float)
-        if not np.all(np.isfinite(f)):
-            self.rejected_force_steps += 1
-            f = np.zeros(3)
-        elif float(np.linalg.norm(f)) > self.config.force_limit_N:
-            self.force_limited_steps += 1
-            f = clip_norm(f, self.config.force_limit_N)
-        f = f * self.gain
+        f = self.limit_motor_force(f_display_N) * self.gain
         flags = (FLAG_FADING if silent else 0) | (0 if self.connected else FLAG_NO_STATE)
         self.link.send_force(encode_force(self.tick, self.sim_s, f, self._x, flags))
         self.tick += 1
@@ -295,10 +262,6 @@ class OutsideMaster:
         self._dt = dt
         self._f_applied = f
         return f.copy()
-
-    @property
-    def at_workspace_limit(self) -> bool:
-        return bool(np.any(self._x <= self._lo) or np.any(self._x >= self._hi))
 
     def describe(self) -> dict[str, Any]:
         """For report.json: what came over the link."""

@@ -155,7 +155,7 @@ class TeleopLoop:
         # an outside program's handle (`--master zenoh`), or the virtual device the
         # scripted operator holds
         self.outside = master is not None
-        self.master: MasterDevice | OutsideMaster = master or MasterDevice(scenario.master)
+        self.master: MasterDevice = master or MasterDevice(scenario.master)
         self.operator = ScriptedOperator(scenario.parsed_task(), scenario.operator)
         self.scaling = MotionScaling(scenario.scaling)
         self.slave_limits = scenario.slave_target_limits()
