@@ -446,12 +446,32 @@ def _armax(results: Mapping[str, Any], paper: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _peepholes(results: Mapping[str, Any]) -> str:
+    """Whether the LSTM-CIFG and vanilla LSTM arms have peepholes, from their plans."""
+    plans = {
+        cell: (results["models"].get(key) or {}).get("plan") or {}
+        for cell, key in (("cifg", "III-A"), ("lstm", "III-A lstm"))
+    }
+    arms = {cell: (plan.get("model") or {}).get("peephole") for cell, plan in plans.items()}
+    if None in arms.values():
+        return "The GRU has no peepholes."
+    if arms["cifg"] == arms["lstm"]:
+        return (
+            f"Peepholes {'on' if arms['cifg'] else 'off'} in both the LSTM-CIFG and the vanilla "
+            f"LSTM (the `{plans['cifg'].get('preset')}` preset's choice); the GRU has none."
+        )
+    return (
+        f"Peepholes differ: LSTM-CIFG {'on' if arms['cifg'] else 'off'}, vanilla LSTM "
+        f"{'on' if arms['lstm'] else 'off'}; the GRU has none."
+    )
+
+
 def _cells(results: Mapping[str, Any]) -> list[str]:
     lines = ["## 6. Vanilla LSTM vs LSTM-CIFG vs GRU (section 5.3)", ""]
     lines += [
         "Case III-A, the same shared CNN, stage-2 budget and seed; only the cell differs. "
         "Test means over the six components, PCC / RMSE (+/-5); held-out = the split of the "
-        "training directory after the last epoch.",
+        f"training directory after the last epoch. {_peepholes(results)}",
         "",
     ]
     rows = []

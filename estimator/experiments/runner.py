@@ -4,7 +4,8 @@ What is trained, into ``<work>/models/`` (each a normal `estimator train` model)
 
 - one compact CNN (stage 1), shared by cases II and III, or a trained one reused;
 - the LSTM-CIFG of the six cases I-A ... III-B (stage 2 only for II and III);
-- case III-A with a vanilla LSTM and with a GRU cell (§5.3);
+- case III-A with a vanilla LSTM and with a GRU cell (§5.3); the vanilla LSTM has the
+  preset's peepholes as the LSTM-CIFG has (`TrainingPlan.with_cell`), the GRU none;
 - the ARMAX baseline on the same split (§4.4);
 - a REDUCED VGG16 case III-A (the paper's backbone on a CPU budget).
 
@@ -222,7 +223,7 @@ class Study:
             reuse = self.cnn_from if case != "I" else None
             self._train(key, case=case, loss=loss, reuse_cnn=reuse)
         self.clock.lap("six cases (stage 2)")
-        for cell in CELLS[1:]:
+        for cell in CELLS[1:]:  # the preset's peepholes in "lstm" as in "cifg"; "gru" has none
             self._train(f"III-A {cell}", case="III", loss="A", cell=cell, reuse_cnn=self.cnn_from)
         self.clock.lap("cells")
         armax_opts = self._options("armax", case="armax", overwrite=True)  # refitted each run

@@ -66,7 +66,8 @@ class RCNNConfig:
         layers: Recurrent layers (paper: 2).
         cell: Recurrent cell in `CELLS`: "cifg" (paper), "lstm" or "gru".
         dropout: Dropout at each recurrent layer's output (paper: 0.75 for I, 0.25 else).
-        peephole: Peephole connections in the CIFG cell.
+        peephole: Diagonal peephole connections in the "cifg" and "lstm" cells (the paper's
+            LSTM had them); the "gru" cell has none, so it is refused there.
         tool_dim: Width of phi_tool (8: [P, Lambda, theta, s]; the paper used 4).
         time_steps: Training sequence length T (paper: 64); the model itself runs any length.
         tool_velocity_gain: 0 (the paper): phi_tool is the normalized X_tool. > 0: three more
@@ -100,7 +101,11 @@ class RCNNConfig:
     layers: int = config_field(2, min=1)
     cell: str = config_field("cifg", choices=tuple(CELLS))
     dropout: float = config_field(0.25, min=0.0, lt=1.0)
-    peephole: bool = False
+    peephole: bool = config_field(
+        False,
+        help="diagonal peephole connections in the LSTM-CIFG or vanilla LSTM cell (the paper's; "
+        "the GRU has none)",
+    )
     tool_dim: int = config_field(TOOL_DIM, min=1)
     time_steps: int = config_field(
         64,
@@ -128,6 +133,8 @@ class RCNNConfig:
             raise ValueError(
                 f"feature_dim: vgg16 extracts FC7, so it must be {FC_DIM}, got {self.feature_dim}"
             )
+        if self.peephole and self.cell == "gru":
+            raise ValueError("peephole: the 'gru' cell has no peepholes; use cell 'cifg' or 'lstm'")
         if self.tool_readout and not self.uses_tool:
             raise ValueError(f"tool_readout: case {self.case} has no tool data to read out")
         lengths = {"tool": self.tool_dim, "wrench": 6}
@@ -162,7 +169,8 @@ class RCNNConfig:
 
     @classmethod
     def paper(cls, case: str = "III", backbone: str = "vgg16") -> RCNNConfig:
-        """The paper's settings for `case` (tables 2 and 3); "compact" keeps its own CNN size."""
+        """The paper's settings for `case` (tables 2 and 3, the LSTM-CIFG with peepholes);
+        "compact" keeps its own CNN size."""
         if case not in PAPER_TABLE3:
             raise ValueError(f"case: unknown {case!r}; choose from {sorted(PAPER_TABLE3)}")
         rec = PAPER_TABLE3[case]
@@ -176,6 +184,7 @@ class RCNNConfig:
             layers=rec.layers,
             dropout=rec.dropout,
             time_steps=rec.time_steps,
+            peephole=True,
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -1,8 +1,9 @@
 """`RecurrentRegressor`: stacked recurrent cells (LSTM-CIFG by default) and a linear 6-D head.
 
 `CIFGCell` is the paper's choice (Greff et al. 2016): an LSTM whose forget gate is coupled to
-its input gate, f = 1 - i, which saves one gate of parameters and compute. Vanilla LSTM and GRU
-cells (the paper's rejected alternatives) reuse torch's own cells.
+its input gate, f = 1 - i, which saves one gate of parameters and compute. The vanilla LSTM
+(the paper's rejected alternative, with the same optional peepholes) keeps torch's cell's
+weights; the GRU (the other one) is torch's and has no peepholes.
 """
 
 from __future__ import annotations
@@ -124,18 +125,53 @@ class CIFGCell(nn.Module):
 
 
 class LSTMCell(nn.Module):
-    """Vanilla LSTM cell (torch's, no peepholes) behind the `CIFGCell` step signature."""
+    """Vanilla LSTM cell behind the `CIFGCell` step signature, with optional peepholes.
+
+    Without peepholes it is torch's `nn.LSTMCell` (fused; its parameters ``cell.weight_ih``,
+    ``cell.weight_hh``, ``cell.bias_ih``, ``cell.bias_hh``, as the models saved before the
+    option hold). With them (Gers & Schmidhuber 2000; the vanilla LSTM of Greff et al. 2016,
+    which the paper compared) the step is computed here from the same weights, gate rows
+    [i, f, g, o] as torch's, plus the diagonal peephole weights ``peep_i``, ``peep_f``,
+    ``peep_o`` (zero at the start, where it equals torch's cell)::
+
+        i = sigma(W_i x + b_ii + R_i h + b_hi + p_i * c_prev)
+        f = sigma(W_f x + b_if + R_f h + b_hf + p_f * c_prev)
+        g = tanh(W_g x + b_ig + R_g h + b_hg)
+        c = f * c_prev + i * g
+        o = sigma(W_o x + b_io + R_o h + b_ho + p_o * c)
+        h = o * tanh(c)
+
+    Args:
+        input_dim: Input features D.
+        hidden: Cells H.
+        peephole: Add the diagonal peephole weights p_i, p_f, p_o.
+    """
 
     def __init__(self, input_dim: int, hidden: int, peephole: bool = False) -> None:
         super().__init__()
-        if peephole:
-            raise ValueError("the vanilla 'lstm' cell has no peepholes; use cell='cifg'")
         self.cell = nn.LSTMCell(input_dim, hidden)
+        self.peep_i: nn.Parameter | None = None
+        self.peep_f: nn.Parameter | None = None
+        self.peep_o: nn.Parameter | None = None
+        if peephole:
+            self.peep_i = nn.Parameter(torch.zeros(hidden))
+            self.peep_f = nn.Parameter(torch.zeros(hidden))
+            self.peep_o = nn.Parameter(torch.zeros(hidden))
 
     def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
         """One step from x (B, D), h and c (B, H); returns new h and c, (B, H) each."""
-        h_new, c_new = self.cell(x, (h, c))
-        return h_new, c_new
+        if self.peep_i is None or self.peep_f is None or self.peep_o is None:
+            h_new, c_new = self.cell(x, (h, c))
+            return h_new, c_new
+        cell = self.cell
+        # (B, 4H), rows [i, f, g, o] as torch's
+        gates = x @ cell.weight_ih.T + cell.bias_ih + h @ cell.weight_hh.T + cell.bias_hh
+        a_i, a_f, a_g, a_o = gates.chunk(4, dim=-1)
+        i = torch.sigmoid(a_i + self.peep_i * c)
+        f = torch.sigmoid(a_f + self.peep_f * c)
+        c_new = f * c + i * torch.tanh(a_g)
+        o = torch.sigmoid(a_o + self.peep_o * c_new)
+        return o * torch.tanh(c_new), c_new
 
 
 class GRUCell(nn.Module):
@@ -144,7 +180,10 @@ class GRUCell(nn.Module):
     def __init__(self, input_dim: int, hidden: int, peephole: bool = False) -> None:
         super().__init__()
         if peephole:
-            raise ValueError("the 'gru' cell has no peepholes; use cell='cifg'")
+            raise ValueError(
+                "the 'gru' cell has no peepholes (no cell state for them to read); use "
+                "peephole=False, or cell='cifg' or 'lstm'"
+            )
         self.cell = nn.GRUCell(input_dim, hidden)
 
     def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
@@ -177,7 +216,7 @@ class RecurrentRegressor(nn.Module):
         layers: Stacked layers (paper: 2).
         cell: "cifg" (paper), "lstm" or "gru".
         dropout: Dropout probability at the output of every layer (paper: 0.75 / 0.25).
-        peephole: Peephole connections (CIFG only).
+        peephole: Diagonal peephole connections ("cifg" and "lstm"; the GRU has none).
         readout_inputs: m, the trailing input columns of the input-linear head term
             (0: the paper's linear head only).
 

@@ -34,6 +34,8 @@ REASONS: dict[str, str] = {
     "model.dropout": "case I: with table 3's 0.75 the tool-only LSTM's held-out mean PCC stayed "
     "at 0.20 (0.54 with 0.1)",
     "model.cell": "the cell comparison of section 5.3",
+    "model.peephole": "peepholes off (the cpu and quick presets' choice, or --no-peephole), as "
+    "in every model they trained so far, the shipped ones included; with vs without: pending",
     "model.time_steps": "a shorter or longer training window (--time-steps)",
     "model.tool_velocity_gain": "velocity inputs, gain x dP of the normalized tip position: the "
     "LSTM did not learn the drag forces from positions that move ~0.01 units per step",
@@ -70,11 +72,6 @@ REASONS: dict[str, str] = {
 
 #: What the paper did that even the `paper` preset does not: field -> (the paper's, reason).
 PAPER_PRESET_DEPARTURES: dict[str, tuple[Any, str]] = {
-    "model.peephole": (
-        True,
-        "peephole connections off: the paper's vanilla LSTM had them (section 5.3) and its "
-        "CIFG is Greff et al.'s variant of that LSTM",
-    ),
     "model.tool_dim": (
         4,
         "the full 8-D X_tool [P, Lambda, theta, s], the paper's general case (its experiments, "
@@ -139,6 +136,8 @@ def departures(plan: Mapping[str, Any]) -> list[Departure]:
             continue
         if key not in ours and not key.startswith("max_"):
             continue  # a stored plan leaves out the options that were off (the paper's)
+        if key == "model.peephole" and ours.get("model.cell") == "gru":
+            continue  # the GRU has no peepholes; its cell is the departure
         a, b = ours.get(key), ref.get(key)
         if a == b:
             continue

@@ -28,13 +28,16 @@ def _episode_list(text: str) -> tuple[str, ...]:
     return tuple(t for t in text.split(",") if t)
 
 
-def _preset_override(cls: type, name: str, metavar: str = "", flag: str = "") -> Any:
+def _preset_override(
+    cls: type, name: str, metavar: str = "", flag: str = "", default: str = ""
+) -> Any:
     """A TrainOptions field that overrides field `name` of the plan's `cls` (a stage or the
     model config): None keeps the preset's value; the bounds and help are `name`'s own,
-    declared once there."""
+    declared once there. `default` says what the presets choose where it is not the field's
+    own default."""
     source = {f.name: f for f in dataclasses.fields(cls)}[name]
     meta = dict(source.metadata)
-    meta["help"] = f"{meta.get('help', name)} (default: the preset's, {source.default})"
+    meta["help"] = f"{meta.get('help', name)} (default: the preset's, {default or source.default})"
     if metavar:
         meta["metavar"] = metavar
     if flag:
@@ -60,6 +63,9 @@ class TrainOptions:
         reuse_cnn: Skip stage 1 and take the trained CNN of this model (case II/III) or of a
             run's finished ``cnn`` checkpoint (`cnn_reuse`); its plan's stage 1 is recorded.
         cell: Recurrent cell instead of the preset's LSTM-CIFG ("lstm", "gru").
+        peephole: Peephole connections in the LSTM-CIFG or vanilla LSTM, or not
+            (`RCNNConfig.peephole`; None: the preset's, on in `paper`, off in `cpu` and
+            `quick`; the GRU has none).
         video_dropout: Stage 2's dropout on phi_video instead of the preset's
             (`LSTMStageConfig.video_dropout`).
         stored_state: Stage 2's windows start from stored states instead of zeros, or not
@@ -133,6 +139,9 @@ class TrainOptions:
         None,
         choices=tuple(sorted(CELLS)),
         help="recurrent cell instead of the paper's LSTM-CIFG (cifg)",
+    )
+    peephole: bool | None = _preset_override(
+        RCNNConfig, "peephole", default="on in paper, off in cpu and quick"
     )
     video_dropout: float | None = _preset_override(LSTMStageConfig, "video_dropout", "P")
     stored_state: bool | None = _preset_override(LSTMStageConfig, "stored_state")

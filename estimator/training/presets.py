@@ -5,11 +5,12 @@ hyper-parameters of both stages. Presets are a name registry (`PRESETS`):
 
 - ``paper``: tables 2 and 3 exactly (RMSProp; CNN lr 1e-5, batch 50, dropout 0.5, alpha 0.8,
   eps 0.01, 100k iterations at 224 px; LSTM lr 0.0025, batch 512, T = 64, the iterations of
-  table 3 for the case and loss). Meant for a GPU host.
+  table 3 for the case and loss), with peephole connections in the LSTM-CIFG (and a vanilla
+  LSTM chosen instead; a GRU has none). Meant for a GPU host.
 - ``cpu``: a budget for 2 CPU cores and ~40 episodes of ~10 s at 50 fps. The compact CNN at
   112 px trains in well under 40 min. VGG16 gets a *reduced* budget (96 px input instead of
   224, 300 x 16 frames instead of 100k x 50, at most 8 training and 4 held-out episodes): its
-  plan, the saved model and every metrics file say "reduced".
+  plan, the saved model and every metrics file say "reduced". Peepholes off (`CPU_PEEPHOLE`).
 - ``quick``: seconds, for tests and CI; the numbers mean nothing.
 
 `TrainingPlan.fidelity` says how far a plan is from the paper: "paper" (the paper's networks
@@ -281,8 +282,17 @@ class TrainingPlan:
         return dataclasses.replace(self, model=dataclasses.replace(self.model, tool_readout=on))
 
     def with_cell(self, cell: str) -> TrainingPlan:
-        """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`)."""
-        return dataclasses.replace(self, model=dataclasses.replace(self.model, cell=cell))
+        """This plan with another recurrent cell ("cifg", "lstm", "gru"; `models.CELLS`). The
+        LSTM-CIFG and the vanilla LSTM keep the plan's peepholes, so a comparison of the two
+        differs in the cell only; the GRU has none (`RCNNConfig.peephole` off)."""
+        peephole = self.model.peephole and cell != "gru"
+        model = dataclasses.replace(self.model, cell=cell, peephole=peephole)
+        return dataclasses.replace(self, model=model)
+
+    def with_peephole(self, on: bool) -> TrainingPlan:
+        """This plan with (or without) peephole connections (`RCNNConfig.peephole`); refused
+        for the GRU cell, which has none."""
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, peephole=on))
 
     def with_episode_limits(
         self, max_train: int | None = None, max_heldout: int | None = None
@@ -340,11 +350,18 @@ def _recurrent_table3(case: str) -> dict[str, Any]:
 #: the paper preset keep a constant step: with the cosine, case I's held-out mean PCC after
 #: 40 epochs was 0.62 instead of 0.83 (docs/results/training_log.md).
 CPU_LR_FINAL_FRACTION = 0.05
+#: `RCNNConfig.peephole` of the cpu plans (the paper's LSTM: True). Off, as in every model the
+#: cpu preset has trained so far, the shipped ones included; whether they help here is still to
+#: be measured (`estimator train --peephole` against without, same data and seed:
+#: docs/training.md).
+CPU_PEEPHOLE = False
 
 
 def _cpu_vgg16(case: str, loss: str) -> TrainingPlan:
     """A reduced VGG16: the paper's network at 96 px, a few hundred steps on few episodes."""
-    model = dataclasses.replace(RCNNConfig.paper(case, "vgg16"), input_size_px=96)
+    model = dataclasses.replace(
+        RCNNConfig.paper(case, "vgg16"), input_size_px=96, peephole=CPU_PEEPHOLE
+    )
     cnn = CNNStageConfig(
         learning_rate=1e-5,
         batch_frames=16,
@@ -399,6 +416,7 @@ def _cpu(case: str, loss: str, backbone: str) -> TrainingPlan:
         tool_velocity_gain=TOOL_VELOCITY_GAIN,
         # only where tool data sits beside video; case I has nothing to balance it against
         tool_input_scale=CPU_TOOL_INPUT_SCALE if case == "III" else 1.0,
+        peephole=CPU_PEEPHOLE,
         **rec,
     )
     cnn: CNNStageConfig | None = None
@@ -442,7 +460,11 @@ def _quick(case: str, loss: str, backbone: str) -> TrainingPlan:
     rec["hidden"] = 16
     if vgg:
         model = dataclasses.replace(
-            RCNNConfig.paper(case, "vgg16"), input_size_px=32, time_steps=32, **rec
+            RCNNConfig.paper(case, "vgg16"),
+            input_size_px=32,
+            time_steps=32,
+            peephole=False,
+            **rec,
         )
     else:
         model = RCNNConfig(

@@ -284,7 +284,11 @@ def _train(opts: TrainOptions, ctx: DistContext) -> TrainResult:
         opts.cnn_epochs, opts.cnn_iterations, opts.lstm_epochs, opts.lstm_iterations
     )
     if opts.cell is not None:
-        plan = plan.with_cell(opts.cell)
+        plan = plan.with_cell(opts.cell)  # the GRU drops the preset's peepholes
+    if opts.peephole is not None:
+        if opts.peephole and plan.model.cell == "gru":
+            raise ValueError("--peephole: the GRU cell has no peepholes; use --cell cifg or lstm")
+        plan = plan.with_peephole(opts.peephole)
     if opts.video_dropout is not None:
         plan = plan.with_video_dropout(opts.video_dropout)
     if opts.tool_position_jitter_m is not None:

@@ -19,19 +19,20 @@ def test_the_paper_preset_departs_only_where_it_says_so() -> None:
             backbone = "compact" if case == "I" else "vgg16"
             found = _fields(resolve_plan("paper", case, loss, backbone).to_dict())
             assert set(found) == set(PAPER_PRESET_DEPARTURES), (case, loss, found)
-            assert found["model.peephole"] == (False, True)
+            assert "model.peephole" not in found  # the paper preset has the peepholes
 
 
 def test_the_cpu_preset_names_each_departure_with_the_papers_value() -> None:
-    """cpu III-A: the compact CNN, velocity inputs, the x4 tool scale, rho(x) = x in stage 1,
-    augmentation, and its budgets in epochs against the paper's iterations; bookkeeping is
-    not listed; every listed field has a reason."""
+    """cpu III-A: the compact CNN, velocity inputs, the x4 tool scale, no peepholes, rho(x) =
+    x in stage 1, augmentation, and its budgets in epochs against the paper's iterations;
+    bookkeeping is not listed; every listed field has a reason."""
     found = _fields(resolve_plan("cpu", "III", "A").to_dict())
     assert found["model.backbone"] == ("compact", "vgg16")
     assert found["model.input_size_px"] == (112, 224)
     assert found["model.tool_velocity_gain"] == (20.0, 0.0)
     assert found["model.tool_input_scale"] == (4.0, 1.0)
     assert found["cnn.loss_log_rho"] == (False, True)
+    assert found["model.peephole"] == (False, True)  # peepholes off
     assert found["cnn.epochs"] == (8, "100000 it") and "cnn.iterations" not in found
     assert found["lstm.epochs"] == (40, "57900 it")
     assert found["lstm.window_stride"] == (8, 1)

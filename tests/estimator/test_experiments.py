@@ -121,6 +121,17 @@ def test_stage_one_is_trained_once_and_shared(quick: QuickRun) -> None:
     assert models["III-A gru"]["plan"]["model"]["cell"] == "gru"
 
 
+def test_the_cell_comparison_gives_both_lstms_the_presets_peepholes(quick: QuickRun) -> None:
+    """The LSTM-CIFG and vanilla LSTM arms share the preset's peephole choice (the quick
+    preset's: off), the GRU has none, and section 6 says so."""
+    models = quick.results["models"]
+    arms = {k: models[k]["plan"]["model"]["peephole"] for k in ("III-A", "III-A lstm", "III-A gru")}
+    assert arms == {"III-A": False, "III-A lstm": False, "III-A gru": False}
+    cells = quick.report[quick.report.find("## 6. ") :]
+    assert "Peepholes off in both the LSTM-CIFG and the vanilla LSTM (the `quick` preset's" in cells
+    assert "the GRU has none" in cells
+
+
 def test_zero_noise_reproduces_the_clean_scores(quick: QuickRun) -> None:
     """The noise sweep at sigma = 0 gives exactly the clean test metrics of the same models."""
     noise = quick.results["noise"]

@@ -360,12 +360,14 @@ def test_recurrent_step_equals_forward(cell: str) -> None:
     assert torch.equal(torch.stack(steps, 1), y)
 
 
-def test_recurrent_rejects_unknown_cell_and_lstm_peepholes() -> None:
-    """Unknown cell names and peepholes on torch's cells raise ValueError."""
+def test_recurrent_rejects_unknown_cell_and_gru_peepholes() -> None:
+    """Unknown cell names and peepholes on the GRU (which has none) raise ValueError; the
+    LSTM-CIFG and the vanilla LSTM take them (tests/estimator/test_peephole.py)."""
     with pytest.raises(ValueError, match="unknown cell"):
         RecurrentRegressor(3, 4, cell="rnn")
     with pytest.raises(ValueError, match="peephole"):
-        RecurrentRegressor(3, 4, cell="lstm", peephole=True)
+        RecurrentRegressor(3, 4, cell="gru", peephole=True)
+    assert RecurrentRegressor(3, 4, cell="lstm", peephole=True).peephole
 
 
 def test_paper_table3_defaults() -> None:
@@ -445,6 +447,7 @@ def test_rcnn_config_paper_and_round_trip() -> None:
     config = RCNNConfig.paper("I")
     assert (config.backbone, config.input_size_px, config.feature_dim) == ("vgg16", 224, 4096)
     assert (config.hidden, config.layers, config.dropout, config.cnn_dropout) == (64, 2, 0.75, 0.5)
+    assert config.cell == "cifg" and config.peephole  # the paper's LSTM has peepholes
     custom = dataclasses.replace(config, normalization={"wrench_scale": [2.0] * 6})
     assert RCNNConfig.from_dict(custom.to_dict()) == custom
 
@@ -463,6 +466,7 @@ def test_rcnn_config_paper_and_round_trip() -> None:
         ({"normalization": [1.0]}, "normalization"),
         ({"normalization": {"tool_scale": ["a"] * 8}}, "normalization"),
         ({"peephole": "yes"}, "peephole"),
+        ({"cell": "gru", "peephole": True}, "peephole"),
         ({"colour": "red"}, "colour"),
     ],
 )
