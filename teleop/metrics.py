@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -338,3 +339,32 @@ def stale_time_s(age_s: FloatArray, max_age_s: float, dt_s: float) -> float:
     """
     a = np.asarray(age_s, dtype=float).reshape(-1)
     return float(np.count_nonzero(~(a <= max_age_s)) * dt_s)
+
+
+def opposing_force_rms_N(
+    f_display_N: FloatArray, v_master_m_per_s: FloatArray, min_speed_m_per_s: float = 1e-4
+) -> float:
+    """RMS of the displayed force's component against the master's motion [N], over the
+    ticks given (0 on ticks slower than `min_speed_m_per_s`): how hard the display holds the
+    hand back. On a retract from tissue the ideal display pushes the hand out (a component
+    along the motion), so what opposes it is drag (`transparency.retract_drag_N`)."""
+    f = np.asarray(f_display_N, dtype=float).reshape(-1, 3)
+    v = np.asarray(v_master_m_per_s, dtype=float).reshape(-1, 3)
+    if len(f) == 0:
+        return math.nan
+    speed = np.linalg.norm(v, axis=1)
+    moving = speed > min_speed_m_per_s
+    against = np.zeros(len(f))
+    against[moving] = np.maximum(
+        -np.einsum("ij,ij->i", f[moving], v[moving]) / speed[moving], 0.0
+    )
+    return float(np.sqrt(np.mean(against**2)))
+
+
+def last_phase_ticks(phases: Sequence[str], name: str) -> np.ndarray:
+    """Indices of the last contiguous run of ticks in phase `name` (empty if none)."""
+    idx = np.flatnonzero(np.asarray(phases) == name)
+    if len(idx) == 0:
+        return idx
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    return idx[breaks[-1] + 1 :] if len(breaks) else idx

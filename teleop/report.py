@@ -21,6 +21,8 @@ from teleop.metrics import (  # noqa: E402
     PASSIVITY_EPSILON_J,
     estimation_metrics,
     impedance_ratio,
+    last_phase_ticks,
+    opposing_force_rms_N,
     oscillation_index,
     passivity_summary,
     peak_norm,
@@ -98,6 +100,16 @@ def build_report(
                 log.f_hand_N, log.v_master_m_s, log.f_env_N, log.v_tool_m_s, dt, f, k_f, k_p
             )
         tr_d["impedance_ratio"] = ratios
+    drift = np.linalg.norm(log.slave_drift_m, axis=1) if len(log.slave_drift_m) else np.zeros(1)
+    # bilateral passivity: how far the slave-side controller moved the slave off the command
+    tr_d["position_drift_m"] = float(drift.max())
+    tr_d["position_drift_final_m"] = float(drift[-1])
+    retract = last_phase_ticks(log.phase, "approach")  # every task ends leaving the tissue
+    tr_d["retract_drag_N"] = (
+        opposing_force_rms_N(log.f_display_N[retract], log.v_master_m_s[retract])
+        if len(retract)
+        else None
+    )
     throughput = port_throughput_J(
         log.f_hand_N, log.v_master_m_s, log.f_env_N, log.v_tool_m_s, k_f, k_p, dt
     )
@@ -110,7 +122,12 @@ def build_report(
         "throughput_J": throughput,
         "oscillation_index": oscillation_index(log.f_display_N, dt),
         "pc_active_fraction": float(np.mean(log.pc_active)) if len(log.pc_active) else 0.0,
-        "passivity_controller": bool(scn.feedback.passivity.enabled),
+        "passivity_controller": scn.feedback.passivity.active_mode != "off",
+        "passivity_mode": scn.feedback.passivity.active_mode,
+        "slave_pc_active_fraction": float(np.mean(log.slave_pc_active))
+        if len(log.slave_pc_active)
+        else 0.0,
+        "slave_passivity": log.slave_passivity or None,
     }
     safety = safety_metrics(log.f_display_N, dt).to_dict()
     safety["force_limit_N"] = scn.master.force_limit_N
@@ -424,7 +441,10 @@ def plot_energy(log: RunLog, scn: Scenario, path: Path, epsilon_J: float) -> Non
         "two_port": "acting on its own ledger, the two-port with the estimates",
         "two_port_true": f"acting on the same ledger, {METRIC_LEDGER}",
     }
-    pc_text = f"on, {ledger.get(pc.observer, pc.observer)}" if pc.enabled else "off"
+    mode = pc.active_mode
+    pc_text = f"on, {ledger.get(pc.observer, pc.observer)}" if mode != "off" else "off"
+    if mode == "bilateral":
+        pc_text += f"; bilateral, slave side observing {pc.slave_observer}"
     a0.set_title(
         f"{scn.name}: {verdict} by E(n), {METRIC_LEDGER}: min E = {e_min * 1e3:.3g} mJ\n"
         f"passivity controller {pc_text}",

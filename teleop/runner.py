@@ -31,7 +31,7 @@ from teleop.metrics import percentile_ms
 from teleop.motion_scaling import MotionScaling
 from teleop.operator import ScriptedOperator
 from teleop.outside_master import OUTSIDE_MASTER_KEYS, OutsideMaster
-from teleop.passivity import PassivityObserver
+from teleop.passivity import EstimateForceObserver, PassivityObserver, SlavePassivityController
 from teleop.scenario import Scenario
 from teleop.smoothing import RuckigSmoother
 
@@ -53,7 +53,7 @@ class RunLog:
     f_ideal_N: np.ndarray  # (N, 3) k_f R_ms F_e (true), master frame
     f_env_N: np.ndarray  # (N, 3) tissue on instrument, world (= slave) frame
     x_target_m: np.ndarray  # (N, 3) scaled master, slave frame
-    x_ref_m: np.ndarray  # (N, 3) ruckig output
+    x_ref_m: np.ndarray  # (N, 3) impedance reference: ruckig's output (plus the slave drift)
     x_tool_m: np.ndarray  # (N, 3) tool tip
     v_tool_m_s: np.ndarray  # (N, 3)
     wrench_true: np.ndarray  # (N, 6) sensor frame
@@ -82,6 +82,13 @@ class RunLog:
     estimate_age_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     # (N,) bool: the slave target lay outside `slave_limits` and was clamped onto them
     slave_limited: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # (N, 3) bilateral passivity: the impedance reference minus ruckig's commanded position
+    # (the slave-side controller's position drift) [m]; zeros in the other modes
+    slave_drift_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    # (N,) bool: the slave-side passivity controller corrected the motion on that tick
+    slave_pc_active: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # the slave-side controller's energy figures at the end of the run (bilateral only)
+    slave_passivity: dict[str, Any] = field(default_factory=dict)
     master_limited_steps: int = 0
     # times the grasped tissue slipped out of the jaws (the pull beat the grip, robots.tissue)
     grasp_slips: int = 0
@@ -205,6 +212,25 @@ class TeleopLoop:
         )
         self.on_observation = on_observation
         self.all_cameras = all_cameras
+        # bilateral passivity: the slave-side controller, trading energy with the master
+        # port's ledger; the slave's news reaches the master with the estimates' delay
+        pc = scenario.feedback.passivity
+        self.slave_pc: SlavePassivityController | None = None
+        self.slave_observer = EstimateForceObserver(pc.max_contact_stiffness_N_per_m)
+        if pc.active_mode == "bilateral":
+            delay_ticks = (
+                self.latency_ticks
+                if scenario.clock.kind != "realtime"
+                else math.ceil(
+                    ((scenario.clock.latency_ms or 0.0) * 1e-3 + self.obs_every * self.dt)
+                    / self.dt
+                    - 1e-9
+                )
+            )
+            self.slave_pc = SlavePassivityController(
+                pc, self.feedback.passivity, self.scaling.k_f, self.scaling.k_p, self.dt,
+                delay_ticks,
+            )
 
     def close(self) -> None:
         self.sim.close()
@@ -265,6 +291,8 @@ class TeleopLoop:
             energy_J=np.full(n, 0.0),
             pc_active=np.full(n, False),
             slave_limited=np.full(n, False),
+            slave_drift_m=z3(),
+            slave_pc_active=np.full(n, False),
             pc_damping=np.full(n, 0.0),
             phase=[""] * n,
             tick_wall_s=np.full(n, 0.0),
@@ -279,8 +307,9 @@ class TeleopLoop:
         # lockstep: frames whose estimates are still to apply, (seq, due tick, capture t)
         pending: collections.deque[tuple[int, int, float]] = collections.deque()
         due: list[tuple[WrenchEstimate, float, float]] = []
-        # seq -> (R_world_sensor, tool motion over the frame) for the two-port energy ledger
-        obs_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # seq -> (R_world_sensor, tool motion over the frame, tool position) for the energy
+        # ledgers of the two-port observer and the slave-side controller
+        obs_pose: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         sim.set_jaw(open_=False)
         st = sim.state()
         self.supervisor.reset()
@@ -338,6 +367,18 @@ class TeleopLoop:
             else {**dict.fromkeys(OUTSIDE_MASTER_KEYS), "kind": "scripted"}
         )
         log.grasp_slips = int(sim.tissue.grasp_slips)
+        spc = self.slave_pc
+        if spc is not None:
+            log.slave_passivity = {
+                "observer": self.scn.feedback.passivity.slave_observer,
+                "delay_ticks": spc.delay_ticks,
+                "active_fraction": spc.active_fraction,
+                "drawn_from_master_J": spc.drawn_J,
+                "sent_to_master_J": spc.sent_J,
+                "in_transit_J": spc.in_transit_J,
+                "min_tank_J": spc.min_tank_J,
+                "max_drift_m": spc.max_drift_m,
+            }
         return log
 
     def _ticks(
@@ -348,7 +389,7 @@ class TeleopLoop:
         pending: collections.deque[tuple[int, int, float]],
         due: list[tuple[WrenchEstimate, float, float]],
         obs_seq_time: dict[int, tuple[float, float]],
-        obs_pose: dict[int, tuple[np.ndarray, np.ndarray]],
+        obs_pose: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
         st: SlaveState,
         bar: tqdm[Any],
     ) -> None:
@@ -361,6 +402,12 @@ class TeleopLoop:
         jaw_open = False
         last_obs_tip = st.tip_pos_m.copy()
         no_hand = np.zeros(3)
+        spc, slave_obs = self.slave_pc, self.slave_observer
+        true_slave_force = scn.feedback.passivity.slave_observer == "true_force"
+        if spc is not None:
+            spc.reset()
+            slave_obs.reset()
+        drift = np.zeros(3)
         for k in range(n):
             t = k * dt
             tick0 = time.perf_counter()
@@ -395,16 +442,28 @@ class TeleopLoop:
                 # bounded on the slave side before smoothing, so the reference stays inside
                 x_cmd = self.slave_limits.clamp(x_target)
                 ref = self.smoother.update(x_cmd.position_m)
+                x_ref, v_ref = ref.position[:3], ref.velocity[:3]
+                slave_active = False
+                if spc is not None:  # the slave side of bilateral passivity
+                    f_port = (
+                        st.force_world_N if true_slave_force else slave_obs.force(st.tip_pos_m)
+                    )
+                    act = spc.command(x_ref, v_ref, f_port, st.tip_vel_m_s)
+                    x_ref, v_ref, drift = act.position_m, act.velocity_m_per_s, act.drift_m
+                    slave_active = act.active
             with clock.section("control"):
                 tau = self.controller.torque(
-                    st.q,
-                    st.dq,
-                    PoseReference(ref.position[:3], DOWN, ref.velocity[:3], np.zeros(3)),
+                    st.q, st.dq, PoseReference(x_ref, DOWN, v_ref, np.zeros(3))
                 )
             with clock.section("physics"):
                 sim.step(tau)
                 st = sim.state()
             f_env = st.force_world_N
+            if spc is not None:
+                spc.record(
+                    f_env if true_slave_force else slave_obs.force(st.tip_pos_m),
+                    st.tip_vel_m_s,
+                )
             energy = self.observer.update(
                 f_hand, self.master.port_velocity_m_per_s, f_env, st.tip_vel_m_s
             )
@@ -427,7 +486,11 @@ class TeleopLoop:
                     )
                 obs_seq_time[j] = (t, time.perf_counter())
                 log.obs_t_s[j] = t
-                obs_pose[j] = (st.rotation_world_sensor, st.tip_pos_m - last_obs_tip)
+                obs_pose[j] = (
+                    st.rotation_world_sensor,
+                    st.tip_pos_m - last_obs_tip,
+                    st.tip_pos_m.copy(),
+                )
                 last_obs_tip = st.tip_pos_m.copy()
                 log.obs_wrench_true[j] = st.wrench_sensor
                 if not realtime:
@@ -459,6 +522,8 @@ class TeleopLoop:
                         info = obs_pose.get(est.seq)
                         if info is not None:
                             self.feedback.book_slave_port(est.wrench, info[0], info[1])
+                            if spc is not None:
+                                slave_obs.update(info[0] @ held[:3], info[2])
             log.x_master_m[k] = self.master.position_m
             log.v_master_m_s[k] = self.master.port_velocity_m_per_s
             log.f_hand_N[k] = f_hand
@@ -467,12 +532,15 @@ class TeleopLoop:
             log.f_env_N[k] = f_env
             log.x_target_m[k] = x_target
             log.slave_limited[k] = x_cmd.limited
-            log.x_ref_m[k] = ref.position[:3]
+            log.x_ref_m[k] = x_ref
+            log.slave_drift_m[k] = drift
+            log.slave_pc_active[k] = slave_active
             log.x_tool_m[k] = st.tip_pos_m
             log.v_tool_m_s[k] = st.tip_vel_m_s
             log.wrench_true[k] = st.wrench_sensor
             if not self.supervisor.up:
                 held = np.full(6, np.nan)  # no estimate is applied during an outage
+                slave_obs.reset()  # nor seen by the slave side
             log.wrench_held[k] = held
             log.R_world_sensor[k] = st.rotation_world_sensor
             log.estimate_age_s[k] = fb.estimate_age_s

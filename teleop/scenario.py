@@ -34,6 +34,7 @@ from teleop.motion_scaling import MotionScalingConfig, SlaveLimits, SlaveLimitsC
 from teleop.operator import OperatorConfig, Task
 from teleop.outside_master import MasterLinkConfig
 from teleop.smoothing import SmoothingConfig
+from teleop.passivity import PASSIVITY_MODES
 
 
 @dataclass
@@ -230,11 +231,23 @@ class Scenario:
 
 
 def _normalize(data: dict[str, Any]) -> dict[str, Any]:
-    """Shorthands: `feedback.passivity = true|false` means feedback.passivity.enabled."""
+    """Shorthands: `feedback.passivity = true|false` means feedback.passivity.enabled, and
+    `feedback.passivity = "off"|"master"|"bilateral"` means feedback.passivity.mode."""
     fb = data.get("feedback")
-    if isinstance(fb, dict) and isinstance(fb.get("passivity"), bool):
-        fb["passivity"] = {"enabled": fb["passivity"]}
+    if isinstance(fb, dict):
+        fb["passivity"] = _passivity_table(fb.get("passivity"))
+        if fb["passivity"] is None:
+            del fb["passivity"]
     return data
+
+
+def _passivity_table(value: Any) -> Any:
+    """The table a `feedback.passivity` shorthand stands for (other values unchanged)."""
+    if isinstance(value, bool):
+        return {"enabled": value}
+    if isinstance(value, str) and value in PASSIVITY_MODES:
+        return {"mode": value, "enabled": True}
+    return value
 
 
 #: What marks a --set value as meant for TOML (a list, table, quoted string, number): one
@@ -361,8 +374,8 @@ def apply_overrides(
                 node[part] = (
                     copy.deepcopy(sub_default) if isinstance(sub_default, dict | list) else {}
                 )
-            if part == "passivity" and isinstance(node[part], bool):
-                node[part] = {"enabled": node[part]}
+            if part == "passivity":
+                node[part] = _passivity_table(node[part])
             node, default = node[part], sub_default
     return data
 
@@ -428,10 +441,11 @@ def _check_passivity_shorthand(data: dict[str, Any], source: str) -> None:
     fb = data.get("feedback")
     value = fb.get("passivity") if isinstance(fb, dict) else None
     if value is not None and not isinstance(value, dict | bool):
+        modes = ", ".join(f'"{m}"' for m in PASSIVITY_MODES)
         raise ConfigError(
             source,
             "feedback.passivity",
-            f"must be true, false or a table (enabled, ...), got {value!r}",
+            f"must be one of {modes}, true, false or a table (mode, ...), got {value!r}",
         )
 
 

@@ -73,12 +73,24 @@ def test_set_and_seed_values_are_blamed_on_the_flag_with_the_key_as_typed(
 
 
 def test_passivity_shorthand_with_a_word_says_what_it_takes():
-    """`feedback.passivity=yes` says it takes true, false or a table (it said "must be a
-    table", though true and false work)."""
-    with pytest.raises(ConfigError, match="must be true, false or a table") as info:
+    """`feedback.passivity=yes` says it takes a mode, true, false or a table (it said "must be
+    a table", though true and false work)."""
+    with pytest.raises(ConfigError, match='"off", "master", "bilateral", true, false or a table'):
+        load_scenario(PUSH, ["feedback.passivity=yes"])
+    with pytest.raises(ConfigError) as info:
         load_scenario(PUSH, ["feedback.passivity=yes"])
     assert info.value.key == "feedback.passivity" and "'yes'" in info.value.reason
-    assert load_scenario(PUSH, ["feedback.passivity=false"]).feedback.passivity.enabled is False
+    off = load_scenario(PUSH, ["feedback.passivity=false"]).feedback.passivity
+    assert off.enabled is False and off.active_mode == "off"
+    for mode in ("off", "master", "bilateral"):
+        pc = load_scenario(PUSH, [f"feedback.passivity={mode}"]).feedback.passivity
+        assert pc.active_mode == mode
+    # the boolean stays an alias of today's meaning, and the last shorthand wins: true is the
+    # master-port controller, false none
+    pc = load_scenario(PUSH, ["feedback.passivity=bilateral", "feedback.passivity=true"])
+    assert pc.feedback.passivity.active_mode == "master"
+    pc = load_scenario(PUSH, ["feedback.passivity=bilateral", "feedback.passivity=false"])
+    assert pc.feedback.passivity.active_mode == "off"
 
 
 def test_a_model_folder_is_refused_listing_its_model_files(
