@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -355,9 +355,7 @@ def opposing_force_rms_N(
     speed = np.linalg.norm(v, axis=1)
     moving = speed > min_speed_m_per_s
     against = np.zeros(len(f))
-    against[moving] = np.maximum(
-        -np.einsum("ij,ij->i", f[moving], v[moving]) / speed[moving], 0.0
-    )
+    against[moving] = np.maximum(-np.einsum("ij,ij->i", f[moving], v[moving]) / speed[moving], 0.0)
     return float(np.sqrt(np.mean(against**2)))
 
 

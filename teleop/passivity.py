@@ -35,7 +35,6 @@ import numpy as np
 from estimator.observation import FloatArray
 from robots.config import field
 
-
 #: The passivity modes (`PassivityConfig.mode`, the `feedback.passivity` shorthand).
 PASSIVITY_MODES = ("off", "master", "bilateral")
 

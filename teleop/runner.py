@@ -222,13 +222,16 @@ class TeleopLoop:
                 self.latency_ticks
                 if scenario.clock.kind != "realtime"
                 else math.ceil(
-                    ((scenario.clock.latency_ms or 0.0) * 1e-3 + self.obs_every * self.dt)
-                    / self.dt
+                    ((scenario.clock.latency_ms or 0.0) * 1e-3 + self.obs_every * self.dt) / self.dt
                     - 1e-9
                 )
             )
             self.slave_pc = SlavePassivityController(
-                pc, self.feedback.passivity, self.scaling.k_f, self.scaling.k_p, self.dt,
+                pc,
+                self.feedback.passivity,
+                self.scaling.k_f,
+                self.scaling.k_p,
+                self.dt,
                 delay_ticks,
             )
 
@@ -445,9 +448,7 @@ class TeleopLoop:
                 x_ref, v_ref = ref.position[:3], ref.velocity[:3]
                 slave_active = False
                 if spc is not None:  # the slave side of bilateral passivity
-                    f_port = (
-                        st.force_world_N if true_slave_force else slave_obs.force(st.tip_pos_m)
-                    )
+                    f_port = st.force_world_N if true_slave_force else slave_obs.force(st.tip_pos_m)
                     act = spc.command(x_ref, v_ref, f_port, st.tip_vel_m_s)
                     x_ref, v_ref, drift = act.position_m, act.velocity_m_per_s, act.drift_m
                     slave_active = act.active

@@ -33,8 +33,8 @@ from teleop.master_device import MasterDeviceConfig
 from teleop.motion_scaling import MotionScalingConfig, SlaveLimits, SlaveLimitsConfig
 from teleop.operator import OperatorConfig, Task
 from teleop.outside_master import MasterLinkConfig
-from teleop.smoothing import SmoothingConfig
 from teleop.passivity import PASSIVITY_MODES
+from teleop.smoothing import SmoothingConfig
 
 
 @dataclass
