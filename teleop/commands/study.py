@@ -1,15 +1,17 @@
-"""`teleop study`: estimators x scenarios x seeds, aggregated into study.json / study.md."""
+"""`teleop study`: estimators x scenarios (x swept --set values) x seeds, aggregated into
+study.json / study.md."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from estimator.checks import path_arg
 from estimator.resources import SHIPPED_MODEL_FILES, shipped_models_dir
-from teleop.cli import UsageError, _dump, register_command  # noqa: F401
+from teleop.cli import EXIT_USAGE, UsageError, _dump, register_command  # noqa: F401
 from teleop.scenario import find_scenario
-from teleop.study import StudyRequest, run_study
+from teleop.study import StudyRequest, StudyRunError, run_study
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
@@ -32,7 +34,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         type=path_arg,
         metavar="DIR",
         help="output folder: study.json, study.md, plots, and runs/<scenario>/<estimator>/"
-        "seed<k>/ per run",
+        "seed<k>/ per run (runs/<scenario>/<estimator>/<sweep point>/seed<k>/ with a sweep)",
     )
     p.add_argument(
         "--models-dir",
@@ -53,7 +55,26 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="scenario override applied to every run (repeatable)",
+        help="scenario override applied to every run (repeatable); KEY=V1,V2,... (commas "
+        "outside [...], {...} and quotes) sweeps KEY over those values, a cell per value, and "
+        "several sweeps make every combination, e.g. --set clock.latency_ms=0,50,100,200,400 "
+        "(which also draws study_delay_<scenario>.png) --set feedback.passivity.mode="
+        "off,master,bilateral; offset_m=[0.5,0,0.1] stays one value",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="runs at once, each a `teleop run` process of its own (default 1: one after "
+        "the other in this process); the results are the same, but for wall-clock timings "
+        "(latency p50)",
+    )
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run each estimator inside its run's process instead of its own zenoh service "
+        "(no service process started per run; default: zenoh, as the product runs it)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -61,6 +82,8 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise UsageError("--seeds must be at least 1")
+    if args.jobs < 1:
+        raise UsageError("--jobs must be at least 1")
     estimators = [e.strip() for e in args.estimators.split(",") if e.strip()]
     if not estimators:
         raise UsageError("--estimators names none")
@@ -87,17 +110,22 @@ def _run(args: argparse.Namespace) -> int:
         args.scenarios = [str(find_scenario(s)) for s in args.scenarios]
     except FileNotFoundError as e:
         raise UsageError(str(e)) from None
-    study = run_study(
-        StudyRequest(
-            scenarios=list(args.scenarios),
-            estimators=estimators,
-            seeds=args.seeds,
-            out=Path(args.out),
-            models=models,
-            overrides=list(args.overrides),
-            progress=not args.quiet,
-        )
+    request = StudyRequest(
+        scenarios=list(args.scenarios),
+        estimators=estimators,
+        seeds=args.seeds,
+        out=Path(args.out),
+        models=models,
+        overrides=list(args.overrides),
+        progress=not args.quiet,
+        jobs=args.jobs,
+        in_process=args.in_process,
     )
+    try:
+        study = run_study(request)
+    except StudyRunError as e:  # a run of its own process (--jobs > 1) failed
+        print(f"teleop study: error: {e}", file=sys.stderr)
+        return EXIT_USAGE if e.exit_code == EXIT_USAGE else 1
     print((Path(args.out) / "study.md").read_text())
     print(f"wrote {Path(args.out) / 'study.json'} in {study['wall_s']:.0f} s")
     return 0
