@@ -1,0 +1,194 @@
+"""Bilateral passivity against delay: every (scenario, estimator, latency, passivity mode)
+cell run in-process in lockstep, scored as `teleop run` scores it (min two-port energy,
+force NRMSE, slave drift, retract drag), and the figure of min energy and force NRMSE
+against delay (one line per estimator, one panel per mode).
+
+    python bench/passivity_sweep.py [--scenarios push,pull,...] [--estimators ...]
+        [--latencies-ms 0,50,100,200,400] [--modes off,master,bilateral] [--seed 0]
+        [--set KEY=VALUE ...] [--jobs 2] [--out out/passivity_sweep]
+
+The same cells as `teleop study SCENARIOS --estimators ... --set clock.latency_ms=...
+--set feedback.passivity=off,master,bilateral --in-process`, without the per-run plots and
+processes (a cell is one `simulate` + `build_report`), so the 375 cells fit in under an hour
+on two cores. Each cell sets `feedback.max_age_s` to the latency plus 0.1 s (at least the
+default 0.1 s), so estimates that late are applied rather than refused as stale. Prints a
+table per scenario and, as its last line, one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+# this folder's estimator.py would shadow the `estimator` package (in the workers too)
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+ROOT = Path(__file__).resolve().parents[1]
+PASSIVE_J = -1e-3  # the issue's bar: two-port energy never below -1 mJ
+
+
+def run_cell(args: tuple[str, str, float, str, int, tuple[str, ...]]) -> dict[str, Any]:
+    """One cell: the report's figures that the sweep needs."""
+    scenario, estimator, latency_ms, mode, seed, extra = args
+    from teleop.report import build_report
+    from teleop.session import RunRequest, resolve, simulate
+
+    req = RunRequest(
+        scenario=str(ROOT / "scenarios" / f"{scenario}.toml"),
+        out=Path("/nonexistent"),
+        estimator=estimator,
+        seed=seed,
+        overrides=[
+            f"clock.latency_ms={latency_ms}",
+            # estimates this late must not be refused as stale (the default max age is 0.1 s)
+            f"feedback.max_age_s={max(0.1, latency_ms * 1e-3 + 0.1)}",
+            f"feedback.passivity={mode}",
+            *extra,
+        ],
+        in_process=True,
+        progress=False,
+    )
+    scn = resolve(req, say=False)
+    t0 = time.perf_counter()
+    log, info = simulate(scn, in_process=True)
+    rep = build_report(scn, log, estimator_info=info, clock=scn.clock.kind, seed=seed)
+    tr, st = rep["transparency"], rep["stability"]
+    return {
+        "scenario": scenario,
+        "estimator": estimator,
+        "latency_ms": latency_ms,
+        "mode": mode,
+        "min_energy_J": st["min_energy_J"],
+        "force_nrmse": tr["force_nrmse"],
+        "position_rmse_m": tr["position_rmse_m"],
+        "position_drift_m": tr["position_drift_m"],
+        "retract_drag_N": tr["retract_drag_N"],
+        "pc_active_fraction": st["pc_active_fraction"],
+        "slave_pc_active_fraction": st["slave_pc_active_fraction"],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def figure(cells: list[dict[str, Any]], scenario: str, path: Path) -> None:
+    """Min energy and force NRMSE against latency, a line per estimator, a column per mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [c for c in cells if c["scenario"] == scenario]
+    modes = list(dict.fromkeys(c["mode"] for c in rows))
+    ests = list(dict.fromkeys(c["estimator"] for c in rows))
+    colors = dict(zip(ests, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    fig, axes = plt.subplots(2, len(modes), figsize=(4.2 * len(modes), 6.4), sharex=True)
+    axes = axes.reshape(2, len(modes))
+    lo = min(min(c["min_energy_J"] for c in rows) * 1e3, -1.5)
+    top = max(max((c["force_nrmse"] or 0.0) for c in rows), 1.05)
+    for j, mode in enumerate(modes):
+        for est in ests:
+            pts = sorted(
+                (c["latency_ms"], c["min_energy_J"] * 1e3, c["force_nrmse"])
+                for c in rows
+                if c["mode"] == mode and c["estimator"] == est
+            )
+            if not pts:
+                continue
+            x = [p[0] for p in pts]
+            axes[0, j].plot(x, [p[1] for p in pts], "o-", color=colors[est], label=est)
+            axes[1, j].plot(x, [p[2] for p in pts], "o-", color=colors[est], label=est)
+        axes[0, j].axhline(PASSIVE_J * 1e3, color="tab:red", ls="--", lw=1)
+        axes[0, j].set_ylim(lo * 1.05, 0.5)
+        axes[0, j].set_title(f"passivity = {mode}")
+        axes[1, j].set_ylim(0.0, top * 1.05)
+        axes[1, j].set_xlabel("estimate latency [ms]")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("min two-port energy [mJ]\n(passive above the dashed -1 mJ)")
+    axes[1, 0].set_ylabel("force NRMSE\n(0 ideal, 1 = no feedback)")
+    axes[0, -1].legend(fontsize=8, loc="lower left")
+    fig.suptitle(f"{scenario}: passivity and transparency against delay (lockstep, seed 0)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--scenarios", default="push,pull,palpate,stiff_contact,delay")
+    ap.add_argument("--estimators", default="oracle,momentum,armax,tool-lstm,rcnn")
+    ap.add_argument("--latencies-ms", default="0,50,100,200,400")
+    ap.add_argument("--modes", default="off,master,bilateral")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "passivity_sweep")
+    a = ap.parse_args(argv)
+    try:
+        lats = [float(v) for v in a.latencies_ms.split(",")]
+    except ValueError:
+        ap.error(f"--latencies-ms: numbers separated by commas, got {a.latencies_ms!r}")
+    if a.jobs < 1:
+        ap.error("--jobs must be >= 1")
+    scens, ests, modes = (s.split(",") for s in (a.scenarios, a.estimators, a.modes))
+    for s in scens:
+        if not (ROOT / "scenarios" / f"{s}.toml").is_file():
+            ap.error(f"--scenarios: no scenarios/{s}.toml")
+    grid = [
+        (s, e, lat, m, a.seed, tuple(a.set))
+        for s in scens
+        for e in ests
+        for lat in lats
+        for m in modes
+    ]
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    cells: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(a.jobs) as pool:
+        for i, cell in enumerate(pool.map(run_cell, grid), 1):
+            cells.append(cell)
+            print(
+                f"[{i}/{len(grid)}] {cell['scenario']} {cell['estimator']} "
+                f"{cell['latency_ms']:g} ms {cell['mode']}: min E "
+                f"{cell['min_energy_J'] * 1e3:.2f} mJ, NRMSE {cell['force_nrmse']:.3f}",
+                file=sys.stderr,
+                flush=True,
+            )
+    wall = time.perf_counter() - t0
+    (a.out / "cells.json").write_text(json.dumps(cells, indent=1) + "\n")
+    for s in scens:
+        figure(cells, s, a.out / f"delay_{s}.png")
+    key = {(c["scenario"], c["estimator"], c["latency_ms"], c["mode"]): c for c in cells}
+    print(f"min two-port energy [mJ] / force NRMSE / slave drift [mm], seed {a.seed}, lockstep")
+    for s in scens:
+        print(f"\n{s}")
+        print("| estimator | latency [ms] | " + " | ".join(modes) + " |")
+        print("|---|---|" + "---|" * len(modes))
+        for e in ests:
+            for lat in lats:
+                vals = []
+                for m in modes:
+                    c = key[(s, e, lat, m)]
+                    mark = "" if c["min_energy_J"] >= PASSIVE_J else " ✗"
+                    vals.append(
+                        f"{c['min_energy_J'] * 1e3:.2f}{mark} / {c['force_nrmse']:.3f} / "
+                        f"{c['position_drift_m'] * 1e3:.1f}"
+                    )
+                print(f"| {e} | {lat:g} | " + " | ".join(vals) + " |")
+    summary: dict[str, Any] = {"cells": len(cells), "wall_s": round(wall, 1)}
+    for m in modes:
+        mine = [c for c in cells if c["mode"] == m]
+        summary[f"passive_fraction_{m}"] = sum(c["min_energy_J"] >= PASSIVE_J for c in mine) / max(
+            len(mine), 1
+        )
+        summary[f"worst_min_energy_mJ_{m}"] = min(c["min_energy_J"] for c in mine) * 1e3
+    print(f"\nwall time {wall:.0f} s; figures and cells.json in {a.out}")
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
