@@ -4,7 +4,8 @@ force NRMSE, slave drift, retract drag), and the figure of min energy and force 
 against delay (one line per estimator, one panel per mode).
 
     python bench/passivity_sweep.py [--scenarios push,pull,...] [--estimators ...]
-        [--latencies-ms 0,50,100,200,400] [--modes off,master,bilateral] [--seed 0]
+        [--latencies-ms 0,50,100,200,400] [--modes off,master,bilateral,bilateral+true_force]
+        [--seed 0]
         [--set KEY=VALUE ...] [--jobs 2] [--out out/passivity_sweep]
 
 The same cells as `teleop study SCENARIOS --estimators ... --set clock.latency_ms=...
@@ -31,6 +32,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PASSIVE_J = -1e-3  # the issue's bar: two-port energy never below -1 mJ
 
 
+def _mode_overrides(mode: str) -> list[str]:
+    """`--modes` entries: off, master, bilateral, or bilateral+OBSERVER (the slave observer)."""
+    base, _, observer = mode.partition("+")
+    out = [f"feedback.passivity={base}"]
+    if observer:
+        out.append(f'feedback.passivity.slave_observer="{observer}"')
+    return out
+
+
 def run_cell(args: tuple[str, str, float, str, int, tuple[str, ...]]) -> dict[str, Any]:
     """One cell: the report's figures that the sweep needs."""
     scenario, estimator, latency_ms, mode, seed, extra = args
@@ -46,7 +56,7 @@ def run_cell(args: tuple[str, str, float, str, int, tuple[str, ...]]) -> dict[st
             f"clock.latency_ms={latency_ms}",
             # estimates this late must not be refused as stale (the default max age is 0.1 s)
             f"feedback.max_age_s={max(0.1, latency_ms * 1e-3 + 0.1)}",
-            f"feedback.passivity={mode}",
+            *_mode_overrides(mode),
             *extra,
         ],
         in_process=True,
@@ -116,6 +126,40 @@ def figure(cells: list[dict[str, Any]], scenario: str, path: Path) -> None:
     plt.close(fig)
 
 
+def drag_figure(cells: list[dict[str, Any]], latency_ms: float, path: Path) -> None:
+    """Retract drag per scenario and estimator at one latency, a bar per passivity mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [c for c in cells if c["latency_ms"] == latency_ms and c["retract_drag_N"] is not None]
+    if not rows:
+        return
+    scens = list(dict.fromkeys(c["scenario"] for c in rows))
+    ests = list(dict.fromkeys(c["estimator"] for c in rows))
+    modes = list(dict.fromkeys(c["mode"] for c in rows))
+    key = {(c["scenario"], c["estimator"], c["mode"]): c["retract_drag_N"] for c in rows}
+    fig, axes = plt.subplots(1, len(scens), figsize=(3.4 * len(scens), 3.8), sharey=True)
+    axes = np.atleast_1d(axes)
+    width = 0.8 / len(modes)
+    for ax, scn in zip(axes, scens, strict=True):
+        x = np.arange(len(ests))
+        for i, mode in enumerate(modes):
+            ys = [key.get((scn, e, mode), np.nan) for e in ests]
+            ax.bar(x + (i - (len(modes) - 1) / 2) * width, ys, width, label=mode)
+        ax.set_xticks(x, ests, rotation=45, ha="right", fontsize=8)
+        ax.set_title(scn)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("retract drag [N RMS]\n(display force against the hand leaving)")
+    axes[-1].legend(title="passivity", fontsize=8)
+    fig.suptitle(f"Drag on the last retract, latency {latency_ms:g} ms (lockstep, seed 0)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--scenarios", default="push,pull,palpate,stiff_contact,delay")
@@ -126,6 +170,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "passivity_sweep")
+    ap.add_argument(
+        "--cells",
+        type=Path,
+        nargs="+",
+        metavar="CELLS_JSON",
+        help="run nothing: tabulate and draw the cells.json of earlier sweeps, together (a cell "
+        "given twice keeps the last); the grid options then only select and order",
+    )
     a = ap.parse_args(argv)
     try:
         lats = [float(v) for v in a.latencies_ms.split(",")]
@@ -137,6 +189,14 @@ def main(argv: list[str] | None = None) -> int:
     for s in scens:
         if not (ROOT / "scenarios" / f"{s}.toml").is_file():
             ap.error(f"--scenarios: no scenarios/{s}.toml")
+    for m in modes:
+        base, _, observer = m.partition("+")
+        if base not in ("off", "master", "bilateral") or observer not in (
+            "",
+            "estimate",
+            "true_force",
+        ):
+            ap.error(f"--modes: {m!r} is not off, master, bilateral or bilateral+OBSERVER")
     grid = [
         (s, e, lat, m, a.seed, tuple(a.set))
         for s in scens
@@ -147,6 +207,18 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cells: list[dict[str, Any]] = []
+    if a.cells:
+        merged: dict[tuple[Any, ...], dict[str, Any]] = {}
+        for path in a.cells:
+            try:
+                for c in json.loads(path.read_text()):
+                    merged[(c["scenario"], c["estimator"], c["latency_ms"], c["mode"])] = c
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                ap.error(f"--cells {path}: not a sweep's cells.json ({e})")
+        cells = [merged[k] for s_, e_, lat_, m_, *_ in grid if (k := (s_, e_, lat_, m_)) in merged]
+        if len(cells) < len(grid):
+            ap.error(f"--cells: {len(grid) - len(cells)} cells of the grid are missing")
+        grid = []
     with ProcessPoolExecutor(a.jobs) as pool:
         for i, cell in enumerate(pool.map(run_cell, grid), 1):
             cells.append(cell)
@@ -161,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     (a.out / "cells.json").write_text(json.dumps(cells, indent=1) + "\n")
     for s in scens:
         figure(cells, s, a.out / f"delay_{s}.png")
+    drag_figure(cells, lats[0], a.out / "retract_drag.png")
     key = {(c["scenario"], c["estimator"], c["latency_ms"], c["mode"]): c for c in cells}
     print(f"min two-port energy [mJ] / force NRMSE / slave drift [mm], seed {a.seed}, lockstep")
     for s in scens:

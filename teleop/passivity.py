@@ -322,9 +322,12 @@ class SlavePassivityController:
     - `record` (after the physics step) books ``P_s ΔT``. A tank that went negative (the slave
       did work on the tissue) takes what it lacks from the master's ledger
       (`PassivityController.withdraw`): the command path master -> slave has no delay in this
-      loop, so that energy is there at once. A positive tank (the tissue gave energy back) is
-      sent to the master and is credited there `delay_ticks` later, the delay of the estimates
-      that carry the slave's news: energy in transit belongs to neither side.
+      loop, so that energy is there at once. Energy the tissue gives back beyond the initial
+      storage repays the master, up to what the slave has drawn from it, credited there
+      `delay_ticks` later (the delay of the estimates that carry the slave's news; energy in
+      transit belongs to neither side); the rest stays in the slave's tank. So the master's
+      ledger never exceeds what the master port alone gives it: a slave observer that sees
+      energy where there was none cannot make the master side less strict than "master".
     - `command` (before the impedance controller) predicts ``E_s + E_m + P_s ΔT`` with the
       tool's velocity now. If that would go negative it adds a correction ``β n`` to the
       commanded velocity along the observed force's direction ``n`` (the tool yields, the
@@ -455,6 +458,13 @@ class SlavePassivityController:
             self.min_tank_J = min(self.min_tank_J, self.tank_J)
         elif self.tank_J > self.config.slave_initial_energy_J:
             surplus = self.tank_J - self.config.slave_initial_energy_J
+            # Only what was borrowed goes back: the master's ledger never holds more than the
+            # master port alone would give it, so a slave observer that sees energy come in
+            # where there was none (a phantom estimate) cannot license the display to push.
+            # What is not owed stays in the tank for the slave's next press.
+            surplus = min(surplus, self.drawn_J - self.sent_J)
+            if surplus <= 0.0:
+                return self.tank_J
             self.sent_J += surplus
             if self.delay_ticks == 0:
                 self.master.book(surplus)

@@ -68,6 +68,22 @@ def test_what_neither_side_can_pay_stays_a_debt_of_the_slave() -> None:
     assert master.energy_J == pytest.approx(0.2e-3)
 
 
+def test_the_master_is_repaid_what_was_borrowed_and_never_more() -> None:
+    """A slave observer that sees energy come in where none went out (a phantom estimate
+    pushing along the motion) fills only the slave's tank: the master's ledger stays what
+    the master port gave it, so it cannot license the display to push."""
+    master, slave = _pair()
+    master.book(1e-3)
+    slave.record(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.1]))  # +0.2 mJ, nothing owed
+    assert master.energy_J == pytest.approx(1e-3) and slave.tank_J == pytest.approx(0.2e-3)
+    assert slave.sent_J == 0.0
+    slave.record(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -0.5]))  # -1 mJ: 0.2 + 0.8
+    assert slave.drawn_J == pytest.approx(0.8e-3) and master.energy_J == pytest.approx(0.2e-3)
+    slave.record(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]))  # +2 mJ back
+    assert slave.sent_J == pytest.approx(0.8e-3)  # the loan, not the 2 mJ
+    assert master.energy_J == pytest.approx(1e-3) and slave.tank_J == pytest.approx(1.2e-3)
+
+
 def test_master_withdraw_gives_only_its_positive_reserve() -> None:
     master, _ = _pair()
     assert master.withdraw(1.0) == 0.0  # empty ledger
