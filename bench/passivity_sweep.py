@@ -32,6 +32,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PASSIVE_J = -1e-3  # the issue's bar: two-port energy never below -1 mJ
 
 
+def _num(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
 def _mode_overrides(mode: str) -> list[str]:
     """`--modes` entries: off, master, bilateral, or bilateral+OBSERVER (the slave observer)."""
     base, _, observer = mode.partition("+")
@@ -101,7 +105,7 @@ def figure(cells: list[dict[str, Any]], scenario: str, path: Path) -> None:
     for j, mode in enumerate(modes):
         for est in ests:
             pts = sorted(
-                (c["latency_ms"], c["min_energy_J"] * 1e3, c["force_nrmse"])
+                (c["latency_ms"], c["min_energy_J"] * 1e3, c["force_nrmse"] or float("nan"))
                 for c in rows
                 if c["mode"] == mode and c["estimator"] == est
             )
@@ -112,12 +116,17 @@ def figure(cells: list[dict[str, Any]], scenario: str, path: Path) -> None:
             axes[1, j].plot(x, [p[2] for p in pts], "o-", color=colors[est], label=est)
         axes[0, j].axhline(PASSIVE_J * 1e3, color="tab:red", ls="--", lw=1)
         axes[0, j].set_ylim(lo * 1.05, 0.5)
+        if lo < -50.0:  # a run hundreds of mJ active would flatten every other line
+            axes[0, j].set_yscale("symlog", linthresh=2.0)
         axes[0, j].set_title(f"passivity = {mode}")
         axes[1, j].set_ylim(0.0, top * 1.05)
         axes[1, j].set_xlabel("estimate latency [ms]")
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("min two-port energy [mJ]\n(passive above the dashed -1 mJ)")
+    axes[0, 0].set_ylabel(
+        "min two-port energy [mJ]\n(passive above the dashed -1 mJ;\n"
+        "symlog below -2 if it runs deep)"
+    )
     axes[1, 0].set_ylabel("force NRMSE\n(0 ideal, 1 = no feedback)")
     axes[0, -1].legend(fontsize=8, loc="lower left")
     fig.suptitle(f"{scenario}: passivity and transparency against delay (lockstep, seed 0)")
@@ -219,16 +228,28 @@ def main(argv: list[str] | None = None) -> int:
         if len(cells) < len(grid):
             ap.error(f"--cells: {len(grid) - len(cells)} cells of the grid are missing")
         grid = []
+    # cells of an interrupted sweep into the same OUT are kept and not run again
+    done: dict[tuple[Any, ...], dict[str, Any]] = {}
+    partial = a.out / "cells.partial.json"
+    if not a.cells and partial.is_file():
+        for c in json.loads(partial.read_text()):
+            done[(c["scenario"], c["estimator"], c["latency_ms"], c["mode"])] = c
+    todo = [g for g in grid if g[:4] not in done]
     with ProcessPoolExecutor(a.jobs) as pool:
-        for i, cell in enumerate(pool.map(run_cell, grid), 1):
-            cells.append(cell)
+        for i, cell in enumerate(pool.map(run_cell, todo), 1):
+            done[(cell["scenario"], cell["estimator"], cell["latency_ms"], cell["mode"])] = cell
+            partial.write_text(json.dumps(list(done.values())) + "\n")
+            nrmse = cell["force_nrmse"]
             print(
-                f"[{i}/{len(grid)}] {cell['scenario']} {cell['estimator']} "
+                f"[{i}/{len(todo)}] {cell['scenario']} {cell['estimator']} "
                 f"{cell['latency_ms']:g} ms {cell['mode']}: min E "
-                f"{cell['min_energy_J'] * 1e3:.2f} mJ, NRMSE {cell['force_nrmse']:.3f}",
+                f"{cell['min_energy_J'] * 1e3:.2f} mJ, NRMSE "
+                + ("n/a" if nrmse is None else f"{nrmse:.3f}"),
                 file=sys.stderr,
                 flush=True,
             )
+    if not a.cells:
+        cells = [done[g[:4]] for g in grid]
     wall = time.perf_counter() - t0
     (a.out / "cells.json").write_text(json.dumps(cells, indent=1) + "\n")
     for s in scens:
@@ -247,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                     c = key[(s, e, lat, m)]
                     mark = "" if c["min_energy_J"] >= PASSIVE_J else " ✗"
                     vals.append(
-                        f"{c['min_energy_J'] * 1e3:.2f}{mark} / {c['force_nrmse']:.3f} / "
+                        f"{c['min_energy_J'] * 1e3:.2f}{mark} / {_num(c['force_nrmse'])} / "
                         f"{c['position_drift_m'] * 1e3:.1f}"
                     )
                 print(f"| {e} | {lat:g} | " + " | ".join(vals) + " |")
