@@ -34,8 +34,8 @@ REASONS: dict[str, str] = {
     "model.dropout": "case I: with table 3's 0.75 the tool-only LSTM's held-out mean PCC stayed "
     "at 0.20 (0.54 with 0.1)",
     "model.cell": "the cell comparison of section 5.3",
-    "model.peephole": "peepholes off (the cpu and quick presets' choice, or --no-peephole), as "
-    "in every model they trained so far, the shipped ones included; with vs without: pending",
+    "model.peephole": "peepholes off (the cpu and quick presets' choice, or --no-peephole): "
+    "with them, tool-lstm I-A gained nothing on Fx and Fz (PCC -0.007, -0.003; docs/training.md)",
     "model.time_steps": "a shorter or longer training window (--time-steps)",
     "model.tool_velocity_gain": "velocity inputs, gain x dP of the normalized tip position: the "
     "LSTM did not learn the drag forces from positions that move ~0.01 units per step",
