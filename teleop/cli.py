@@ -147,8 +147,15 @@ def summary_text(report: dict[str, Any]) -> str:
         f"{f(tr['force_nrmse'], '.3f')}, PCC {f(tr['force_pcc'], '.3f')}, lag "
         f"{f(tr['lag_ms'], '.0f')} ms, position RMSE {f(pos_mm, '.2f')} mm",
         f"  stability:    passive {st['passive']} (min E {f(st['min_energy_J'], '.4f')} J), "
-        f"oscillation {f(st['oscillation_index'], '.3f')}, PC active "
-        f"{100 * (st['pc_active_fraction'] or 0):.1f} %",
+        f"oscillation {f(st['oscillation_index'], '.3f')}, PC "
+        f"({st.get('passivity_mode', 'master')}) active "
+        f"{100 * (st['pc_active_fraction'] or 0):.1f} %"
+        + (
+            f", slave side active {100 * (st.get('slave_pc_active_fraction') or 0):.1f} %, "
+            f"drift up to {1e3 * (tr.get('position_drift_m') or 0):.2f} mm"
+            if st.get("passivity_mode") == "bilateral"
+            else ""
+        ),
         f"  safety:       peak display {f(sf['max_display_force_N'], '.2f')} N, peak tissue force "
         f"{f(report['ground_truth']['peak_force_N'], '.2f')} N"
         + (

@@ -129,6 +129,12 @@ def test_summary_prints_undefined_values_as_na():
     assert "lost in transit 2" in summary_text(report)  # a loss alone gets the line too
     report["faults"]["lost_in_transit"] = 0
     assert "faults:" not in summary_text(report)
+    assert "PC (master) active 0.0 %" in summary_text(report)  # a report without the mode key
+    report["stability"].update(passivity_mode="bilateral", slave_pc_active_fraction=0.125)
+    report["transparency"]["position_drift_m"] = 0.0031
+    text = summary_text(report)
+    assert "PC (bilateral) active" in text
+    assert "slave side active 12.5 %, drift up to 3.10 mm" in text
 
 
 def test_learned_estimator_without_model_uses_the_shipped_one(tmp_path: Path) -> None:
