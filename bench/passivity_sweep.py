@@ -1,7 +1,8 @@
 """Bilateral passivity against delay: every (scenario, estimator, latency, passivity mode)
 cell run in-process in lockstep, scored as `teleop run` scores it (min two-port energy,
-force NRMSE, slave drift, retract drag), and the figure of min energy and force NRMSE
-against delay (one line per estimator, one panel per mode).
+force NRMSE, slave drift, retract drag), and `teleop study`'s delay figure of min energy and
+force NRMSE against delay (study_delay_<scenario>.png: a line per estimator, a column per
+mode).
 
     python bench/passivity_sweep.py [--scenarios push,pull,...] [--estimators ...]
         [--latencies-ms 0,50,100,200,400] [--modes off,master,bilateral,bilateral+true_force]
@@ -87,52 +88,35 @@ def run_cell(args: tuple[str, str, float, str, int, tuple[str, ...]]) -> dict[st
     }
 
 
-def figure(cells: list[dict[str, Any]], scenario: str, path: Path) -> None:
-    """Min energy and force NRMSE against latency, a line per estimator, a column per mode."""
-    import matplotlib
+def figure(cells: list[dict[str, Any]], out: Path) -> list[Path]:
+    """`teleop study`'s delay figures (`teleop.study.plot_delay`, OUT/study_delay_<scenario>.png)
+    of the cells: min energy and force NRMSE against latency, a line per estimator, a column
+    per passivity mode."""
+    from teleop.study import DELAY_COLUMN_KEY, DELAY_KEY, plot_delay
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def stat(v: float | None) -> dict[str, Any]:
+        return {"mean": v, "std": 0.0 if v is not None else None, "n": int(v is not None)}
 
-    rows = [c for c in cells if c["scenario"] == scenario]
-    modes = list(dict.fromkeys(c["mode"] for c in rows))
-    ests = list(dict.fromkeys(c["estimator"] for c in rows))
-    colors = dict(zip(ests, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
-    fig, axes = plt.subplots(2, len(modes), figsize=(4.2 * len(modes), 6.4), sharex=True)
-    axes = axes.reshape(2, len(modes))
-    lo = min(min(c["min_energy_J"] for c in rows) * 1e3, -1.5)
-    top = max(max((c["force_nrmse"] or 0.0) for c in rows), 1.05)
-    for j, mode in enumerate(modes):
-        for est in ests:
-            pts = sorted(
-                (c["latency_ms"], c["min_energy_J"] * 1e3, c["force_nrmse"] or float("nan"))
-                for c in rows
-                if c["mode"] == mode and c["estimator"] == est
-            )
-            if not pts:
-                continue
-            x = [p[0] for p in pts]
-            axes[0, j].plot(x, [p[1] for p in pts], "o-", color=colors[est], label=est)
-            axes[1, j].plot(x, [p[2] for p in pts], "o-", color=colors[est], label=est)
-        axes[0, j].axhline(PASSIVE_J * 1e3, color="tab:red", ls="--", lw=1)
-        axes[0, j].set_ylim(lo * 1.05, 0.5)
-        if lo < -50.0:  # a run hundreds of mJ active would flatten every other line
-            axes[0, j].set_yscale("symlog", linthresh=2.0)
-        axes[0, j].set_title(f"passivity = {mode}")
-        axes[1, j].set_ylim(0.0, top * 1.05)
-        axes[1, j].set_xlabel("estimate latency [ms]")
-        for ax in axes[:, j]:
-            ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel(
-        "min two-port energy [mJ]\n(passive above the dashed -1 mJ;\n"
-        "symlog below -2 if it runs deep)"
-    )
-    axes[1, 0].set_ylabel("force NRMSE\n(0 ideal, 1 = no feedback)")
-    axes[0, -1].legend(fontsize=8, loc="lower left")
-    fig.suptitle(f"{scenario}: passivity and transparency against delay (lockstep, seed 0)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    study = {
+        "scenarios": list(dict.fromkeys(c["scenario"] for c in cells)),
+        "estimators": list(dict.fromkeys(c["estimator"] for c in cells)),
+        "seeds": 1,
+        "sweep": {
+            DELAY_KEY: list(dict.fromkeys(c["latency_ms"] for c in cells)),
+            DELAY_COLUMN_KEY: list(dict.fromkeys(c["mode"] for c in cells)),
+        },
+        "rows": [
+            {
+                "scenario": c["scenario"],
+                "estimator": c["estimator"],
+                "sweep": {DELAY_KEY: c["latency_ms"], DELAY_COLUMN_KEY: c["mode"]},
+                "min_energy_J": stat(c["min_energy_J"]),
+                "force_nrmse": stat(c["force_nrmse"]),
+            }
+            for c in cells
+        ],
+    }
+    return plot_delay(study, out)
 
 
 def drag_figure(cells: list[dict[str, Any]], latency_ms: float, path: Path) -> None:
@@ -252,8 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         cells = [done[g[:4]] for g in grid]
     wall = time.perf_counter() - t0
     (a.out / "cells.json").write_text(json.dumps(cells, indent=1) + "\n")
-    for s in scens:
-        figure(cells, s, a.out / f"delay_{s}.png")
+    figure(cells, a.out)
     drag_figure(cells, lats[0], a.out / "retract_drag.png")
     key = {(c["scenario"], c["estimator"], c["latency_ms"], c["mode"]): c for c in cells}
     print(f"min two-port energy [mJ] / force NRMSE / slave drift [mm], seed {a.seed}, lockstep")

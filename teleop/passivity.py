@@ -28,6 +28,7 @@ really flowed over the tick.
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -368,7 +369,7 @@ class SlavePassivityController:
         """The tank at its initial energy, no drift, nothing in transit."""
         self.tank_J = self.config.slave_initial_energy_J
         self.drift_m = np.zeros(3)
-        self._transit: list[tuple[int, float]] = []  # (due tick, energy) slave -> master
+        self._transit: collections.deque[tuple[int, float]] = collections.deque()  # (due, J)
         self._tick = 0
         self.active_ticks = 0
         self.ticks = 0
@@ -447,7 +448,7 @@ class SlavePassivityController:
         """
         self._tick += 1
         while self._transit and self._transit[0][0] <= self._tick:
-            self.master.book(self._transit.pop(0)[1])
+            self.master.book(self._transit.popleft()[1])
         p = self.env_weight * port_power_W(force_N, tool_velocity_m_per_s)
         self.tank_J += p * self.dt_s
         if self.tank_J < 0.0:

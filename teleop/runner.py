@@ -541,7 +541,8 @@ class TeleopLoop:
             log.wrench_true[k] = st.wrench_sensor
             if not self.supervisor.up:
                 held = np.full(6, np.nan)  # no estimate is applied during an outage
-                slave_obs.reset()  # nor seen by the slave side
+                if spc is not None:
+                    slave_obs.reset()  # nor seen by the slave side
             log.wrench_held[k] = held
             log.R_world_sensor[k] = st.rotation_world_sensor
             log.estimate_age_s[k] = fb.estimate_age_s

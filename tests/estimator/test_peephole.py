@@ -224,8 +224,6 @@ def test_a_model_with_peepholes_round_trips_through_its_files(tmp_path: Path, ce
 @pytest.mark.parametrize("name", ["rcnn_compact_IIIA", "tool_lstm_IA"])
 def test_the_shipped_models_still_load(name: str) -> None:
     """The shipped models (LSTM-CIFG without peepholes) load as before, every tensor used."""
-    if not (SHIPPED / f"{name}.safetensors").is_file():
-        pytest.skip(f"models/{name} not in this checkout")
     loaded, config = load_model(SHIPPED / name)
     assert config["cell"] == "cifg" and config["peephole"] is False
     assert not any("peep" in k for k in loaded.state_dict())
