@@ -3,8 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-# Debian packages headless rendering needs (EGL through Mesa llvmpipe; OSMesa as fallback).
-APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 libglu1-mesa
+# Debian packages: headless rendering (EGL through Mesa llvmpipe; OSMesa as fallback), and
+# openssl for `estimator certs` (TLS certificate sets; the TLS tests make them).
+APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 libglu1-mesa openssl
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 

@@ -62,8 +62,21 @@ def _add_common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--estimator-endpoint",
         metavar="ENDPOINT",
-        help="use an estimator service that already runs (e.g. tcp/10.0.0.5:7447) "
-        "instead of spawning one",
+        help="use an estimator service that already runs instead of spawning one: on "
+        "this host tcp/127.0.0.1:PORT (with --estimator-credentials), on another "
+        "tls/HOST:PORT (with --estimator-tls)",
+    )
+    p.add_argument(
+        "--estimator-credentials",
+        metavar="FILE",
+        help="with --estimator-endpoint: the service's credentials file (its ready line "
+        "and stderr name it; estimator serve --credentials FILE picks it)",
+    )
+    p.add_argument(
+        "--estimator-tls",
+        metavar="DIR",
+        help="with a tls/ --estimator-endpoint: the client's certificate set (ca.pem, "
+        "client.pem, client.key; `estimator certs` makes one)",
     )
     p.add_argument(
         "--in-process",
@@ -117,6 +130,8 @@ def _run_run(args: argparse.Namespace) -> int:
         seed=args.seed,
         overrides=list(args.overrides),
         endpoint=args.estimator_endpoint,
+        credentials=args.estimator_credentials,
+        tls=args.estimator_tls,
         in_process=args.in_process,
         video=args.video,
         progress=not args.quiet,

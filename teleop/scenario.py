@@ -45,6 +45,8 @@ class EstimatorSelection:
     model: str = ""  # model file for learned estimators (safetensors + JSON)
     options: dict[str, Any] = field(default_factory=dict)  # extra keyword options
     endpoint: str = ""  # connect to a running service here instead of spawning one
+    credentials: str = ""  # with endpoint: the service's credentials file (user:password)
+    tls: str = ""  # with a tls/ endpoint: the client's certificate set (ca.pem, client.*)
     camera: int = field(0, min=0)  # which camera's frames the estimator sees
     # keep a second service loaded, idle, for a restart to take over (spawned services only)
     standby: bool = False
@@ -55,10 +57,20 @@ class EstimatorSelection:
                 "standby: a standby service is spawned beside ours; it cannot be used with "
                 f"endpoint = {self.endpoint!r} (a service running elsewhere)"
             )
+        if (self.credentials or self.tls) and not self.endpoint:
+            raise ValueError(
+                "credentials and tls name what a running service requires: give endpoint "
+                "too (a spawned service gets fresh credentials of its own)"
+            )
         if self.endpoint:
             from estimator.transport.session import check_endpoint
 
             check_endpoint(self.endpoint)  # before a run starts, not when it connects
+            if self.endpoint.startswith("tls/") and not self.tls:
+                raise ValueError(
+                    f"endpoint = {self.endpoint!r} is TLS: give tls = DIR, the client's "
+                    "certificate set (`estimator certs` makes one)"
+                )
 
 
 @dataclass

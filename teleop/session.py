@@ -31,6 +31,8 @@ class RunRequest:
     seed: int | None = None
     overrides: list[str] = dataclasses.field(default_factory=list)
     endpoint: str | None = None
+    credentials: str | None = None  # --estimator-credentials
+    tls: str | None = None  # --estimator-tls
     in_process: bool = False
     video: bool = False
     progress: bool = True
@@ -53,6 +55,12 @@ def resolve(req: RunRequest, say: bool = True) -> Scenario:
         extra.append(Override(["seed"], req.seed, "--seed"))
     if req.endpoint:
         extra.append(Override(["estimator", "endpoint"], req.endpoint, "--estimator-endpoint"))
+    if req.credentials:
+        extra.append(
+            Override(["estimator", "credentials"], req.credentials, "--estimator-credentials")
+        )
+    if req.tls:
+        extra.append(Override(["estimator", "tls"], req.tls, "--estimator-tls"))
     if req.master:
         extra.append(Override(["master_link", "kind"], req.master, "--master"))
     if req.master_endpoint:
@@ -234,7 +242,9 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         raise ConfigError(scn.source, f"cameras.{scn.estimator.camera}", problem)
 
     if sel.endpoint:
-        client = EstimatorClient.connect(sel.endpoint)
+        client = EstimatorClient.connect(
+            sel.endpoint, credentials=sel.credentials or None, tls=sel.tls or None
+        )
         hosted = client.hosted()
         if hosted is not None and hosted.get("estimator") != sel.name:
             # the service decides what estimates; the report names what it hosts

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from estimator.base import Estimator
+from estimator.base import NO_FRAMES, Estimator, InputNeeds
 from estimator.checkpoint import missing_file
 from estimator.estimators.rcnn import SignalScaling
 from estimator.exceptions import ModelFileError
@@ -412,6 +412,9 @@ class ArmaxEstimator(Estimator):
             raise ValueError(f"x_tool must be ({TOOL_DIM},), got {x.shape}")
         self.last_normalized = self._sim.step(self.scaling.normalize_tool(x))
         return self.scaling.denormalize_wrench(self.last_normalized)
+
+    def input_needs(self) -> InputNeeds:
+        return NO_FRAMES  # the tool vector only
 
     def describe(self) -> dict[str, Any]:
         o = self.model.orders

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator.base import Estimator
+from estimator.base import Estimator, InputNeeds
 from estimator.observation import FloatArray, Observation
 from estimator.registry import register
 
@@ -50,6 +50,10 @@ class MomentumObserver(Estimator):
         self.gain_per_s = float(gain_per_s)
         self.damping = float(damping)
         self.reset()
+
+    def input_needs(self) -> InputNeeds:
+        # q, dq and tau of its arm model (nq = nv: no free-flyer or quaternion joints)
+        return InputNeeds(cameras=(), max_frame_px=0, tool=False, joints=self.model.nv)
 
     def reset(self) -> None:
         self._r = np.zeros(self.model.nv)

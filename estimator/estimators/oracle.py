@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator.base import Estimator
+from estimator.base import Estimator, InputNeeds
 from estimator.observation import FloatArray, Observation
 from estimator.registry import register
 
@@ -22,6 +22,9 @@ class OracleEstimator(Estimator):
 
     def reset(self) -> None:
         pass
+
+    def input_needs(self) -> InputNeeds:
+        return InputNeeds(cameras=(), max_frame_px=0, tool=False)  # only the privileged true wrench
 
     def update(self, observation: Observation) -> FloatArray:
         return np.asarray(observation.true_wrench, dtype=np.float64).copy()

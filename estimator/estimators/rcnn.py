@@ -22,10 +22,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from estimator.base import Estimator
+from estimator.base import DEFAULT_MAX_FRAME_PX, Estimator, InputNeeds
 from estimator.checkpoint import load_model, read_model_header
 from estimator.exceptions import ModelFileError
-from estimator.model_info import CASE_ESTIMATORS
+from estimator.model_info import CASE_ESTIMATORS, parse_frame_size
 from estimator.models.rcnn import RCNN
 from estimator.normalization import Normalizer
 from estimator.observation import TOOL_DIM, FloatArray, Observation
@@ -211,6 +211,21 @@ class RCNNEstimator(Estimator):
         self._preprocessor = RealtimePreprocessor(loaded.preprocess) if cfg.uses_video else None
         self.last_normalized: FloatArray = np.zeros(6)  # last output on the +/-5 scale
         self.reset()
+
+    def input_needs(self) -> InputNeeds:
+        """Its camera's frames (any size: the region of interest is a fraction of the frame;
+        `frame_hw` is the size it was trained on, if its meta says) and the tool vector."""
+        cfg = self.model.config
+        if not cfg.uses_video:
+            return InputNeeds(cameras=(), max_frame_px=0, tool=cfg.uses_tool)
+        wh = parse_frame_size(self.meta.get("frame_size"))  # [width, height]
+        hw = (wh[1], wh[0]) if wh is not None else None
+        return InputNeeds(
+            cameras=(self.camera,),
+            frame_hw=hw,
+            max_frame_px=DEFAULT_MAX_FRAME_PX,
+            tool=cfg.uses_tool,
+        )
 
     def reset(self) -> None:
         self.model.reset_state()

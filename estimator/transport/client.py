@@ -15,10 +15,12 @@ no locks beyond the queue, and must be used from one thread.
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import json
 import os
 import queue
 import secrets
+import shutil
 import subprocess
 import sys
 import threading
@@ -42,6 +44,14 @@ from estimator.transport.protocol import (
     StatusKind,
     encode_control,
     encode_observation,
+)
+from estimator.transport.security import (
+    Credentials,
+    Security,
+    TlsFiles,
+    private_dir,
+    read_credentials,
+    write_credentials,
 )
 from estimator.transport.session import PRIORITY
 from estimator.transport.spawned_service import SpawnedService
@@ -83,10 +93,18 @@ class EstimatorClient:
         spawn_env: Mapping[str, str] | None = None,
         start_timeout_s: float = START_TIMEOUT_S,
         standby: bool = False,
+        security: Security | None = None,
+        private: Path | None = None,
     ) -> None:
         """Use `spawn` or `connect`; this only records the arguments."""
         self.keys = keys
         self.endpoints = list(endpoints)
+        #: What this client presents to the service (credentials, certificate).
+        self.security = security or Security()
+        self._private = private  # the folder of a spawned service's credentials
+        #: What the service's estimator reads (its `info`); None until known or if not said.
+        self.input_needs: dict[str, Any] | None = None
+        self._n_frames: int | None = None  # frames sent per observation; None: all
         self.stats = ClientStats()
         #: The children of a client that spawns its service; None for one it connects to.
         self._spawned = (
@@ -122,8 +140,13 @@ class EstimatorClient:
         start_timeout_s: float = START_TIMEOUT_S,
         env: Mapping[str, str] | None = None,
         standby: bool = False,
+        access_control: bool = True,
     ) -> EstimatorClient:
         """Start `estimator serve` as a child on a free 127.0.0.1 port and connect to it.
+
+        The child accepts only this client: it gets fresh credentials in a file of mode 0600
+        in a folder only this user may enter (removed on `close`), and its access rules let
+        no other session publish on the run's keys (`security`).
 
         With `standby`, a second child (its own port and run id) is started beside it and
         kept idle; `restart` takes it over instead of starting a service from scratch (the
@@ -138,14 +161,22 @@ class EstimatorClient:
             start_timeout_s: How long the child may take to come up [s].
             env: Environment of the child (default: ours).
             standby: Keep a warm standby child for `restart` (above).
+            access_control: False only to test a client against a peer that may publish
+                estimates on the run's keys (the credentials stay required).
 
         Raises:
             ServiceUnavailableError: The child exited or did not come up in time; the message
                 holds the tail of its output.
         """
         keys = Keys(prefix, run_id or secrets.token_hex(6))
+        private = private_dir()
+        creds = Credentials.generate()
+        creds_file = write_credentials(private / "credentials", creds)
         cmd = [sys.executable, "-m", "estimator.cli", "serve", "--estimator", estimator_name]
         cmd += ["--prefix", keys.prefix, "--parent-pid", str(os.getpid())]
+        cmd += ["--credentials", str(creds_file)]
+        if not access_control:
+            cmd += ["--no-access-control"]
         if model_path is not None:
             cmd += ["--model", str(Path(model_path))]
         for key, value in (options or {}).items():
@@ -157,6 +188,8 @@ class EstimatorClient:
             spawn_env=env,
             start_timeout_s=start_timeout_s,
             standby=standby,
+            security=Security(credentials=creds),
+            private=private,
         )
         _LIVE_CLIENTS.add(client)
         try:
@@ -175,19 +208,30 @@ class EstimatorClient:
         prefix: str = DEFAULT_PREFIX,
         run_id: str | None = None,
         timeout_s: float = CONNECT_TIMEOUT_S,
+        credentials: str | os.PathLike[str] | None = None,
+        tls: str | os.PathLike[str] | None = None,
     ) -> EstimatorClient:
         """Connect to a running service (directly or through a zenoh router).
 
         Without `run_id`, the one service announcing itself under `prefix` is used; none or
         several within `timeout_s` is an error that names what was found.
 
+        Args:
+            credentials: The service's credentials file (`estimator serve` names it).
+            tls: A client certificate set (ca.pem, client.pem, client.key) for tls/ endpoints.
+
         Raises:
             ServiceUnavailableError: No (single) service answered within `timeout_s` [s].
+            SecurityError: An unusable credentials file or certificate set.
         """
         endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
+        security = Security(
+            credentials=read_credentials(Path(credentials)) if credentials else None,
+            tls=TlsFiles.from_dir(tls, "client") if tls else None,
+        )
         if run_id is None:
-            run_id = discover_run_id(endpoints, prefix, timeout_s)
-        client = cls(Keys(prefix, run_id), endpoints, start_timeout_s=timeout_s)
+            run_id = discover_run_id(endpoints, prefix, timeout_s, security)
+        client = cls(Keys(prefix, run_id), endpoints, start_timeout_s=timeout_s, security=security)
         _LIVE_CLIENTS.add(client)
         try:
             client._start()
@@ -220,13 +264,22 @@ class EstimatorClient:
         finally:
             self._starting = False
         self._alive = True
+        self._learn_needs()
+
+    def _learn_needs(self) -> None:
+        """Ask the service what its estimator reads; send only the frames it names."""
+        doc = self.hosted()
+        needs = doc.get("input_needs") if doc else None
+        self.input_needs = needs if isinstance(needs, dict) else None
+        n = self.input_needs.get("n_frames") if self.input_needs else None
+        self._n_frames = n if isinstance(n, int) and not isinstance(n, bool) and n >= 0 else None
 
     def _launch_standby(self) -> None:
         if self._spawned is not None:
             self._spawned.launch_standby(self.keys.prefix)
 
     def _open_session(self) -> None:
-        session = open_session(self.endpoints)
+        session = open_session(self.endpoints, self.security)
         self._session = session
         inbox = self._inbox
 
@@ -319,6 +372,8 @@ class EstimatorClient:
         """Send one observation (frames raw, or JPEG at `jpeg_quality`); never blocks on a reply."""
         if self._obs_pub is None:
             raise ServiceUnavailableError("the client is closed")
+        if self._n_frames is not None and len(obs.frames) > self._n_frames:
+            obs = dataclasses.replace(obs, frames=obs.frames[: self._n_frames])
         payload = encode_observation(obs, jpeg_quality=jpeg_quality)
         self._ledger.published(obs.seq, time.perf_counter())
         self._obs_pub.put(payload)
@@ -424,6 +479,9 @@ class EstimatorClient:
             self._spawned.stop_standby()
         self._teardown(graceful=True)
         _LIVE_CLIENTS.discard(self)
+        if self._private is not None:
+            shutil.rmtree(self._private, ignore_errors=True)
+            self._private = None
 
     def __enter__(self) -> EstimatorClient:
         return self

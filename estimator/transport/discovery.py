@@ -9,27 +9,41 @@ from collections.abc import Sequence
 import zenoh
 
 from estimator.exceptions import ServiceUnavailableError
+from estimator.transport.security import Security, apply_client
 from estimator.transport.session import error_text, session_config
 
 #: discover_run_id: pause between the two liveliness queries that must agree [s].
 DISCOVERY_SETTLE_S = 0.1
 
 
-def open_session(endpoints: Sequence[str]) -> zenoh.Session:
-    """A client session connecting to `endpoints`.
+def open_session(endpoints: Sequence[str], security: Security | None = None) -> zenoh.Session:
+    """A client session connecting to `endpoints`, presenting `security`'s credentials and
+    certificate.
 
     Raises:
-        ServiceUnavailableError: zenoh could not open it (the message says why).
+        ServiceUnavailableError: zenoh could not open it (the message says why: a service
+            that requires credentials or a certificate this session lacks refuses it).
     """
+    conf = session_config(connect=endpoints)
+    if security is not None:
+        apply_client(conf, security)
     try:
-        return zenoh.open(session_config(connect=endpoints))
+        return zenoh.open(conf)
     except zenoh.ZError as e:
+        lacking = [] if security is None else security.lacking(endpoints)
+        hint = (
+            f" (a service that requires {' and '.join(lacking)} refuses a session without them)"
+            if lacking
+            else ""
+        )
         raise ServiceUnavailableError(
-            f"cannot reach {', '.join(endpoints)}: {error_text(e)}"
+            f"cannot reach {', '.join(endpoints)}: {error_text(e)}{hint}"
         ) from None
 
 
-def discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> str:
+def discover_run_id(
+    endpoints: Sequence[str], prefix: str, timeout_s: float, security: Security | None = None
+) -> str:
     """The run id of the single service announcing `<prefix>/*/alive` at `endpoints`.
 
     One service must be the only one in two queries `DISCOVERY_SETTLE_S` apart: tokens of
@@ -39,7 +53,7 @@ def discover_run_id(endpoints: Sequence[str], prefix: str, timeout_s: float) -> 
         ServiceUnavailableError: None or several within `timeout_s` [s].
     """
     deadline = time.monotonic() + timeout_s
-    session = open_session(endpoints)
+    session = open_session(endpoints, security)
     previous: set[str] = set()
     try:
         while True:

@@ -2,7 +2,7 @@
 
 Every payload is a 12-byte header followed by a body; all numbers are little-endian and arrays
 are raw float64 / uint8 bytes (never pickle). docs/protocol.md has the byte tables. Decoding
-validates everything (magic, version, type, lengths, shapes, finiteness) and raises
+validates everything (magic, version, type, lengths, reserved bytes, shapes, finiteness) and raises
 `ProtocolError` with a sentence a person can act on; encoding checks only what it needs to write
 a well-formed message (shapes, dtypes), so a non-finite estimate still reaches the other side,
 which refuses it and counts it.
@@ -59,10 +59,11 @@ _OBS_FIXED = struct.Struct("<QddHHHH")
 _FRAME = struct.Struct("<BBHHHI")
 # seq, wrench (6), received_wall_s, computed_wall_s, compute_time_s
 _WRENCH = struct.Struct("<Q6dddd")
-# command, 7 pad bytes, token, wall_time_s
-_CONTROL = struct.Struct("<B7xQd")
-# kind, 7 pad bytes, token, rejected_total, wall_time_s, text length [bytes]
-_STATUS = struct.Struct("<B7xQQdH")
+# command, padding (7 bytes, 0), token, wall_time_s
+_CONTROL = struct.Struct("<B7sQd")
+# kind, padding (7 bytes, 0), token, rejected_total, wall_time_s, text length [bytes]
+_STATUS = struct.Struct("<B7sQQdH")
+_PADDING = bytes(7)  # the reserved bytes 13..19 of a control or status message
 
 HEADER_SIZE = _HEADER.size  # 12
 
@@ -264,6 +265,13 @@ def _finite(name: str, values: FloatArray) -> None:
 def _finite_scalar(name: str, value: float) -> None:
     if not math.isfinite(value):
         raise ProtocolError(f"{name} is not finite ({value})")
+
+
+def _zero_padding(what: str, padding: bytes) -> None:
+    if padding != _PADDING:
+        raise ProtocolError(
+            f"{what} padding is {padding.hex(' ')}, expected zeros: bytes 13..19 are reserved"
+        )
 
 
 def _vector(name: str, value: object, size: int | None = None) -> FloatArray:
@@ -546,20 +554,22 @@ def decode_wrench(payload: Buffer) -> WrenchMessage:
 
 def encode_control(command: ControlCommand, token: int = 0, wall_time_s: float = 0.0) -> bytes:
     """Encode a control command (`token` is echoed in its answer)."""
-    body = _CONTROL.pack(int(command), token, wall_time_s)
+    body = _CONTROL.pack(int(command), _PADDING, token, wall_time_s)
     return _header(MessageType.CONTROL, len(body)) + body
 
 
 def decode_control(payload: Buffer) -> ControlMessage:
-    """Decode and validate a control command."""
+    """Decode and validate a control command: known command, zero padding, finite time."""
     header = _expect(payload, MessageType.CONTROL)
     if header.body_len != _CONTROL.size:
         raise ProtocolError(f"control body of {header.body_len} bytes, expected {_CONTROL.size}")
-    command, token, wall_time_s = _CONTROL.unpack_from(payload, HEADER_SIZE)
+    command, padding, token, wall_time_s = _CONTROL.unpack_from(payload, HEADER_SIZE)
     try:
         cmd = ControlCommand(command)
     except ValueError:
         raise ProtocolError(f"unknown control command {command}") from None
+    _zero_padding("control", padding)
+    _finite_scalar("control wall_time_s", wall_time_s)
     return ControlMessage(cmd, token, wall_time_s)
 
 
@@ -568,16 +578,18 @@ def encode_status(
 ) -> bytes:
     """Encode a status notice; `text` is cut to MAX_TEXT_BYTES."""
     raw = text.encode("utf-8")[:MAX_TEXT_BYTES]
-    body = _STATUS.pack(int(kind), token, rejected_total, wall_time_s, len(raw)) + raw
+    body = _STATUS.pack(int(kind), _PADDING, token, rejected_total, wall_time_s, len(raw)) + raw
     return _header(MessageType.STATUS, len(body)) + body
 
 
 def decode_status(payload: Buffer) -> StatusMessage:
-    """Decode and validate a status notice."""
+    """Decode and validate a status notice: known kind, zero padding, finite time, its text."""
     header = _expect(payload, MessageType.STATUS)
     if header.body_len < _STATUS.size:
         raise ProtocolError("status body is shorter than its fixed part")
-    kind, token, rejected_total, wall_time_s, text_len = _STATUS.unpack_from(payload, HEADER_SIZE)
+    kind, padding, token, rejected_total, wall_time_s, text_len = _STATUS.unpack_from(
+        payload, HEADER_SIZE
+    )
     if header.body_len != _STATUS.size + text_len:
         raise ProtocolError(
             f"status text of {text_len} bytes does not fit a {header.body_len}-byte body"
@@ -586,6 +598,8 @@ def decode_status(payload: Buffer) -> StatusMessage:
         status_kind = StatusKind(kind)
     except ValueError:
         raise ProtocolError(f"unknown status kind {kind}") from None
+    _zero_padding("status", padding)
+    _finite_scalar("status wall_time_s", wall_time_s)
     start = HEADER_SIZE + _STATUS.size
     text = bytes(payload[start : start + text_len]).decode("utf-8", errors="replace")
     return StatusMessage(status_kind, token, rejected_total, wall_time_s, text)

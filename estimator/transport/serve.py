@@ -16,10 +16,14 @@ import json
 import os
 import secrets
 import sys
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from estimator.cli import EXIT_OK, EXIT_USAGE, positive_int
 from estimator.stop_signals import handled
+
+if TYPE_CHECKING:
+    from estimator.transport.security import Security
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -36,6 +40,7 @@ def _option(text: str) -> tuple[str, Any]:
 def add_args(p: argparse.ArgumentParser) -> None:
     """Add `estimator serve`'s arguments to `p`."""
     from estimator.transport.protocol import DEFAULT_PREFIX
+    from estimator.transport.security import CLIENT_CN
     from estimator.transport.session import DEFAULT_LISTEN
 
     p.add_argument("--estimator", required=True, metavar="NAME", help="registered estimator name")
@@ -71,6 +76,30 @@ def add_args(p: argparse.ArgumentParser) -> None:
         help="CPU threads of torch/OpenCV inside the estimator (default 1: one frame "
         "at a time is latency-bound, and extra threads contend with the loop)",
     )
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="per-run credentials: a file of one line user:password, mode 0600, created with "
+        "fresh ones if missing; only a client presenting them may open a session (default: "
+        "fresh ones in a private temporary file, named in the ready line and on stderr, "
+        "removed on exit; give the file to `teleop run --estimator-credentials`)",
+    )
+    p.add_argument(
+        "--tls",
+        metavar="DIR",
+        help="mutual TLS with the certificate set in DIR (ca.pem, service.pem, service.key; "
+        "`estimator certs` makes one): required to listen or connect beyond loopback, on a "
+        "tls/HOST:PORT endpoint",
+    )
+    p.add_argument(
+        "--tls-client-cn",
+        default=CLIENT_CN,
+        metavar="NAME",
+        help="with --tls: the common name of the one client certificate allowed to publish "
+        "observations and control (default %(default)s)",
+    )
+    # Tests of a client against a misbehaving peer: the peer must be able to publish estimates.
+    p.add_argument("--no-access-control", action="store_true", help=argparse.SUPPRESS)
     # Used by EstimatorClient.spawn: exit when the spawning process is gone.
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
 
@@ -114,8 +143,66 @@ def option_problem(name: str, options: dict[str, Any]) -> str | None:
     return None
 
 
+def security_of(args: argparse.Namespace, run_id: str) -> tuple[Security, Path | None]:
+    """What `estimator serve` requires of its peers, and the credentials file it made (to be
+    removed on exit) if it had to make one.
+
+    Raises:
+        SecurityError: An unusable credentials file or certificate set.
+    """
+    from estimator.transport.security import (
+        Credentials,
+        Security,
+        SecurityError,
+        TlsFiles,
+        private_dir,
+        read_credentials,
+        write_credentials,
+    )
+
+    tls = TlsFiles.from_dir(args.tls, "service") if args.tls else None
+    made: Path | None = None
+    if args.connect:  # through a router: the router authenticates its peers, not we
+        if args.credentials:
+            raise SecurityError(
+                "--credentials guards a service that listens; with --connect the router's "
+                "own authentication and access control apply"
+            )
+        path, creds = None, None
+    elif args.credentials:
+        path = Path(args.credentials)
+        if not path.exists():
+            write_credentials(path, Credentials.generate())
+        creds = read_credentials(path)
+    elif tls is None:  # loopback without TLS: fresh credentials, told in the ready line
+        path = made = private_dir() / f"{run_id}.credentials"
+        creds = read_credentials(write_credentials(path, Credentials.generate()))
+    else:
+        path, creds = None, None
+    return (
+        Security(
+            credentials=creds,
+            credentials_file=path if creds is not None else None,
+            tls=tls,
+            client_cn=args.tls_client_cn,
+        ),
+        made,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until stopped; returns the exit code (module docstring)."""
+    made: list[Path] = []  # a credentials file it made: removed on exit, whatever the exit
+    try:
+        return _run(args, made)
+    finally:
+        for path in made:
+            with contextlib.suppress(OSError):
+                path.unlink()
+                path.parent.rmdir()
+
+
+def _run(args: argparse.Namespace, made: list[Path]) -> int:
     import zenoh
 
     from estimator.exceptions import EstimatorError
@@ -124,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     from estimator.transport.service import EstimatorService
     from estimator.transport.session import (
         DEFAULT_LISTEN,
-        check_endpoint,
+        endpoint_problem,
         error_text,
         is_loopback,
         resolve_port,
@@ -135,7 +222,13 @@ def run(args: argparse.Namespace) -> int:
         options["model"] = args.model
     try:
         keys = Keys(args.prefix, args.run_id or secrets.token_hex(4))
-        check_endpoint(args.connect or args.listen or DEFAULT_LISTEN)  # before a model loads
+        where = args.connect or args.listen or DEFAULT_LISTEN
+        why = endpoint_problem(where, tls=bool(args.tls))  # before a model loads
+        if why is not None:
+            raise ValueError(why)
+        security, path = security_of(args, keys.run_id)
+        if path is not None:
+            made.append(path)
         problem = option_problem(args.estimator, options)
         if problem is not None:
             raise ValueError(problem)
@@ -151,9 +244,21 @@ def run(args: argparse.Namespace) -> int:
     for ep in listen:
         if not is_loopback(ep):
             print(f"estimator serve: note: listening on {ep}, beyond loopback", file=sys.stderr)
+    if path is not None:
+        print(
+            f"estimator serve: credentials in {path} (give it to teleop run "
+            "--estimator-credentials)",
+            file=sys.stderr,
+        )
 
     service = EstimatorService(
-        est, keys, listen=listen, connect=connect, parent_pid=args.parent_pid
+        est,
+        keys,
+        listen=listen,
+        connect=connect,
+        parent_pid=args.parent_pid,
+        security=security,
+        access_control=not args.no_access_control,
     )
     try:
         service.open()
@@ -177,6 +282,11 @@ def run(args: argparse.Namespace) -> int:
                 "listen": listen,
                 "connect": connect,
                 "pid": os.getpid(),
+                "credentials": str(security.credentials_file)
+                if security.credentials_file is not None
+                else None,
+                "tls": security.tls is not None,
+                "max_observation_bytes": service.max_observation_bytes,
             }
             try:
                 print(f"{READY_MARKER} {json.dumps(ready)}", flush=True)

@@ -26,7 +26,10 @@ import zenoh
 from estimator.base import Estimator
 from estimator.exceptions import ProtocolError
 from estimator.observation import WrenchEstimate
+from estimator.transport.limits import backlog_bytes, max_observation_bytes
 from estimator.transport.protocol import (
+    MAX_JOINTS,
+    PROTOCOL_VERSION,
     UNKNOWN_SEQ,
     ControlCommand,
     Keys,
@@ -37,10 +40,13 @@ from estimator.transport.protocol import (
     encode_wrench,
     peek_seq,
 )
+from estimator.transport.security import Security, apply_service
 from estimator.transport.session import PRIORITY, session_config
 
 #: Most queued, not yet handled messages; beyond it observations are refused as overload.
 MAX_BACKLOG = 256
+#: Control messages are 36 bytes; anything much larger is refused before it is copied.
+MAX_CONTROL_BYTES = 256
 #: How often the service looks at the stop flag and the parent process [s].
 _POLL_S = 0.2
 
@@ -51,7 +57,8 @@ class ServiceStats:
 
     received: int = 0  # observations decoded and handed to the estimator
     published: int = 0  # wrench messages sent
-    rejected: int = 0  # malformed / foreign-version / overload messages refused
+    rejected: int = 0  # malformed / foreign-version / too large / overload messages refused
+    oversized: int = 0  # of those, observations larger than the estimator can use
     estimator_errors: int = 0  # update() raised
     nonfinite_outputs: int = 0  # update() returned NaN/Inf (sent anyway; the client refuses it)
     resets: int = 0
@@ -67,6 +74,11 @@ class EstimatorService:
         connect: Endpoints to dial (another peer or a zenoh router).
         parent_pid: If set, `serve` returns once this process is no longer our parent, so a
             child never outlives the teleop process that spawned it.
+        security: Credentials and certificates every peer must present, and the access
+            rules of the run's keys (`security.access_rules`); None: anyone who reaches the
+            endpoint (tests only).
+        access_control: Apply the access rules (off only to test a client against a peer
+            that publishes estimates).
     """
 
     def __init__(
@@ -77,6 +89,8 @@ class EstimatorService:
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
         parent_pid: int | None = None,
+        security: Security | None = None,
+        access_control: bool = True,
     ) -> None:
         if not listen and not connect:
             raise ValueError("give at least one endpoint to listen on or to connect to")
@@ -85,9 +99,17 @@ class EstimatorService:
         self.listen = list(listen)
         self.connect = list(connect)
         self.parent_pid = parent_pid
+        self.security = security
+        self.access_control = access_control
         self.stats = ServiceStats()
+        self.needs = estimator.input_needs()
+        #: Largest observation accepted [bytes]; larger ones are refused before any copy.
+        self.max_observation_bytes = max_observation_bytes(self.needs)
+        #: Most bytes of observations queued; beyond it observations are refused as overload.
+        self.max_backlog_bytes = backlog_bytes(self.max_observation_bytes)
         self._queue: queue.SimpleQueue[tuple[str, bytes, float]] = queue.SimpleQueue()
         self._backlog = 0
+        self._backlog_bytes = 0
         self._lock = threading.Lock()  # guards _backlog and stats.rejected (two zenoh threads)
         self._stop = threading.Event()
         self._session: zenoh.Session | None = None
@@ -102,7 +124,12 @@ class EstimatorService:
     def open(self) -> None:
         """Open the session, declare publishers, subscribers and, last, the liveliness token."""
         self.estimator.reset()
-        session = zenoh.open(session_config(listen=self.listen, connect=self.connect))
+        conf = session_config(listen=self.listen, connect=self.connect)
+        if self.security is not None:
+            # Through a router the peers are the router's: its own access rules apply there.
+            acl = self.access_control and not self.connect
+            apply_service(conf, self.security, self.keys, acl=acl)
+        session = zenoh.open(conf)
         self._session = session
         self._wrench_pub = session.declare_publisher(
             self.keys.wrench, express=True, priority=PRIORITY
@@ -173,25 +200,66 @@ class EstimatorService:
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         received_wall_s = time.time()
+        size = len(sample.payload)
+        if size > self.max_observation_bytes:  # refused before it is copied (so no seq read)
+            with self._lock:
+                self.stats.oversized += 1
+            self._reject(
+                UNKNOWN_SEQ,
+                f"observation of {size} bytes refused: this service accepts at most "
+                f"{self.max_observation_bytes} ({self.estimator.name} reads "
+                f"{self._needs_text()}; see input_needs on the info key)",
+            )
+            return
         payload = sample.payload.to_bytes()
         with self._lock:
-            overloaded = self._backlog >= MAX_BACKLOG
+            overloaded = (
+                self._backlog >= MAX_BACKLOG or self._backlog_bytes + size > self.max_backlog_bytes
+            )
             if not overloaded:
                 self._backlog += 1
+                self._backlog_bytes += size
         if overloaded:
-            self._reject(peek_seq(payload), f"overload: {MAX_BACKLOG} messages queued")
+            self._reject(
+                peek_seq(payload),
+                f"overload: {self._backlog} messages, {self._backlog_bytes} bytes queued "
+                f"(at most {MAX_BACKLOG}, {self.max_backlog_bytes} bytes)",
+            )
             return
         self._queue.put(("obs", payload, received_wall_s))
 
-    def _on_info(self, query: zenoh.Query) -> None:
+    def _needs_text(self) -> str:
+        n = self.needs
+        frames = (
+            f"{n.n_frames} frame(s) of at most {n.max_frame_px} px" if n.n_frames else "no frames"
+        )
+        joints = f"nq = nv = {n.joints}" if n.joints is not None else f"at most {MAX_JOINTS} joints"
+        return f"{frames}, {joints}"
+
+    def info(self) -> dict[str, object]:
+        """What the `info` key answers (docs/protocol.md)."""
         try:
             described = self.estimator.describe()
         except Exception as e:  # a description is not worth a crash
             described = {"error": f"{type(e).__name__}: {e}"}
-        doc = {"estimator": self.estimator.name, "describe": described, "pid": os.getpid()}
-        query.reply(self.keys.info, json.dumps(doc, default=str))
+        return {
+            "estimator": self.estimator.name,
+            "describe": described,
+            "pid": os.getpid(),
+            "protocol_version": PROTOCOL_VERSION,
+            "input_needs": self.needs.to_json(),
+            "max_observation_bytes": self.max_observation_bytes,
+            "max_backlog_bytes": self.max_backlog_bytes,
+        }
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        doc = json.dumps(self.info(), default=str)
+        query.reply(self.keys.info, doc, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > MAX_CONTROL_BYTES:  # a control message is 36 bytes
+            self._reject(UNKNOWN_SEQ, f"control of {len(sample.payload)} bytes refused")
+            return
         payload = sample.payload.to_bytes()
         try:
             if decode_control(payload).command == ControlCommand.SHUTDOWN:
@@ -212,6 +280,8 @@ class EstimatorService:
                 break
             with self._lock:
                 self._backlog -= 1
+                if channel == "obs":
+                    self._backlog_bytes -= len(payload)
             try:
                 if channel == "obs":
                     self._handle_obs(payload, received_wall_s)

@@ -25,6 +25,8 @@ TX_QUEUE_BATCHES = 16
 _TCP_ENDPOINT = re.compile(
     r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)(?P<rest>[?#].*)?$"
 )
+#: zenoh's Unix-socket transport: a stream socket at an absolute path (loopback by nature).
+_UNIX_ENDPOINT = re.compile(r"^(?P<proto>unixsock-stream)/(?P<path>/[^?#]+)(?P<rest>[?#].*)?$")
 _LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "[::1]"}
 #: Highest TCP/UDP port number.
 MAX_PORT = 65535
@@ -38,16 +40,22 @@ def free_loopback_port() -> int:
 
 
 def check_endpoint(endpoint: str) -> re.Match[str]:
-    """The parts of a zenoh endpoint (`proto`, `host`, `port`, `rest`).
+    """The parts of a zenoh endpoint: `proto`, `host`, `port`, `rest`, or for a Unix socket
+    `proto` ("unixsock-stream"), `path`, `rest`.
 
     Raises:
-        ValueError: `endpoint` is not of the form PROTO/HOST:PORT, or PORT is beyond
-            `MAX_PORT` (0 is allowed: a free port, see `resolve_port`).
+        ValueError: `endpoint` is not of the form PROTO/HOST:PORT or unixsock-stream/PATH
+            (an absolute path), or PORT is beyond `MAX_PORT` (0 is allowed: a free port,
+            see `resolve_port`).
     """
+    unix = _UNIX_ENDPOINT.match(endpoint)
+    if unix is not None:
+        return unix
     m = _TCP_ENDPOINT.match(endpoint)
     if m is None:
         raise ValueError(
-            f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+            f"endpoint {endpoint!r} is not of the form PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447, "
+            "or unixsock-stream/ABSOLUTE_PATH"
         )
     if int(m["port"]) > MAX_PORT:
         raise ValueError(f"endpoint {endpoint!r}: port {int(m['port'])} is not in 0..{MAX_PORT}")
@@ -57,7 +65,7 @@ def check_endpoint(endpoint: str) -> re.Match[str]:
 def resolve_port(endpoint: str) -> str:
     """`tcp/HOST:0` -> `tcp/HOST:<free port>`, so the endpoint can be told to a peer."""
     m = check_endpoint(endpoint)
-    if m["port"] != "0":
+    if m["proto"] == "unixsock-stream" or m["port"] != "0":
         return endpoint
     if m["host"] not in _LOOPBACK_HOSTS:
         raise ValueError(f"port 0 is resolved on loopback only, not on {m['host']!r}")
@@ -65,9 +73,30 @@ def resolve_port(endpoint: str) -> str:
 
 
 def is_loopback(endpoint: str) -> bool:
-    """True for an endpoint on 127.0.0.1 / ::1 / localhost."""
+    """True for an endpoint on 127.0.0.1 / ::1 / localhost, or a Unix socket."""
+    if _UNIX_ENDPOINT.match(endpoint):
+        return True
     m = _TCP_ENDPOINT.match(endpoint)
     return m is not None and m["host"] in _LOOPBACK_HOSTS
+
+
+def endpoint_problem(endpoint: str, tls: bool) -> str | None:
+    """Why a service may not use `endpoint`, or None: beyond loopback only over `tls/`
+    with a certificate set; a `tls/` endpoint needs one; `udp/` and `quic/` are not offered."""
+    m = check_endpoint(endpoint)
+    proto = m["proto"]
+    if proto in ("udp", "quic"):
+        return f"{endpoint}: {proto}/ is not offered; use tcp/ on loopback or tls/ beyond it"
+    if proto == "tls" and not tls:
+        return f"{endpoint}: a tls/ endpoint needs a certificate set (--tls DIR)"
+    if tls and proto != "tls":
+        return f"{endpoint}: --tls is given, so the endpoint must be tls/HOST:PORT"
+    if not is_loopback(endpoint) and proto != "tls":
+        return (
+            f"{endpoint} is beyond loopback: the service listens or connects there only over "
+            "mutual TLS (tls/HOST:PORT with --tls DIR; `estimator certs` makes a set)"
+        )
+    return None
 
 
 def session_config(

@@ -8,6 +8,8 @@ import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +37,7 @@ from estimator.transport.protocol import (
     peek_header,
     peek_seq,
 )
+from estimator.transport.security import Credentials, Security, apply_client, write_credentials
 from estimator.transport.session import PRIORITY, TX_QUEUE_BATCHES, session_config
 
 # Byte offsets in an observation (docs/protocol.md): header 12, fixed part 32, then float64s.
@@ -278,6 +281,47 @@ def test_non_finite_wrench_is_refused(value: float) -> None:
         decode_wrench(payload)
 
 
+def test_observation_with_the_reserved_seq_is_refused() -> None:
+    """Seq 2**64 - 1 is UNKNOWN_SEQ, the token of a rejection without a readable seq: an
+    observation carrying it is refused, one below it is accepted."""
+    payload = bytearray(encode_observation(make_obs(seq=0)))
+    struct.pack_into("<Q", payload, HEADER_SIZE, UNKNOWN_SEQ)
+    with pytest.raises(ProtocolError, match="out of range"):
+        decode_observation(bytes(payload))
+    struct.pack_into("<Q", payload, HEADER_SIZE, UNKNOWN_SEQ - 1)
+    assert decode_observation(bytes(payload)).seq == UNKNOWN_SEQ - 1
+
+
+@pytest.mark.parametrize(
+    ("payload", "decode", "what"),
+    [
+        (encode_control(ControlCommand.PING, 1, 2.0), decode_control, "control"),
+        (encode_status(StatusKind.PONG, 1, 0, 2.0, "pong"), decode_status, "status"),
+    ],
+    ids=["control", "status"],
+)
+@pytest.mark.parametrize("byte", range(HEADER_SIZE + 1, HEADER_SIZE + 8))
+def test_nonzero_padding_of_control_and_status_is_refused(
+    payload: bytes, decode: Callable[[bytes], object], what: str, byte: int
+) -> None:
+    """Bytes 13..19 of a control command or a status notice are reserved: any nonzero one
+    is refused, naming the message."""
+    decode(payload)  # the untouched message is valid
+    bad = bytearray(payload)
+    bad[byte] = 0x01
+    with pytest.raises(ProtocolError, match=f"{what} padding"):
+        decode(bytes(bad))
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_control_and_status_times_are_refused(value: float) -> None:
+    """A control command's or a status notice's wall_time_s that is NaN or Inf is refused."""
+    with pytest.raises(ProtocolError, match="control wall_time_s is not finite"):
+        decode_control(with_float(encode_control(ControlCommand.RESET, 1, 2.0), 28, value))
+    with pytest.raises(ProtocolError, match="status wall_time_s is not finite"):
+        decode_status(with_float(encode_status(StatusKind.PONG, 1, 0, 2.0), 36, value))
+
+
 def test_keys_refuse_wildcards_and_slashes_in_run_id() -> None:
     """A run id cannot widen the key space (no '*', no '/')."""
     assert Keys("a/b", "r1").obs == "a/b/r1/obs"
@@ -289,12 +333,14 @@ def test_keys_refuse_wildcards_and_slashes_in_run_id() -> None:
 # --------------------------------------------------------------------------- across processes
 
 
-def test_child_service_answers_and_parent_decodes_its_bytes() -> None:
+def test_child_service_answers_and_parent_decodes_its_bytes(tmp_path: Path) -> None:
     """A real `estimator serve --estimator zero` child decodes our bytes; we decode its answer."""
     keys = Keys("test_protocol", "child")
+    creds = Credentials.generate()
+    creds_file = write_credentials(tmp_path / "credentials", creds)
     proc = subprocess.Popen(
         [sys.executable, "-m", "estimator.cli", "serve", "--estimator", "zero"]
-        + ["--prefix", keys.prefix, "--run-id", keys.run_id],
+        + ["--prefix", keys.prefix, "--run-id", keys.run_id, "--credentials", str(creds_file)],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -302,10 +348,15 @@ def test_child_service_answers_and_parent_decodes_its_bytes() -> None:
     )
     try:
         assert proc.stdout is not None
-        line = proc.stdout.readline()  # the child prints this once its token is declared
-        assert line.startswith(READY_MARKER), line
+        output: list[str] = []
+        # the child prints this once its token is declared (its notes may come first)
+        while not (line := proc.stdout.readline()).startswith(READY_MARKER):
+            assert line, "".join(output)  # the child exited without a ready line
+            output.append(line)
         endpoint = json.loads(line[len(READY_MARKER) :])["listen"][0]
-        with zenoh.open(session_config(connect=[endpoint])) as session:
+        conf = session_config(connect=[endpoint])
+        apply_client(conf, Security(credentials=creds))
+        with zenoh.open(conf) as session:
             replies: queue.SimpleQueue[bytes] = queue.SimpleQueue()
             session.declare_subscriber(keys.wrench, lambda s: replies.put(s.payload.to_bytes()))
             alive = threading.Event()

@@ -34,6 +34,7 @@ from estimator.transport.protocol import (
     peek_seq,
 )
 from estimator.transport.session import free_loopback_port, session_config
+from tests.peers import peer_session
 from tests.plugin_env import listening_sockets
 
 X_TOOL_OFFSET = HEADER_SIZE + 32  # docs/protocol.md
@@ -216,7 +217,7 @@ def test_malformed_payloads_are_refused_and_counted_by_service(
     bad = [b"not a message", bytes(wrong_version), bytes(nan_tool), bytes(reserved_seq)]
 
     notices: list[StatusMessage] = []
-    with zenoh.open(session_config(connect=client.endpoints)) as intruder:
+    with peer_session(client) as intruder:  # holds the run's credentials: it gets this far
         intruder.declare_subscriber(
             client.keys.status, lambda s: notices.append(decode_status(s.payload.to_bytes()))
         )

@@ -40,13 +40,14 @@ from estimator.transport.protocol import (
     encode_observation,
     encode_wrench,
 )
-from estimator.transport.session import free_loopback_port, session_config
+from estimator.transport.session import free_loopback_port
 from teleop.cli import main as teleop_main
 from teleop.estimator_link import InProcessLink, Supervisor
 from teleop.report import build_report, write_report
 from teleop.runner import RunLog, TeleopLoop
 from teleop.scenario import Scenario, load_scenario
 from teleop.session import open_link
+from tests.peers import peer_session, spawn_without_access_control
 from tests.plugin_env import listening_sockets
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -290,17 +291,21 @@ def forged_wrenches(seq: int) -> list[bytes]:
 
 
 def test_malformed_and_nonfinite_messages_never_reach_the_master(
-    tmp_path: Path, plugins: None
+    tmp_path: Path, plugins: None, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """nan-estimator answers every frame with NaN, and at t = 0.3 s a third party on the run's
     keys sends malformed observations and wrenches (wrong version, wrong shapes, NaN, Inf,
     truncated, garbage). Each is refused and counted on the side that received it, nothing
     reaches the feedback, the master never shows a force, and refusals are not outages."""
+    # The injector holds the run's credentials and the service applies no access rules, so
+    # its forged wrenches reach the client: what the client itself refuses is under test
+    # (with the rules on, they never get there: tests/estimator/test_security.py).
+    spawn_without_access_control(monkeypatch)
     injector: list[zenoh.Session] = []
     n_obs, n_wrench = len(forged_observations(0)), len(forged_wrenches(0))
 
     def inject(client: EstimatorClient) -> None:
-        session = zenoh.open(session_config(connect=client.endpoints))
+        session = peer_session(client)
         injector.append(session)
         for payload in forged_observations(10**6):
             session.put(client.keys.obs, payload)
@@ -492,9 +497,13 @@ def test_realtime_run_through_zenoh_applies_estimates_as_they_arrive(tmp_path: P
 
 
 @pytest.fixture
-def served_counter(plugin_env: dict[str, str]) -> Iterator[tuple[str, subprocess.Popen[str]]]:
-    """`estimator serve --listen tcp/127.0.0.1:PORT` hosting counter-estimator, started apart."""
+def served_counter(
+    plugin_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[str, subprocess.Popen[str], Path]]:
+    """`estimator serve --listen tcp/127.0.0.1:PORT --credentials FILE` hosting
+    counter-estimator, started apart; yields the endpoint, the process and FILE."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    creds = tmp_path_factory.mktemp("served") / "credentials"  # the service makes it
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -505,6 +514,8 @@ def served_counter(plugin_env: dict[str, str]) -> Iterator[tuple[str, subprocess
             "counter-estimator",
             "--listen",
             endpoint,
+            "--credentials",
+            str(creds),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -524,7 +535,7 @@ def served_counter(plugin_env: dict[str, str]) -> Iterator[tuple[str, subprocess
     threading.Thread(target=read, daemon=True).start()
     try:
         assert ready.wait(30), "".join(lines)
-        yield endpoint, proc
+        yield endpoint, proc, creds
     finally:
         proc.terminate()
         try:
@@ -535,13 +546,13 @@ def served_counter(plugin_env: dict[str, str]) -> Iterator[tuple[str, subprocess
 
 
 def test_estimator_endpoint_uses_a_running_service(
-    tmp_path: Path, served_counter: tuple[str, subprocess.Popen[str]]
+    tmp_path: Path, served_counter: tuple[str, subprocess.Popen[str], Path]
 ) -> None:
     """`teleop run --estimator-endpoint` connects to the service instead of spawning one,
     resets it first (the counter had 7 updates before), leaves it running, and says where it
     ran: the endpoint given, no pid (not ours)."""
-    endpoint, proc = served_counter
-    with EstimatorClient.connect(endpoint, timeout_s=10) as before:
+    endpoint, proc, creds = served_counter
+    with EstimatorClient.connect(endpoint, timeout_s=10, credentials=creds) as before:
         for seq in range(7):  # count to 7 without a reset
             before.publish(_obs(seq))
             assert before.wait_for(seq, 5.0) is not None
@@ -553,6 +564,8 @@ def test_estimator_endpoint_uses_a_running_service(
             "counter-estimator",
             "--estimator-endpoint",
             endpoint,
+            "--estimator-credentials",
+            str(creds),
             "--set",
             "duration_s=0.6",
             "--out",
@@ -578,13 +591,14 @@ def test_estimator_endpoint_uses_a_running_service(
 
 def test_the_report_names_what_a_running_service_hosts(
     tmp_path: Path,
-    served_counter: tuple[str, subprocess.Popen[str]],
+    served_counter: tuple[str, subprocess.Popen[str], Path],
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     """A scenario naming another estimator than the service at --estimator-endpoint hosts
     runs on what the service hosts, and the report and a note on stderr say so."""
-    endpoint, _ = served_counter
+    endpoint, _, creds = served_counter
     argv = ["run", str(PUSH), "--estimator", "oracle", "--estimator-endpoint", endpoint]
+    argv += ["--estimator-credentials", str(creds)]
     argv += ["--set", "duration_s=0.2", "--out", str(tmp_path), "--quiet"]
     assert teleop_main(argv) == 0
     r = json.loads((tmp_path / "report.json").read_text())
