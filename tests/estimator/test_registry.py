@@ -52,7 +52,7 @@ def test_option_names_come_from_the_factory_signature(monkeypatch: pytest.Monkey
     assert registry.option_names("rcnn") == {"model", "device"}
     assert registry.option_names("tool-lstm") == {"model", "device"}  # inherited __init__
     assert registry.option_names("armax") == {"model"}
-    assert registry.option_names("zero") == frozenset()
+    assert registry.option_names("zero") == {"frames"}  # how many frames it says it reads
     assert "gain_per_s" in (registry.option_names("momentum") or ())
 
     def reads_anything(**options: Any) -> Estimator:
