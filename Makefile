@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml | apt
 	@$(MAKE) --no-print-directory apt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,ray]'  # ray: the tests of --executor ray
 	touch $(STAMP)
 
 # The shipped default estimator (compact RCNN, case III-A); `make model` reproduces it.

@@ -8,9 +8,10 @@ finish in. `record_episode` runs one plan through the haptic loop (`TeleopLoop`,
 `zero` in process: the recorder logs the slave, it does not evaluate feedback) and writes
 every observation with `EpisodeWriter` (atomic: a crash leaves no ``.h5``). `record_dataset`
 locks the output directory (`lock_out_dir`), skips episodes that exist, runs the rest on
-spawned workers (`run_pool`) and reports. Ctrl-C, SIGTERM, an error or a worker that dies
-stop every worker, which deletes its episode's .tmp; workers stop by themselves when the
-recorder dies (`check_stop`).
+spawned workers (`run_pool`), or as Ray tasks that send their files back
+(`record_episode_in_scratch`, docs/scaling.md), and reports. Ctrl-C, SIGTERM, an error or a
+worker that dies stop every worker, which deletes its episode's .tmp; workers stop by
+themselves when the recorder dies (`check_stop`).
 
 The ranges, the test-set rule and the default recipe are written down in docs/dataset.md.
 """
@@ -18,19 +19,23 @@ The ranges, the test-set rule and the default recipe are written down in docs/da
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
+import os
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
 
+from estimator.atomic import atomic_write
 from estimator.data.episode_file import (
     EPISODE_SUFFIXES,
     TASKS,
@@ -42,6 +47,7 @@ from estimator.data.episode_file import (
 )
 from estimator.data.stored_scenario import DRAW_PREFIX
 from estimator.exceptions import DatasetError
+from teleop.executors import LocalExecutor, RayExecutor, executor_problem
 from teleop.randomization import EpisodeDraw, check_inside, draw_episode, randomized_scenario
 from teleop.record_errors import RecordError
 from teleop.scenario import Scenario, load_scenario, scenario_from_dict
@@ -68,6 +74,8 @@ class RecordRequest:
     compression: str = "gzip"  # frame compression: gzip level 1 is 30 % smaller than lzf
     compression_level: int = 1  # gzip level; at 1 it costs about as much time as lzf
     progress: bool = True  # progress bar over episodes on stderr
+    executor: str = "local"  # "local" (`workers` here) or "ray": an episode per Ray task
+    ray_address: str | None = None  # the Ray cluster's HOST:PORT (None: a local Ray instance)
 
 
 @dataclass(frozen=True)
@@ -187,6 +195,9 @@ def plan_episodes(req: RecordRequest) -> list[EpisodePlan]:
         raise RecordError(f"--seed must be >= 0, got {req.seed}")
     if req.workers < 1:
         raise RecordError(f"--workers must be at least 1, got {req.workers}")
+    why = executor_problem(req.executor, req.ray_address, req.workers, "--workers")
+    if why is not None:
+        raise RecordError(why)
     if not req.scenarios:
         raise RecordError("no scenario given")
     scns = [load_scenario(p, overrides_for(req.overrides, p, req.scenarios)) for p in req.scenarios]
@@ -330,6 +341,45 @@ def _write_episode(plan: EpisodePlan, scn: Scenario, meta: EpisodeMeta, t0: floa
     )
 
 
+class EpisodeOutput(NamedTuple):
+    """A recorded episode as it travels from the host that recorded it to the one that keeps it."""
+
+    result: EpisodeResult
+    data: bytes  # the episode file's contents
+
+
+def record_episode_in_scratch(plan: EpisodePlan) -> EpisodeOutput:
+    """`record_episode(plan)` into a temporary folder of this host, returning the file's
+    contents (`write_episode` puts them at `plan.path`): a Ray task's episode reaches the
+    driver whether or not the hosts share a disk."""
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # as a worker's: the tasks fill the cores
+    with tempfile.TemporaryDirectory(prefix="teleop-record-") as tmp:
+        path = Path(tmp) / plan.path.name
+        result = record_episode(dataclasses.replace(plan, path=path))
+        return EpisodeOutput(result, path.read_bytes())
+
+
+def write_episode(path: Path, data: bytes) -> None:
+    """Write an episode file whole (through its .tmp, as `EpisodeWriter` does)."""
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def _record_on_ray(
+    ray: RayExecutor, todo: list[EpisodePlan]
+) -> Generator[EpisodeResult, None, None]:
+    """Record `todo` as Ray tasks, writing each episode at its path here as it comes.
+
+    Raises:
+        TaskFailedError: Episodes that failed twice, once every other one has finished (those
+            are kept: the same command records the rest).
+    """
+    results = ray.run(record_episode_in_scratch, todo, [p.episode_id for p in todo])
+    with contextlib.closing(results):
+        for i, out in results:
+            write_episode(todo[i].path, out.data)
+            yield out.result
+
+
 # --- stopping: signals, the out-directory lock, worker processes ----------------------------
 
 #: Lock file a recorder holds in its --out while it writes there (docs/dataset.md).
@@ -450,20 +500,27 @@ def record_dataset(
 ) -> RecordSummary:
     """Record the episodes of `req` that `req.out` does not hold yet.
 
-    One worker records in this process; more run in spawned processes. Episodes are
-    independent of the worker count (each one's parameters come from its index).
+    One worker records in this process; more run in spawned processes; with executor "ray"
+    each episode is a Ray task and its file is written here. Episodes are independent of the
+    worker count and the executor (each one's parameters come from its index).
 
     Raises:
         RecordError: The request is invalid, a file in `req.out` is in the way, or another
             recorder is writing into `req.out` (see `lock_out_dir`).
         RecordWorkerError: A worker process died.
+        ExecutorError: The Ray cluster cannot record (nothing recorded).
+        TaskFailedError: Ray tasks that failed twice, after the others finished (kept).
     """
     from teleop.session import check_out_dir
 
     plans = plan_episodes(req)
     check_out_dir(req.out)
     req.out.mkdir(parents=True, exist_ok=True)
-    with lock_out_dir(req.out, LOCK_WAIT_S) as lock_path, stop_signals():
+    with (
+        lock_out_dir(req.out, LOCK_WAIT_S) as lock_path,
+        stop_signals(),
+        contextlib.ExitStack() as stack,  # the Ray executor's connection, if one is made
+    ):
         todo = [p for p in plans if not existing_episode(p)]
         skipped = tuple(p.episode_id for p in plans if p not in todo)
         for p in plans:  # leftovers of a killed run (no other recorder writes here: the lock)
@@ -493,6 +550,10 @@ def record_dataset(
                 "refuses the folder while they are there",
                 file=sys.stderr,
             )
+        ray = None
+        if req.executor == "ray" and todo:  # connected before the bar: its errors come alone
+            ray = stack.enter_context(RayExecutor(req.ray_address))
+            ray.connect()
         t0 = time.perf_counter()
         bar = tqdm(
             total=len(plans),
@@ -505,8 +566,11 @@ def record_dataset(
         )
         results: list[EpisodeResult] = []
         it: Generator[EpisodeResult, None, None]
-        if req.workers == 1 or len(todo) <= 1:
-            it = (record_episode(p) for p in todo)
+        if ray is not None:
+            it = _record_on_ray(ray, todo)
+        elif req.workers == 1 or len(todo) <= 1:
+            ids = [p.episode_id for p in todo]
+            it = (r for _, r in LocalExecutor().run(record_episode, todo, ids))
         else:
             it = run_pool(todo, req.workers, lock_path, record_episode)
         with bar, contextlib.closing(it):  # closing: an error in on_result stops the workers

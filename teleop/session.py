@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import socket
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from estimator.atomic import atomic_write
 from robots.config import ConfigError
 from teleop.estimator_link import EstimatorLink, InProcessLink
 from teleop.outside_master import OutsideMaster, ZenohMasterLink
@@ -365,3 +368,40 @@ def finish(
         )
     write_report(out, report)
     return report
+
+
+class RunOutputs(NamedTuple):
+    """A finished run as it travels from the host that ran it to the one that keeps it."""
+
+    report: dict[str, Any]
+    files: dict[str, bytes]  # RUN_OUTPUTS name -> contents, of those the run wrote
+    host: str  # where it ran
+
+
+def run_in_scratch(req: RunRequest) -> RunOutputs:
+    """`run_scenario(req)` into a temporary folder of this host, returning its report and
+    files (`write_run_outputs` puts them into `req.out` where they are kept): a Ray task's
+    outputs reach the driver whether or not the hosts share a disk."""
+    with tempfile.TemporaryDirectory(prefix="teleop-run-") as tmp:
+        out = Path(tmp) / "run"
+        report = run_scenario(dataclasses.replace(req, out=out))
+        files = {n: (out / n).read_bytes() for n in RUN_OUTPUTS if (out / n).is_file()}
+    return RunOutputs(report, files, socket.gethostname())
+
+
+def write_run_outputs(out: Path, outputs: RunOutputs) -> None:
+    """Write a run's files into `out` as `run_scenario` does: earlier RUN_OUTPUTS removed
+    first, each file whole, report.json last; an exception leaves none of them."""
+    out.mkdir(parents=True, exist_ok=True)
+    clear_outputs(out)
+    names = sorted(outputs.files, key=lambda n: n == "report.json")  # report.json last
+    try:
+        for name in names:
+            _write_whole(out / name, outputs.files[name])
+    except BaseException:
+        clear_outputs(out)
+        raise
+
+
+def _write_whole(path: Path, data: bytes) -> None:
+    atomic_write(path, lambda tmp: tmp.write_bytes(data))

@@ -14,6 +14,8 @@ over ``clock.latency_ms`` also draws OUT/study_delay_<scenario>.png (`plot_delay
 from __future__ import annotations
 
 import collections
+import contextlib
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -38,9 +40,17 @@ from tqdm import tqdm  # noqa: E402
 
 from estimator.atomic import atomic_write  # noqa: E402
 from robots.config import ConfigError  # noqa: E402
+from teleop.executors import LocalExecutor, RayExecutor, executor_problem  # noqa: E402
 from teleop.report import save_figure  # noqa: E402
 from teleop.scenario import parse_override  # noqa: E402
-from teleop.session import RunRequest, check_out_dir, prepare, run_scenario  # noqa: E402
+from teleop.session import (  # noqa: E402
+    RunRequest,
+    check_out_dir,
+    prepare,
+    run_in_scratch,
+    run_scenario,
+    write_run_outputs,
+)
 
 #: (report section, key, label, unit) of the study's columns.
 COLUMNS: tuple[tuple[str, str, str, str], ...] = (
@@ -69,6 +79,10 @@ class StudyRequest:
             wall-clock timings such as the estimate latency).
         in_process: Each run's estimator in the loop's process instead of its own zenoh
             service (`RunRequest.in_process`).
+        executor: "local" (this host: `jobs`) or "ray": each run a Ray task on the cluster at
+            `ray_address` (None: a Ray instance of this process), its outputs written here
+            (`teleop.executors`, docs/scaling.md).
+        ray_address: The Ray cluster's HOST:PORT; only with executor "ray".
     """
 
     scenarios: list[str]
@@ -80,6 +94,8 @@ class StudyRequest:
     progress: bool = True
     jobs: int = 1
     in_process: bool = False
+    executor: str = "local"
+    ray_address: str | None = None
 
 
 # --- sweeps -----------------------------------------------------------------------------------
@@ -285,6 +301,9 @@ def check_study(req: StudyRequest) -> None:
     """
     if req.jobs < 1:
         raise ConfigError("--jobs", str(req.jobs), "must be at least 1")
+    why = executor_problem(req.executor, req.ray_address, req.jobs, "--jobs")
+    if why is not None:
+        raise ConfigError("--executor", req.executor, why)
     if len(set(req.estimators)) != len(req.estimators):
         raise ConfigError("--estimators", ",".join(req.estimators), "names one twice")
     by_stem: dict[str, str] = {}
@@ -429,6 +448,30 @@ def _run_parallel(
     return [r for r in reports if r is not None]
 
 
+def _run_on_ray(
+    ray: RayExecutor, runs: list[RunRequest], labels: list[str], bar: tqdm[Any]
+) -> list[dict[str, Any]]:
+    """Run `runs` as Ray tasks (each its own `run_scenario` on its node, so its own estimator
+    service there), writing each run's outputs into its folder here as it finishes; their
+    reports in `runs`' order.
+
+    Raises:
+        TaskFailedError: Runs that failed twice, once every other run has finished (those
+            are written, study.json is not).
+    """
+    quiet = [dataclasses.replace(rr, progress=False) for rr in runs]
+    reports: list[dict[str, Any]] = [{} for _ in runs]
+    results = ray.run(run_in_scratch, quiet, labels)
+    with contextlib.closing(results):
+        for k, (i, outputs) in enumerate(results, start=1):
+            write_run_outputs(runs[i].out, outputs)
+            reports[i] = outputs.report
+            tqdm.write(f"[{k}/{len(runs)}] {labels[i]} (ran on {outputs.host})", file=sys.stdout)
+            sys.stdout.flush()
+            bar.update()
+    return reports
+
+
 def _cell(reports: list[dict[str, Any]], runs: list[RunRequest]) -> dict[str, Any]:
     cell: dict[str, Any] = {}
     for sec, key, _, _ in COLUMNS:
@@ -445,8 +488,8 @@ def _cell(reports: list[dict[str, Any]], runs: list[RunRequest]) -> dict[str, An
 
 
 def run_study(req: StudyRequest) -> dict[str, Any]:
-    """Check the grid (`check_study`), run it (`req.jobs` runs at once) and write study.json,
-    study.md and plots; returns the study dict.
+    """Check the grid (`check_study`), run it (`req.jobs` runs at once, or as Ray tasks with
+    executor "ray") and write study.json, study.md and plots; returns the study dict.
 
     study.json holds `rows` (one per scenario x estimator x sweep point: `scenario`,
     `estimator`, `sweep` (swept key -> value, {} without a sweep), `tag` and the cell) and
@@ -454,6 +497,26 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
     scenario -> estimator -> tag -> cell.
     """
     check_study(req)
+    with contextlib.ExitStack() as stack:
+        ray = stack.enter_context(_ray_executor(req)) if req.executor == "ray" else None
+        return _run_grid(req, ray)
+
+
+def _ray_executor(req: StudyRequest) -> RayExecutor:
+    """The study's Ray executor, connected (so a cluster that cannot run it stops the study
+    before anything is written); its tasks read the scenario and model files.
+
+    Raises:
+        ExecutorError: As `RayExecutor.connect`.
+    """
+    models = [req.models[e] for e in req.estimators if e in req.models]
+    ex = RayExecutor(req.ray_address, sorted({*req.scenarios, *models}))
+    ex.connect()
+    return ex
+
+
+def _run_grid(req: StudyRequest, ray: RayExecutor | None) -> dict[str, Any]:
+    """`run_study` once the grid is checked: on `ray` when given, else locally."""
     points = sweep_points(req.overrides)
     axes = sweep_axes(req.overrides)
     # an earlier study's summary would describe runs this one overwrites: gone until the end
@@ -479,18 +542,24 @@ def run_study(req: StudyRequest) -> dict[str, Any]:
         dynamic_ncols=True,
     )
 
-    def started(i: int) -> None:
+    def where(i: int) -> str:
         scenario, est, point = grid[i // req.seeds]
-        where = " / ".join([Path(scenario).stem, est, *([point.tag] if point.tag else [])])
-        tqdm.write(f"[{i + 1}/{len(runs)}] {where} / seed {i % req.seeds}", file=sys.stdout)
+        cell = " / ".join([Path(scenario).stem, est, *([point.tag] if point.tag else [])])
+        return f"{cell} / seed {i % req.seeds}"
+
+    labels = [where(i) for i in range(len(runs))]
+
+    def started(i: int) -> None:
+        tqdm.write(f"[{i + 1}/{len(runs)}] {labels[i]}", file=sys.stdout)
         sys.stdout.flush()
 
     try:
-        if req.jobs == 1:
+        if ray is not None:
+            reports = _run_on_ray(ray, runs, labels, bar)
+        elif req.jobs == 1:
             reports = []
-            for i, rr in enumerate(runs):
-                started(i)
-                reports.append(run_scenario(rr))
+            for _, report in LocalExecutor().run(run_scenario, runs, labels, started):
+                reports.append(report)
                 bar.update()
         else:
             reports = _run_parallel(req.jobs, runs, started, bar)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from estimator.checks import path_arg
 from teleop.cli import UsageError, register_command
+from teleop.commands.executor_options import add_executor_args, check_executor_args
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
@@ -88,15 +89,18 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="frame compression (default gzip level 1; gzip files are about 30 %% smaller than "
         "lzf, lzf reads back faster)",
     )
+    add_executor_args(p, "episode", "--workers")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _run(args: argparse.Namespace) -> int:
+    from teleop.executors import ExecutorError, TaskFailedError
     from teleop.randomization import check_inside
     from teleop.record_errors import RecordError, RecordWorkerError
     from teleop.recording import RecordRequest, parse_size, record_dataset
     from teleop.worker_pool import exit_on_sigterm
 
+    check_executor_args(args, "--workers", args.workers)
     exit_on_sigterm()  # `kill` stops the workers and leaves only whole episodes, like Ctrl-C
     try:
         req = RecordRequest(
@@ -112,11 +116,13 @@ def _run(args: argparse.Namespace) -> int:
             overrides=list(args.overrides),
             compression=args.compression,
             progress=not args.quiet,
+            executor=args.executor,
+            ray_address=args.ray_address,
         )
         summary = record_dataset(req)
-    except RecordError as e:  # also: another recorder writing into --out
+    except (RecordError, ExecutorError) as e:  # also: another recorder writing into --out
         raise UsageError(str(e)) from None
-    except RecordWorkerError as e:
+    except (RecordWorkerError, TaskFailedError) as e:  # the finished episodes are kept
         print(f"teleop record: error: {e}", file=sys.stderr)
         return 1
     d = summary.to_dict()

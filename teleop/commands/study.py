@@ -10,6 +10,8 @@ from pathlib import Path
 from estimator.checks import path_arg
 from estimator.resources import SHIPPED_MODEL_FILES, shipped_models_dir
 from teleop.cli import EXIT_USAGE, UsageError, _dump, register_command  # noqa: F401
+from teleop.commands.executor_options import add_executor_args, check_executor_args
+from teleop.executors import ExecutorError, TaskFailedError
 from teleop.scenario import find_scenario
 from teleop.study import StudyRequest, StudyRunError, run_study
 
@@ -76,6 +78,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         help="run each estimator inside its run's process instead of its own zenoh service "
         "(no service process started per run; default: zenoh, as the product runs it)",
     )
+    add_executor_args(p, "run", "--jobs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -84,6 +87,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--seeds must be at least 1")
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
+    check_executor_args(args, "--jobs", args.jobs)
     estimators = [e.strip() for e in args.estimators.split(",") if e.strip()]
     if not estimators:
         raise UsageError("--estimators names none")
@@ -120,12 +124,19 @@ def _run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         jobs=args.jobs,
         in_process=args.in_process,
+        executor=args.executor,
+        ray_address=args.ray_address,
     )
     try:
         study = run_study(request)
     except StudyRunError as e:  # a run of its own process (--jobs > 1) failed
         print(f"teleop study: error: {e}", file=sys.stderr)
         return EXIT_USAGE if e.exit_code == EXIT_USAGE else 1
+    except ExecutorError as e:  # the Ray cluster cannot run it: nothing ran
+        raise UsageError(str(e)) from None
+    except TaskFailedError as e:  # runs that failed twice on the cluster; the others are written
+        print(f"teleop study: error: {e}", file=sys.stderr)
+        return 1
     print((Path(args.out) / "study.md").read_text())
     print(f"wrote {Path(args.out) / 'study.json'} in {study['wall_s']:.0f} s")
     return 0
