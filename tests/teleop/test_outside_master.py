@@ -131,7 +131,10 @@ def test_an_outside_process_drives_the_loop_and_feels_the_tissue(tmp_path: Path)
             "--silence-at",
             "2.2",
             "--silence-s",
-            "0.4",
+            # the fade takes fade_s = 0.1 s of loop time, 100 ticks: 1 s of wall-clock silence
+            # covers them down to a real-time factor of 0.1 (a loaded machine ran at 0.15
+            # and 0.4 s of silence ended mid-fade)
+            "1.0",
             "--out",
             str(record),
         ],
