@@ -268,6 +268,8 @@ def open_link(scn: Scenario, in_process: bool = False) -> tuple[EstimatorLink, d
         pid=client.pid,
         endpoint=client.endpoints[0] if client.endpoints else sel.endpoint,
         run_id=client.run_id,
+        # what the session presented: a user name, TLS or not (never a password)
+        security=client.security.describe(),
     )
     return client, info
 

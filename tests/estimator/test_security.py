@@ -355,6 +355,12 @@ def test_push_over_tls_gives_the_lockstep_results_of_a_spawned_service(
         stop(proc)
     local = run_scenario(RunRequest(out=tmp_path / "spawned", overrides=sets, **common))  # type: ignore[arg-type]
     assert remote["estimator"]["endpoint"] == endpoint
+    assert remote["estimator"]["security"] == {
+        "credentials": None,
+        "tls": True,
+        "client_cn": "teleop-client",
+    }
+    assert local["estimator"]["security"]["credentials"] == "teleop-client"
     for section in ("transparency", "stability", "ground_truth"):
         assert remote[section] == local[section], section
     assert remote["estimation"]["rmse"] == local["estimation"]["rmse"]

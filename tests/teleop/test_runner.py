@@ -48,7 +48,7 @@ def documented_keys() -> list[str]:
 
 
 #: Documented keys an in-process run has no value for (the zenoh test checks them).
-ZENOH_ONLY_KEYS = {"estimator.run_id", "estimator.first_pid"}
+ZENOH_ONLY_KEYS = {"estimator.run_id", "estimator.first_pid", "estimator.security"}
 #: Keys of runs on a service started elsewhere (--estimator-endpoint) only.
 ENDPOINT_ONLY_KEYS = {"estimator.requested", "estimator.hosted"}
 
